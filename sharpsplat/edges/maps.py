@@ -1,0 +1,232 @@
+"""Edge maps as the paper defines them, for photos (targets) and for renders (the loss side).
+
+    E_SAM    = normalise(Sobel(bilateral(img)) * dilate5x5(M))      -> building_edges()
+    E_render = normalise(Sobel(gray(render)))                       -> image_edges()
+
+Both sides share `edge_magnitude` (grayscale + Sobel magnitude) and `normalize_edges`, so the
+target and the rendered side cannot drift apart. Every choice the paper leaves open is a field
+of `EdgeParams` and is explained in docs/edges.md.
+
+Images are float32 [B, 3, H, W] in [0, 1]; edge maps are float32 [B, 1, H, W] in [0, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
+
+import kornia
+import torch
+
+NormMode = Literal["max", "percentile"]
+
+# Added under the square root so its gradient stays finite where Gx = Gy = 0 (flat regions of a
+# render); subtracted again (as its root) so a flat image has an edge magnitude of exactly 0.
+_MAG_EPS = 1e-12
+
+
+@dataclass(frozen=True)
+class EdgeParams:
+    """Parameters of the edge maps; every field is part of the edge cache's key.
+
+    Attributes:
+        bilateral_kernel: odd side of the bilateral filter window, in pixels.
+        sigma_color: bilateral range sigma in intensity units ([0, 1] images).
+        sigma_space: bilateral spatial sigma in pixels.
+        bilateral_on: "gray" filters the grayscale image (fast, the default), "rgb" filters the
+            colour photo and converts it to gray afterwards (the literal reading of the paper).
+        dilate_kernel: odd side of the square structuring element used to dilate the building
+            mask, in pixels (the paper: 5).
+        normalize: "max" divides by the per-image maximum over the region; "percentile" divides
+            by that percentile of the region's values and clips to 1 (robust to a few outliers).
+        percentile: the percentile (0, 100] for normalize="percentile".
+        min_scale: floor of the normaliser, in Sobel-magnitude units (intensity per pixel with
+            kornia's normalised Sobel kernel, a 0-to-1 step gives 0.5): a map whose strongest
+            edge is weaker than this is not stretched to full range, and an all-zero map stays
+            all zero instead of dividing 0 by 0.
+    """
+
+    bilateral_kernel: int = 7
+    sigma_color: float = 0.1
+    sigma_space: float = 2.0
+    bilateral_on: Literal["gray", "rgb"] = "gray"
+    dilate_kernel: int = 5
+    normalize: NormMode = "max"
+    percentile: float = 99.0
+    min_scale: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.bilateral_kernel < 1 or self.bilateral_kernel % 2 == 0:
+            raise ValueError(
+                f"bilateral_kernel must be a positive odd int, got {self.bilateral_kernel}"
+            )
+        if self.dilate_kernel < 1 or self.dilate_kernel % 2 == 0:
+            raise ValueError(f"dilate_kernel must be a positive odd int, got {self.dilate_kernel}")
+        if self.sigma_color <= 0 or self.sigma_space <= 0:
+            raise ValueError("sigma_color and sigma_space must be > 0")
+        if self.bilateral_on not in ("gray", "rgb"):
+            raise ValueError(f"bilateral_on must be 'gray' or 'rgb', got {self.bilateral_on!r}")
+        if self.normalize not in ("max", "percentile"):
+            raise ValueError(f"normalize must be 'max' or 'percentile', got {self.normalize!r}")
+        if not 0.0 < self.percentile <= 100.0:
+            raise ValueError(f"percentile must be in (0, 100], got {self.percentile}")
+        if self.min_scale <= 0:
+            raise ValueError(f"min_scale must be > 0, got {self.min_scale}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (for the cache manifest and run configs)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EdgeParams:
+        """Inverse of `to_dict`; unknown keys are an error (a newer cache format)."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown edge parameters: {sorted(unknown)}")
+        return cls(**data)
+
+
+def _check_images(images: torch.Tensor, name: str = "images") -> None:
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"{name} must be [B, 3, H, W], got {tuple(images.shape)}")
+    if not images.is_floating_point():
+        raise ValueError(f"{name} must be floating point in [0, 1], got {images.dtype}")
+
+
+def to_gray(images: torch.Tensor) -> torch.Tensor:
+    """Luma with the ITU-R BT.601 weights (0.299, 0.587, 0.114), the common "grayscale".
+
+    Args:
+        images: [B, 3, H, W] RGB in [0, 1].
+    Returns:
+        [B, 1, H, W] in [0, 1].
+    """
+    return kornia.color.rgb_to_grayscale(images)
+
+
+def edge_magnitude(gray: torch.Tensor) -> torch.Tensor:
+    """Sobel magnitude sqrt(Gx^2 + Gy^2) of a grayscale image, differentiable everywhere.
+
+    Uses kornia's normalised 3x3 Sobel kernel (sum of |weights| = 1 per axis, so a unit step
+    gives 0.5) with a replicated border: the image border itself makes no edge.
+
+    Args:
+        gray: [B, 1, H, W].
+    Returns:
+        [B, 1, H, W] >= 0, intensity per pixel.
+    """
+    grad = kornia.filters.spatial_gradient(gray, mode="sobel", order=1, normalized=True)
+    gx, gy = grad[:, :, 0], grad[:, :, 1]  # [B, 1, H, W] each
+    mag = torch.sqrt(gx * gx + gy * gy + _MAG_EPS) - _MAG_EPS**0.5
+    return mag.clamp_min(0.0)
+
+
+def normalize_edges(
+    mag: torch.Tensor, params: EdgeParams, region: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Scale each map of a batch to [0, 1] by its maximum or a percentile over `region`.
+
+    Args:
+        mag: [B, 1, H, W] >= 0.
+        params: normalisation mode, percentile and the normaliser floor `min_scale`.
+        region: optional [B, 1, H, W] bool/float, nonzero = pixels the statistic is taken over
+            (the dilated mask for targets, so a percentile is not dragged to 0 by the masked-out
+            zeros). None = the whole image. An empty region gives the floor.
+    Returns:
+        [B, 1, H, W] in [0, 1]; all zero where `mag` is all zero (never NaN).
+    """
+    b = mag.shape[0]
+    flat = mag.reshape(b, -1)
+    if params.normalize == "max":
+        # Masked-out pixels of a masked map are 0 already, so the max over the region equals the
+        # max over the image; no need to index.
+        scale = flat.amax(dim=1)
+    else:
+        q = params.percentile / 100.0
+        scales = []
+        for i in range(b):
+            values = flat[i] if region is None else flat[i][region[i].reshape(-1) > 0]
+            if values.numel() == 0:
+                scales.append(flat.new_zeros(()))
+                continue
+            # kthvalue is several times faster than torch.quantile and differentiable.
+            k = max(1, min(values.numel(), int(round(q * values.numel()))))
+            scales.append(values.kthvalue(k).values)
+        scale = torch.stack(scales)
+    scale = scale.clamp_min(params.min_scale).reshape(b, 1, 1, 1)
+    return (mag / scale).clamp(0.0, 1.0)
+
+
+def image_edges(images: torch.Tensor, params: EdgeParams | None = None) -> torch.Tensor:
+    """Edge map of rendered images: normalise(Sobel(gray(images))). No bilateral, no mask.
+
+    This is the function the training loss applies to renders; it is differentiable.
+
+    Args:
+        images: [B, 3, H, W] RGB in [0, 1].
+        params: only `normalize`, `percentile` and `min_scale` are used; pass the cache's
+            params (`EdgeCache.params`) so both sides normalise alike. Default `EdgeParams()`.
+    Returns:
+        [B, 1, H, W] in [0, 1].
+
+    Example:
+        >>> img = torch.zeros(1, 3, 8, 8); img[..., 4:] = 1.0
+        >>> image_edges(img).amax().item()
+        1.0
+    """
+    params = params or EdgeParams()
+    _check_images(images)
+    return normalize_edges(edge_magnitude(to_gray(images)), params)
+
+
+def dilate_mask(masks: torch.Tensor, kernel_size: int = 5) -> torch.Tensor:
+    """Binary dilation with a square structuring element (kornia.morphology).
+
+    Args:
+        masks: [B, 1, H, W] bool or float (nonzero = building).
+        kernel_size: odd side of the square, pixels.
+    Returns:
+        [B, 1, H, W] float32 in {0, 1}.
+    """
+    m = (masks > 0).to(torch.float32)
+    if kernel_size == 1:
+        return m
+    kernel = torch.ones(kernel_size, kernel_size, device=m.device, dtype=m.dtype)
+    # border_value 0: outside the image is "not building", so a mask never grows in from there.
+    return kornia.morphology.dilation(m, kernel, border_type="constant", border_value=0.0)
+
+
+def building_edges(
+    images: torch.Tensor, masks: torch.Tensor, params: EdgeParams | None = None
+) -> torch.Tensor:
+    """Target edge map: normalise(Sobel(bilateral(images)) * dilate(masks)).
+
+    The mask is applied before normalising (as in the paper's formula), so the strongest
+    building edge maps to 1 whatever happens outside the buildings.
+
+    Args:
+        images: [B, 3, H, W] RGB photos in [0, 1].
+        masks: [B, 1, H, W] bool or float building masks (nonzero = building).
+        params: filter and normalisation parameters, default `EdgeParams()`.
+    Returns:
+        [B, 1, H, W] float32 in [0, 1]; all zero where a mask is empty.
+    """
+    params = params or EdgeParams()
+    _check_images(images)
+    if masks.ndim != 4 or masks.shape[1] != 1 or masks.shape[0] != images.shape[0]:
+        raise ValueError(f"masks must be [B, 1, H, W] matching images, got {tuple(masks.shape)}")
+    if masks.shape[-2:] != images.shape[-2:]:
+        raise ValueError(
+            f"mask size {tuple(masks.shape[-2:])} differs from image size {tuple(images.shape[-2:])}"
+        )
+    k = params.bilateral_kernel
+    sigma_space = (params.sigma_space, params.sigma_space)
+    if params.bilateral_on == "rgb":
+        smooth = kornia.filters.bilateral_blur(images, k, params.sigma_color, sigma_space)
+        gray = to_gray(smooth)
+    else:
+        gray = kornia.filters.bilateral_blur(to_gray(images), k, params.sigma_color, sigma_space)
+    region = dilate_mask(masks, params.dilate_kernel)
+    mag = edge_magnitude(gray) * region
+    return normalize_edges(mag, params, region=region)

@@ -1,0 +1,12 @@
+"""Differentiable Gaussian rasterisation: one `rasterize()` signature, three backends.
+
+- ``cpu``: our C++ (OpenMP) with hand-written backward, compiled on first use.
+- ``cuda``: gsplat's CUDA kernels (optional extra, imported only when used).
+- ``reference``: plain PyTorch, slow, the ground truth of the tests.
+
+Conventions: docs/rendering.md.
+"""
+
+from sharpsplat.render.api import RenderOutput, available_backends, rasterize
+
+__all__ = ["RenderOutput", "available_backends", "rasterize"]

@@ -1,0 +1,80 @@
+"""Compiling and caching the C++ extension of the ``cpu`` backend.
+
+The extension is built with ``torch.utils.cpp_extension.load`` (ninja) into a folder the
+project controls: ``$SHARPSPLAT_BUILD_DIR`` if set, else ``<repo>/build/torch_extensions``
+(next to the package when installed from a checkout) — never the home directory by surprise.
+The extension's name carries a hash of its sources and flags, so it is rebuilt exactly when
+they change, and an up-to-date build is loaded without recompiling.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import shutil
+from pathlib import Path
+from types import ModuleType
+
+CSRC = Path(__file__).resolve().parent / "csrc"
+SOURCES = ("rasterizer.cpp",)
+CFLAGS = ("-O3", "-fopenmp", "-std=c++17")
+LDFLAGS = ("-fopenmp",)
+
+
+def find_compiler() -> str | None:
+    """Path of the C++ compiler torch would use ($CXX, else c++/g++/clang++), or None."""
+    cands = [os.environ["CXX"]] if os.environ.get("CXX") else ["c++", "g++", "clang++"]
+    for c in cands:
+        path = shutil.which(c)
+        if path:
+            return path
+    return None
+
+
+def build_dir() -> Path:
+    """Folder holding compiled extensions (created on demand)."""
+    env = os.environ.get("SHARPSPLAT_BUILD_DIR")
+    if env:
+        return Path(env).expanduser().resolve()
+    # sharpsplat/render/_build.py -> repo root is two levels above the package.
+    return Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
+
+
+def _source_hash() -> str:
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(CSRC)):
+        if name.endswith((".cpp", ".h")):
+            h.update(name.encode())
+            h.update((CSRC / name).read_bytes())
+    h.update(" ".join(CFLAGS + LDFLAGS).encode())
+    return h.hexdigest()[:12]
+
+
+@functools.cache
+def load_extension(verbose: bool = False) -> ModuleType:
+    """Compile (first time or after a source change) and import the C++ extension."""
+    if find_compiler() is None:
+        raise RuntimeError(
+            "the 'cpu' rasterizer needs a C++ compiler (g++ or clang++) to build its extension; "
+            "install one (e.g. apt-get install g++) or set CXX, or use backend='reference'"
+        )
+    import torch.utils.cpp_extension as cpp_ext
+
+    name = f"sharpsplat_rasterizer_{_source_hash()}"
+    out = build_dir() / name
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        return cpp_ext.load(
+            name=name,
+            sources=[str(CSRC / s) for s in SOURCES],
+            extra_cflags=list(CFLAGS),
+            extra_ldflags=list(LDFLAGS),
+            build_directory=str(out),
+            verbose=verbose,
+        )
+    except Exception as exc:  # compiler errors are long; keep the first line useful
+        raise RuntimeError(
+            f"building the C++ rasterizer in {out} failed ({type(exc).__name__}); "
+            "rerun with SHARPSPLAT_BUILD_VERBOSE=1 for the compiler output"
+        ) from exc

@@ -1,0 +1,259 @@
+"""The one public entry point, `rasterize()`, its output type, and input validation.
+
+Every backend (``cpu``, ``cuda``, ``reference``) receives inputs that have been checked here,
+once, so a backend never sees a wrong shape, a NaN or a non-positive image size.
+Conventions are documented in docs/rendering.md.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import torch
+
+BACKENDS = ("auto", "cpu", "reference", "cuda")
+TILE_SIZE = 16  # pixels per tile side, as in the Inria rasterizer and gsplat
+
+
+@dataclass
+class RenderOutput:
+    """What `rasterize` returns. All tensors float32 unless said, on the inputs' device.
+
+    Attributes:
+        image: [H, W, 3] composited colour, background included.
+        alpha: [H, W, 1] accumulated opacity, 1 - final transmittance.
+        depth: [H, W, 1] expected camera-space depth sum(w z) / sum(w) with w = alpha_i T_i;
+            0 where no Gaussian contributes.
+        radii: [N] int32 screen radius in pixels (3 sigma of the largest eigenvalue);
+            0 = culled (behind the near plane, beyond the far plane, degenerate, off-image).
+        visible: [N] bool, radii > 0.
+        means2d: [N, 2] projected means in pixels (K's coordinates, pixel centres at i + 0.5).
+            A non-leaf tensor with ``retain_grad()`` already called: after ``backward()`` its
+            ``.grad`` holds dL/d(means2d) in pixels (what 3DGS densification thresholds).
+        depths: [N] camera-space z of every Gaussian's mean.
+        n_intersections: number of (tile, Gaussian) pairs that were rasterized.
+        backend: the backend that produced this output.
+    """
+
+    image: torch.Tensor
+    alpha: torch.Tensor
+    depth: torch.Tensor
+    radii: torch.Tensor
+    visible: torch.Tensor
+    means2d: torch.Tensor
+    depths: torch.Tensor
+    n_intersections: int
+    backend: str
+
+
+def num_sh_bases(degree: int) -> int:
+    """Number of SH coefficients per channel for a degree (0..3): (degree + 1)^2."""
+    return (degree + 1) ** 2
+
+
+@functools.cache
+def _gsplat_importable() -> bool:
+    try:
+        import gsplat  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+def available_backends() -> list[str]:
+    """Backends usable on this machine, best first (``auto`` picks the first).
+
+    ``cpu`` is listed when a C++ compiler is found (the extension itself is compiled on first
+    use); ``cuda`` when a CUDA GPU is visible and gsplat imports; ``reference`` always.
+    """
+    from sharpsplat.render import _build
+
+    out: list[str] = []
+    if torch.cuda.is_available() and _gsplat_importable():
+        out.append("cuda")
+    if _build.find_compiler() is not None:
+        out.append("cpu")
+    out.append("reference")
+    return out
+
+
+def _resolve_backend(backend: str, device: torch.device) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if backend != "auto":
+        if backend == "cpu" and device.type != "cpu":
+            raise ValueError(f"backend 'cpu' needs CPU tensors, got tensors on {device}")
+        if backend == "cuda" and device.type != "cuda":
+            raise ValueError(f"backend 'cuda' needs CUDA tensors, got tensors on {device}")
+        return backend
+    if device.type == "cuda":
+        if not _gsplat_importable():
+            raise RuntimeError(
+                "tensors are on a CUDA device but gsplat is not installed; "
+                "install the CUDA extra (pip install .[cuda]) or move the tensors to the CPU"
+            )
+        return "cuda"
+    return "cpu"
+
+
+def _check_tensor(name: str, x: object, shape: tuple[int | None, ...], dtype: torch.dtype) -> None:
+    """Shape/dtype/finiteness check; ``None`` in ``shape`` matches any size."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+    if x.dim() != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, x.shape, strict=False)
+    ):
+        raise ValueError(f"{name} must have shape {want}, got {list(x.shape)}")
+    if x.dtype != dtype:
+        raise ValueError(f"{name} must be {dtype}, got {x.dtype}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def validate_inputs(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmat: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    sh_degree: int | None,
+    background: torch.Tensor | None,
+    alpha_max: float,
+    near_plane: float,
+    far_plane: float,
+    eps2d: float,
+    dtype: torch.dtype,
+) -> None:
+    """Raise ValueError with a one-line message naming the offending input."""
+    if not isinstance(means, torch.Tensor):
+        raise ValueError(f"means must be a torch.Tensor, got {type(means).__name__}")
+    n = means.shape[0] if means.dim() == 2 else None
+    _check_tensor("means", means, (None, 3), dtype)
+    _check_tensor("quats", quats, (n, 4), dtype)
+    _check_tensor("scales", scales, (n, 3), dtype)
+    _check_tensor("opacities", opacities, (n,), dtype)
+    if sh_degree is None:
+        _check_tensor("colors", colors, (n, 3), dtype)
+    else:
+        if not isinstance(sh_degree, int) or not 0 <= sh_degree <= 3:
+            raise ValueError(f"sh_degree must be None or an int in 0..3, got {sh_degree!r}")
+        _check_tensor("colors", colors, (n, None, 3), dtype)
+        if colors.shape[1] < num_sh_bases(sh_degree):
+            raise ValueError(
+                f"colors holds {colors.shape[1]} SH coefficients per channel; "
+                f"sh_degree={sh_degree} needs at least {num_sh_bases(sh_degree)}"
+            )
+    _check_tensor("viewmat", viewmat, (4, 4), dtype)
+    _check_tensor("K", K, (3, 3), dtype)
+    if background is not None:
+        _check_tensor("background", background, (3,), dtype)
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
+    tensors = [means, quats, scales, opacities, colors, viewmat, K]
+    if background is not None:
+        tensors.append(background)
+    devices = {t.device for t in tensors}
+    if len(devices) > 1:
+        raise ValueError(f"all tensors must be on one device, got {sorted(map(str, devices))}")
+    if n:
+        if bool((scales < 0).any()):
+            raise ValueError(
+                "scales must be linear and >= 0; got negative values (pass exp(log_scales))"
+            )
+        if bool(((opacities < 0) | (opacities > 1)).any()):
+            raise ValueError(
+                "opacities must lie in [0, 1]; got values outside (pass sigmoid(logits))"
+            )
+        if bool((quats.detach().norm(dim=-1) == 0).any()):
+            raise ValueError("quats contains a zero quaternion (it has no rotation)")
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    if fx <= 0 or fy <= 0:
+        raise ValueError(f"K must have positive focal lengths, got fx={fx}, fy={fy}")
+    if not 0.0 < alpha_max < 1.0:
+        raise ValueError(f"alpha_max must lie in (0, 1), got {alpha_max}")
+    if not 0.0 < near_plane < far_plane:
+        raise ValueError(f"need 0 < near_plane < far_plane, got {near_plane}, {far_plane}")
+    if eps2d < 0:
+        raise ValueError(f"eps2d must be >= 0, got {eps2d}")
+
+
+def rasterize(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmat: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    sh_degree: int | None = None,
+    background: torch.Tensor | None = None,
+    alpha_max: float = 0.99,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    backend: str = "auto",
+) -> RenderOutput:
+    """Render N 3D Gaussians from one camera, differentiably (standard 3DGS semantics).
+
+    Args:
+        means: [N, 3] world positions.
+        quats: [N, 4] rotations (w, x, y, z); need not be normalised (never zero).
+        scales: [N, 3] linear standard deviations along the rotated axes, >= 0.
+        opacities: [N] in [0, 1].
+        colors: [N, 3] RGB used as is when ``sh_degree`` is None, else SH coefficients
+            [N, K, 3] with K >= (sh_degree + 1)^2 (extra coefficients are ignored); the colour
+            is max(SH(dir) + 0.5, 0) with dir the unit vector from the camera centre.
+        viewmat: [4, 4] world-to-camera (COLMAP/OpenCV: x right, y down, z forward).
+        K: [3, 3] intrinsics in pixels; pixel (i, j) has its centre at (i + 0.5, j + 0.5).
+        width, height: image size in pixels (> 0).
+        sh_degree: None or 0..3.
+        background: [3] colour composited behind the Gaussians; default black.
+        alpha_max: cap on each Gaussian's alpha (0.99 Inria; gsplat uses 0.999).
+        near_plane, far_plane: camera-space z range kept (z <= near or z >= far is culled).
+        eps2d: screen-space dilation added to the 2D covariance diagonal, pixels^2.
+        backend: "auto" (cuda when the tensors are on a GPU and gsplat imports, else cpu),
+            "cpu" (our C++), "cuda" (gsplat), "reference" (pure PyTorch, slow).
+
+    Returns:
+        RenderOutput; gradients flow to means, quats, scales, opacities and colors (not to the
+        camera or the background).
+
+    Example:
+        >>> out = rasterize(means, quats, scales, opac, rgb, viewmat, K, 64, 48)
+        >>> out.image.shape
+        torch.Size([48, 64, 3])
+    """
+    dtype = torch.float64 if backend == "reference" and means.dtype == torch.float64 else None
+    validate_inputs(
+        means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree,
+        background, alpha_max, near_plane, far_plane, eps2d, dtype or torch.float32,
+    )  # fmt: skip
+    name = _resolve_backend(backend, means.device)
+    if background is None:
+        background = torch.zeros(3, dtype=means.dtype, device=means.device)
+    args = (means, quats, scales, opacities, colors, viewmat, K, int(width), int(height))
+    kwargs = dict(
+        sh_degree=sh_degree,
+        background=background,
+        alpha_max=float(alpha_max),
+        near_plane=float(near_plane),
+        far_plane=float(far_plane),
+        eps2d=float(eps2d),
+    )
+    if name == "reference":
+        from sharpsplat.render.reference import rasterize_reference as fn
+    elif name == "cpu":
+        from sharpsplat.render.cpu import rasterize_cpu as fn
+    else:
+        from sharpsplat.render.cuda import rasterize_cuda as fn
+    return fn(*args, **kwargs)

@@ -1,0 +1,683 @@
+"""The comparison report: tables, curves, side-by-side crops, one self-contained HTML file.
+
+Input is a plain structure (:class:`Report` of :class:`ReportRow`), filled by ``compare`` from
+evaluated runs, or by hand / by tests from anything that has renders and metrics on disk:
+
+- each row: dataset, method label, lambda_edge, iteration, mean metrics, and the folder with
+  that evaluation's renders (``<stem>.png`` per test image);
+- the report: the ground-truth test images (and building masks), the ``metrics.jsonl`` of each
+  training run (curves), optional edge maps per test image (where to zoom), settings, notes.
+
+:func:`write_report` writes into ``out_dir``: ``report.md`` (the paper-shaped table and the
+plain-language verdicts), ``results.csv``, ``results.json``, ``curves.png``, ``sweep.png``
+(when several lambdas), ``figures/<stem>.png``, and ``report.html`` with every image embedded.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
+
+# Table columns: (metric key, header). Arrows say which way is better.
+COLUMNS: list[tuple[str, str]] = [
+    ("psnr", "PSNR↑"),
+    ("ssim", "SSIM↑"),
+    ("lpips", "LPIPS↓"),
+    ("edge_psnr", "Edge PSNR↑"),
+    ("edge_ssim", "Edge SSIM↑"),
+    ("edge_f1", "Edge F1↑"),
+    ("gmsd", "GMSD↓"),
+]
+_DECIMALS = {"psnr": 2, "edge_psnr": 2}
+# Differences smaller than this count as a tie in the verdicts (metric units).
+_TIE = {"psnr": 0.01, "edge_psnr": 0.01}
+_TIE_DEFAULT = 1e-4
+
+
+@dataclass
+class ReportRow:
+    """One evaluated model: a method at one checkpoint on one dataset.
+
+    Attributes:
+        dataset: dataset label, e.g. "entry-P10".
+        method: method label, e.g. "3DGS" or "SharpSplat λ=0.01".
+        lambda_edge: the edge-loss weight (0 = the baseline).
+        iteration: training iteration of the evaluated checkpoint.
+        metrics: mean metrics over the test views (keys of ``HIGHER_IS_BETTER``).
+        renders: folder holding this evaluation's renders, ``<image stem>.png``; optional.
+        per_image: optional list of {"name": ..., metric: value} rows.
+        run: optional run folder (for the record).
+    """
+
+    dataset: str
+    method: str
+    lambda_edge: float
+    iteration: int
+    metrics: dict[str, float]
+    renders: Path | None = None
+    per_image: list[dict[str, Any]] = field(default_factory=list)
+    run: Path | None = None
+
+    @property
+    def is_baseline(self) -> bool:
+        return self.lambda_edge == 0
+
+
+@dataclass
+class Report:
+    """Everything the report shows.
+
+    Attributes:
+        title: heading.
+        rows: evaluated models; several datasets, methods and iterations may be mixed.
+        ground_truth: dataset -> {test image name -> photo path} (for the figures).
+        masks: dataset -> {test image name -> building mask path}; optional.
+        edge_maps: dataset -> {test image name -> edge map path (PNG/NPY, [H, W])}: where the
+            crops zoom in; without one, the Sobel magnitude of the photo (inside the mask).
+        curves: run label -> metrics.jsonl path (training curves).
+        settings: shown as JSON (iterations, resolution, seeds, ...).
+        notes: extra lines shown under the verdicts.
+    """
+
+    title: str
+    rows: list[ReportRow]
+    ground_truth: dict[str, dict[str, Path]] = field(default_factory=dict)
+    masks: dict[str, dict[str, Path]] = field(default_factory=dict)
+    edge_maps: dict[str, dict[str, Path]] = field(default_factory=dict)
+    curves: dict[str, Path] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------
+# Small helpers
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Writes ``text`` to ``path`` via a temporary file and rename."""
+    _atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _fmt(key: str, value: float | None) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    if math.isinf(value):
+        return "∞"
+    return f"{value:.{_DECIMALS.get(key, 4)}f}"
+
+
+def _better(key: str, a: float, b: float) -> bool:
+    """True when ``a`` is strictly better than ``b`` beyond the tie tolerance."""
+    tie = _TIE.get(key, _TIE_DEFAULT)
+    return a > b + tie if HIGHER_IS_BETTER[key] else a < b - tie
+
+
+def _sorted_rows(rows: list[ReportRow]) -> list[ReportRow]:
+    return sorted(rows, key=lambda r: (r.dataset, r.iteration, r.lambda_edge, r.method))
+
+
+def _groups(rows: list[ReportRow]) -> dict[tuple[str, int], list[ReportRow]]:
+    out: dict[tuple[str, int], list[ReportRow]] = {}
+    for r in _sorted_rows(rows):
+        out.setdefault((r.dataset, r.iteration), []).append(r)
+    return out
+
+
+def _best_in_group(group: list[ReportRow], key: str) -> float | None:
+    vals = [r.metrics.get(key, math.nan) for r in group]
+    vals = [v for v in vals if not math.isnan(v)]
+    if len(group) < 2 or not vals:
+        return None
+    return max(vals) if HIGHER_IS_BETTER[key] else min(vals)
+
+
+# --------------------------------------------------------------------------------------------
+# Tables and verdicts
+
+
+def markdown_table(rows: list[ReportRow]) -> str:
+    """The paper-shaped table: Dataset | Method | Iter | PSNR | SSIM | LPIPS | edge metrics.
+
+    The best value of each (dataset, iteration) group is bold.
+    """
+    header = ["Dataset", "Method", "Iter"] + [h for _, h in COLUMNS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for (_, _), group in _groups(rows).items():
+        best = {k: _best_in_group(group, k) for k, _ in COLUMNS}
+        for r in group:
+            cells = [r.dataset, r.method, str(r.iteration)]
+            for k, _ in COLUMNS:
+                v = r.metrics.get(k, math.nan)
+                s = _fmt(k, v)
+                if best[k] is not None and not math.isnan(v) and v == best[k]:
+                    s = f"**{s}**"
+                cells.append(s)
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def verdicts(rows: list[ReportRow]) -> list[str]:
+    """Plain sentences: for each SharpSplat row, where it beats, ties or loses to the baseline.
+
+    Compares against the baseline row of the same dataset and iteration; says so plainly when
+    there is none, and when SharpSplat is worse on a metric, with both numbers.
+    """
+    out: list[str] = []
+    for (dataset, it), group in _groups(rows).items():
+        base = [r for r in group if r.is_baseline]
+        others = [r for r in group if not r.is_baseline]
+        if not others:
+            continue
+        if not base:
+            out.append(f"{dataset} @ {it}: no baseline evaluated at this iteration.")
+            continue
+        b = base[0]
+        for r in others:
+            wins, losses, ties = [], [], []
+            for k, h in COLUMNS:
+                va, vb = r.metrics.get(k, math.nan), b.metrics.get(k, math.nan)
+                if math.isnan(va) or math.isnan(vb):
+                    continue
+                name = h.rstrip("↑↓")
+                if _better(k, va, vb):
+                    wins.append(name)
+                elif _better(k, vb, va):
+                    losses.append(f"{name} ({_fmt(k, va)} vs {_fmt(k, vb)})")
+                else:
+                    ties.append(name)
+            s = f"{dataset} @ {it}: {r.method} vs {b.method}: better on {len(wins)}"
+            s += f" of {len(wins) + len(losses) + len(ties)} metrics"
+            if wins:
+                s += f" ({', '.join(wins)})"
+            s += "; worse on " + (", ".join(losses) if losses else "none")
+            if ties:
+                s += f"; tied on {', '.join(ties)}"
+            out.append(s + ".")
+    return out
+
+
+def results_records(rows: list[ReportRow]) -> list[dict[str, Any]]:
+    """Rows as flat JSON-able dicts (dataset, method, lambda_edge, iteration, metrics...)."""
+    recs = []
+    for r in _sorted_rows(rows):
+        rec: dict[str, Any] = {
+            "dataset": r.dataset,
+            "method": r.method,
+            "lambda_edge": r.lambda_edge,
+            "iteration": r.iteration,
+        }
+        rec.update({k: r.metrics.get(k, math.nan) for k in HIGHER_IS_BETTER})
+        recs.append(rec)
+    return recs
+
+
+def _json_safe(x: Any) -> Any:
+    if isinstance(x, float) and (math.isnan(x) or math.isinf(x)):
+        return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def write_csv(path: Path, records: list[dict[str, Any]]) -> None:
+    """Writes ``records`` (same keys) as CSV, atomically."""
+    buf = io.StringIO()
+    if records:
+        w = csv.DictWriter(buf, fieldnames=list(records[0]))
+        w.writeheader()
+        for rec in records:
+            w.writerow(rec)
+    atomic_write_text(path, buf.getvalue())
+
+
+# --------------------------------------------------------------------------------------------
+# Images: loading, crops, figures
+
+
+def _load_rgb(path: Path) -> np.ndarray:
+    """[H, W, 3] float32 in [0, 1]."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+
+
+def _load_gray(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """[H, W] float32: an edge map or mask from PNG or NPY, resized to ``shape`` if needed."""
+    from PIL import Image
+
+    if path.suffix == ".npy":
+        a = np.load(path).astype(np.float32).squeeze()
+    else:
+        with Image.open(path) as im:
+            a = np.asarray(im.convert("F"), dtype=np.float32)
+            a = a / 255.0 if a.max() > 1.0 else a
+    if a.shape != shape:
+        im = Image.fromarray(a).resize((shape[1], shape[0]), Image.BILINEAR)
+        a = np.asarray(im, dtype=np.float32)
+    return a
+
+
+def edge_strength(gt: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Sobel gradient magnitude [H, W] of the photo's luma ``gt`` [H, W, 3], zero off-mask."""
+    from scipy import ndimage
+
+    y = gt @ np.array([0.299, 0.587, 0.114], np.float32)
+    mag = np.hypot(ndimage.sobel(y, 1), ndimage.sobel(y, 0))
+    if mask is not None:
+        mag = mag * (mask > 0)
+    return mag
+
+
+def pick_crops(strength: np.ndarray, size: int, count: int = 2) -> list[tuple[int, int]]:
+    """Top-left corners (y, x) of ``count`` non-overlapping ``size`` squares with the most edge.
+
+    Greedy: the square with the largest summed ``strength`` [H, W], then the best square that
+    does not overlap the ones already taken.
+    """
+    from scipy import ndimage
+
+    h, w = strength.shape
+    size = min(size, h, w)
+    # Sum over each size x size window, indexed by its top-left corner.
+    box = ndimage.uniform_filter(strength.astype(np.float64), size, mode="constant")
+    off = size // 2
+    score = np.full((h - size + 1, w - size + 1), -np.inf)
+    score[:] = box[off : off + h - size + 1, off : off + w - size + 1]
+    out: list[tuple[int, int]] = []
+    for _ in range(count):
+        if not np.isfinite(score).any():
+            break
+        y, x = np.unravel_index(np.argmax(score), score.shape)
+        out.append((int(y), int(x)))
+        score[max(0, y - size + 1) : y + size, max(0, x - size + 1) : x + size] = -np.inf
+    return out
+
+
+_CROP_COLORS = [(255, 60, 60), (60, 200, 255), (255, 220, 0)]
+
+
+def side_by_side(
+    panels: list[tuple[str, np.ndarray]],
+    crops: list[tuple[int, int]],
+    crop_size: int,
+    panel_width: int = 360,
+    zoom_width: int | None = None,
+) -> np.ndarray:
+    """A figure [H', W', 3] uint8: one column per panel (label, image [H, W, 3] in [0, 1]).
+
+    Top row: the whole image, downscaled to ``panel_width`` px wide, with each crop outlined;
+    below: each crop enlarged (nearest neighbour, so pixels stay visible) to the same width.
+    """
+    from PIL import Image, ImageDraw
+
+    zoom_width = zoom_width or panel_width
+    h, w = panels[0][1].shape[:2]
+    s = panel_width / w
+    ph = int(round(h * s))
+    label_h = 18
+    zh = zoom_width  # square crops
+    col_w = max(panel_width, zoom_width)
+    height = label_h + ph + len(crops) * (zh + 4)
+    canvas = Image.new("RGB", (len(panels) * (col_w + 6), height), (255, 255, 255))
+    draw = ImageDraw.Draw(canvas)
+    font = _label_font()
+    for i, (label, img) in enumerate(panels):
+        x0 = i * (col_w + 6)
+        im = Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8))
+        while len(label) > 4 and draw.textlength(label, font=font) > col_w - 6:
+            label = label[:-2] + "…"  # narrow panels: shorten rather than overlap
+        draw.text((x0 + 4, 2), label, fill=(0, 0, 0), font=font)
+        small = im.resize((panel_width, ph), Image.LANCZOS)
+        sd = ImageDraw.Draw(small)
+        for j, (cy, cx) in enumerate(crops):
+            box = (cx * s, cy * s, (cx + crop_size) * s, (cy + crop_size) * s)
+            sd.rectangle(box, outline=_CROP_COLORS[j % 3], width=2)
+        canvas.paste(small, (x0, label_h))
+        for j, (cy, cx) in enumerate(crops):
+            crop = im.crop((cx, cy, cx + crop_size, cy + crop_size))
+            crop = crop.resize((zoom_width, zh), Image.NEAREST)
+            y0 = label_h + ph + 4 + j * (zh + 4)
+            canvas.paste(crop, (x0, y0))
+            draw.rectangle((x0, y0, x0 + zoom_width - 1, y0 + zh - 1), outline=_CROP_COLORS[j % 3])
+    return np.asarray(canvas)
+
+
+def _label_font():
+    """DejaVu Sans from matplotlib's data (has λ); PIL's bitmap default otherwise."""
+    from PIL import ImageFont
+
+    try:
+        import matplotlib
+
+        ttf = Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf"
+        return ImageFont.truetype(str(ttf), 13)
+    except (ImportError, OSError):
+        return ImageFont.load_default()
+
+
+def _save_png(path: Path, arr: np.ndarray) -> None:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(arr).save(buf, format="PNG")
+    _atomic_write_bytes(path, buf.getvalue())
+
+
+def make_figures(
+    report: Report, out_dir: Path, max_images: int = 3, crops_per_image: int = 2
+) -> list[Path]:
+    """Side-by-side figures (ground truth | baseline | each SharpSplat λ) at the last iteration.
+
+    One figure per test image (at most ``max_images`` per dataset), zoomed where the edge map
+    (or the photo's gradient) is strongest. Returns the PNG paths.
+    """
+    paths = []
+    for dataset, gts in sorted(report.ground_truth.items()):
+        rows = [r for r in report.rows if r.dataset == dataset and r.renders is not None]
+        if not rows:
+            continue
+        last = max(r.iteration for r in rows)
+        rows = sorted([r for r in rows if r.iteration == last], key=lambda r: r.lambda_edge)
+        for name in sorted(gts)[:max_images]:
+            stem = Path(name).stem
+            gt = _load_rgb(gts[name])
+            h, w = gt.shape[:2]
+            panels = [("ground truth", gt)]
+            for r in rows:
+                p = r.renders / f"{stem}.png"
+                if p.is_file():
+                    img = _load_rgb(p)
+                    if img.shape == gt.shape:
+                        panels.append((f"{r.method}", img))
+            if len(panels) < 2:
+                continue
+            mask_path = report.masks.get(dataset, {}).get(name)
+            mask = _load_gray(mask_path, (h, w)) if mask_path else None
+            edge_path = report.edge_maps.get(dataset, {}).get(name)
+            if edge_path is not None and edge_path.is_file():
+                strength = _load_gray(edge_path, (h, w))
+            else:
+                strength = edge_strength(gt, mask)
+            size = max(24, min(h, w) // 6)
+            crops = pick_crops(strength, size, crops_per_image)
+            fig = side_by_side(panels, crops, size, panel_width=min(360, w))
+            path = out_dir / "figures" / f"{_slug(dataset)}_{stem}.png"
+            _save_png(path, fig)
+            paths.append(path)
+    return paths
+
+
+def _slug(s: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in s)
+
+
+# --------------------------------------------------------------------------------------------
+# Plots
+
+
+def read_metrics_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The rows of a training ``metrics.jsonl`` (bad lines, e.g. a cut-off last one, skipped)."""
+    rows = []
+    with open(path) as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
+
+
+def plot_curves(curves: dict[str, Path], path: Path) -> Path | None:
+    """Training curves PNG (loss, train PSNR, edge loss, Gaussian count vs step), or None."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = {k: read_metrics_jsonl(p) for k, p in curves.items() if Path(p).is_file()}
+    series = {k: v for k, v in series.items() if v}
+    if not series:
+        return None
+    panels = [("loss", "loss"), ("psnr", "train PSNR (dB)"), ("edge", "L_edge")]
+    panels.append(("num_gaussians", "Gaussians"))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        for name, rows in series.items():
+            pts = [(r["step"], r[key]) for r in rows if r.get(key) is not None and "step" in r]
+            if pts:
+                xs, ys = zip(*pts, strict=True)
+                ax.plot(xs, ys, label=name, lw=1.2)
+        ax.set_title(label)
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+        if key == "loss":
+            ax.set_yscale("log")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    _atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def plot_sweep(rows: list[ReportRow], path: Path) -> Path | None:
+    """Metric vs λ_edge at the last iteration of each dataset (baseline as a dashed line)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = {}
+    for dataset in sorted({r.dataset for r in rows}):
+        rs = [r for r in rows if r.dataset == dataset]
+        last = max(r.iteration for r in rs)
+        rs = [r for r in rs if r.iteration == last]
+        if len([r for r in rs if not r.is_baseline]) >= 2:
+            data[dataset] = rs
+    if not data:
+        return None
+    ncols = 4
+    nrows = math.ceil(len(COLUMNS) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.4 * ncols, 2.8 * nrows), squeeze=False)
+    axes = axes.ravel()
+    for ax in axes[len(COLUMNS) :]:
+        ax.axis("off")
+    for ax, (key, header) in zip(axes, COLUMNS, strict=False):
+        for dataset, rs in data.items():
+            sw = sorted([r for r in rs if not r.is_baseline], key=lambda r: r.lambda_edge)
+            (line,) = ax.plot(
+                [r.lambda_edge for r in sw], [r.metrics.get(key, math.nan) for r in sw], "o-"
+            )
+            line.set_label(dataset)
+            for b in (r for r in rs if r.is_baseline):
+                ax.axhline(b.metrics.get(key, math.nan), ls="--", color=line.get_color(), lw=1)
+        ax.set_xscale("log")
+        ax.set_xlabel("λ_edge")
+        ax.set_title(header, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("λ sweep at the last iteration (dashed: baseline λ=0)", fontsize=10)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    _atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# HTML
+
+
+def _img_tag(path: Path, alt: str) -> str:
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def _html_table(rows: list[ReportRow]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in ["Dataset", "Method", "Iter"])
+    head += "".join(f"<th>{html.escape(h)}</th>" for _, h in COLUMNS)
+    body = []
+    for (_, _), group in _groups(rows).items():
+        best = {k: _best_in_group(group, k) for k, _ in COLUMNS}
+        for r in group:
+            cls = ' class="base"' if r.is_baseline else ""
+            cells = [html.escape(r.dataset), html.escape(r.method), str(r.iteration)]
+            for k, _ in COLUMNS:
+                v = r.metrics.get(k, math.nan)
+                s = html.escape(_fmt(k, v))
+                if best[k] is not None and not math.isnan(v) and v == best[k]:
+                    s = f"<b>{s}</b>"
+                cells.append(s)
+            body.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    return f"<table><tr>{head}</tr>{''.join(body)}</table>"
+
+
+def _per_image_html(rows: list[ReportRow]) -> str:
+    parts = []
+    for r in _sorted_rows(rows):
+        if not r.per_image:
+            continue
+        head = "<th>image</th>" + "".join(f"<th>{html.escape(h)}</th>" for _, h in COLUMNS)
+        body = ""
+        for rec in r.per_image:
+            cells = [html.escape(str(rec.get("name", "")))]
+            cells += [html.escape(_fmt(k, rec.get(k, math.nan))) for k, _ in COLUMNS]
+            body += "<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
+        summary = html.escape(f"{r.dataset} · {r.method} · iteration {r.iteration}")
+        parts.append(
+            f"<details><summary>{summary}</summary><table><tr>{head}</tr>{body}</table></details>"
+        )
+    return "\n".join(parts)
+
+
+_CSS = """
+body{font-family:system-ui,sans-serif;margin:2em;max-width:1400px;color:#222}
+table{border-collapse:collapse;margin:1em 0;font-size:14px}
+td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}
+td:nth-child(-n+2),th:nth-child(-n+2){text-align:left}
+tr.base{background:#f4f4f4} img{max-width:100%;border:1px solid #ddd;margin:4px 0}
+pre{background:#f7f7f7;padding:1em;overflow:auto;font-size:12px} li{margin:.3em 0}
+"""
+
+_METRIC_HELP = (
+    "PSNR/SSIM (11×11 Gaussian, σ 1.5)/LPIPS (AlexNet v0.1) on the whole held-out image. "
+    "Edge PSNR/SSIM: the same, restricted to a 3 px band around the photo's Canny edges inside "
+    "the building mask. Edge F1: Canny edges of render vs photo inside the building mask, 2 px "
+    "tolerance. GMSD: gradient magnitude similarity deviation inside the building mask "
+    "(0 = identical). See docs/evaluation.md."
+)
+
+
+def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
+    """Writes the whole report into ``out_dir``; returns the path of ``report.html``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    table = markdown_table(report.rows)
+    said = verdicts(report.rows)
+    records = results_records(report.rows)
+    write_csv(out / "results.csv", records)
+    payload = {
+        "title": report.title,
+        "results": records,
+        "per_image": [
+            {
+                "dataset": r.dataset,
+                "method": r.method,
+                "iteration": r.iteration,
+                "images": r.per_image,
+            }
+            for r in _sorted_rows(report.rows)
+        ],
+        "verdicts": said,
+        "settings": report.settings,
+        "notes": report.notes,
+    }
+    atomic_write_text(out / "results.json", json.dumps(_json_safe(payload), indent=2) + "\n")
+
+    curves = plot_curves(report.curves, out / "curves.png") if report.curves else None
+    sweep = plot_sweep(report.rows, out / "sweep.png")
+    figures = make_figures(report, out)
+
+    md = [f"# {report.title}", "", table, "## Verdict", ""]
+    md += [f"- {s}" for s in said] or ["- (no SharpSplat rows to compare)"]
+    md += [f"- {n}" for n in report.notes]
+    md += ["", "## Metrics", "", _METRIC_HELP, ""]
+    if curves:
+        md += ["## Training curves", "", "![curves](curves.png)", ""]
+    if sweep:
+        md += ["## λ sweep", "", "![sweep](sweep.png)", ""]
+    if figures:
+        md += ["## Renders (ground truth | methods; zoomed where edges are strongest)", ""]
+        md += [f"![{p.stem}](figures/{p.name})" for p in figures]
+    if report.settings:
+        md += [
+            "",
+            "## Settings",
+            "",
+            "```json",
+            json.dumps(_json_safe(report.settings), indent=2),
+            "```",
+        ]
+    atomic_write_text(out / "report.md", "\n".join(md) + "\n")
+
+    h = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>{html.escape(report.title)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>{html.escape(report.title)}</h1>",
+        _html_table(report.rows),
+        f"<p><small>{html.escape(_METRIC_HELP)}</small></p>",
+        "<h2>Verdict</h2><ul>",
+    ]
+    h += [f"<li>{html.escape(s)}</li>" for s in said] or ["<li>(no SharpSplat rows)</li>"]
+    h += [f"<li>{html.escape(n)}</li>" for n in report.notes]
+    h.append("</ul>")
+    if curves:
+        h += ["<h2>Training curves</h2>", _img_tag(curves, "training curves")]
+    if sweep:
+        h += ["<h2>λ sweep</h2>", _img_tag(sweep, "lambda sweep")]
+    if figures:
+        h.append("<h2>Renders: ground truth | methods, zoomed where edges are strongest</h2>")
+        for p in figures:
+            h += [f"<h3>{html.escape(p.stem)}</h3>", _img_tag(p, p.stem)]
+    per_image = _per_image_html(report.rows)
+    if per_image:
+        h += ["<h2>Per image</h2>", per_image]
+    if report.settings:
+        settings = html.escape(json.dumps(_json_safe(report.settings), indent=2))
+        h += ["<h2>Settings</h2>", f"<pre>{settings}</pre>"]
+    h.append("</body></html>")
+    path = out / "report.html"
+    atomic_write_text(path, "\n".join(h) + "\n")
+    return path

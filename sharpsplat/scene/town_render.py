@@ -1,0 +1,648 @@
+"""Numpy ray caster for the procedural town: supersampled images, exact masks, depth.
+
+Every pixel is split into ``s x s`` strata with one jittered ray each (stratified sampling, so
+edges are anti-aliased). A ray is tested only against the solids whose projected bounding box
+covers it (each solid touches a small rectangle of the sample grid), which keeps a 320x240 view
+at 3x3 samples well under a second. Textures are procedural functions of the hit point in the
+surface's own coordinates (a facade's (u, v) in metres, a roof's ridge/slope coordinates), so
+they are consistent across views like real surfaces. Sun shadows come from a shadow map cast
+once per town along the sun direction with the same ray caster.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sharpsplat.scene import town_layout as tl
+
+_HORIZON = np.array([0.80, 0.86, 0.93], np.float32)
+_ZENITH = np.array([0.36, 0.56, 0.86], np.float32)
+_HAZE_M = 700.0  # atmospheric extinction distance (metres): distant ground fades to horizon
+
+
+# --------------------------------------------------------------------------- hashing / noise
+def _hash(seed: int, *ints: np.ndarray) -> np.ndarray:
+    """Deterministic per-lattice-point random numbers in [0, 1), shape of the broadcast ints."""
+    h = np.uint32((seed * 0x9E3779B1 + 0x7F4A7C15) & 0xFFFFFFFF)
+    with np.errstate(over="ignore"):
+        for k, v in enumerate(ints):
+            v = np.asarray(v).astype(np.int64).astype(np.uint32)
+            h = h ^ (v * np.uint32(0x85EBCA6B + 0x3C6EF372 * k & 0xFFFFFFFF))
+            h = (h ^ (h >> np.uint32(13))) * np.uint32(0xC2B2AE35)
+            h = h ^ (h >> np.uint32(16))
+    return (h >> np.uint32(8)).astype(np.float32) / np.float32(1 << 24)
+
+
+def _smooth(f: np.ndarray) -> np.ndarray:
+    return f * f * (3 - 2 * f)
+
+
+def value_noise2(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth value noise in [0, 1) on a unit lattice; x, y: [M] float."""
+    ix, iy = np.floor(x), np.floor(y)
+    fx, fy = _smooth(x - ix), _smooth(y - iy)
+    a, b = _hash(seed, ix, iy), _hash(seed, ix + 1, iy)
+    c, d = _hash(seed, ix, iy + 1), _hash(seed, ix + 1, iy + 1)
+    return (a + (b - a) * fx) * (1 - fy) + (c + (d - c) * fx) * fy
+
+
+def value_noise3(p: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth value noise in [0, 1) on a unit lattice; p: [M, 3] float."""
+    i = np.floor(p)
+    f = _smooth(p - i)
+    out = np.zeros(len(p), np.float32)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = (
+                    (f[:, 0] if dx else 1 - f[:, 0])
+                    * (f[:, 1] if dy else 1 - f[:, 1])
+                    * (f[:, 2] if dz else 1 - f[:, 2])
+                )
+                out += w * _hash(seed, i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz)
+    return out
+
+
+def fbm2(x: np.ndarray, y: np.ndarray, seed: int, octaves: int = 3) -> np.ndarray:
+    """Fractal value noise in about [0, 1)."""
+    acc, amp, tot = np.zeros_like(x, np.float32), 1.0, 0.0
+    for o in range(octaves):
+        acc += amp * value_noise2(x * 2**o, y * 2**o, seed + 17 * o)
+        tot += amp
+        amp *= 0.5
+    return acc / tot
+
+
+# --------------------------------------------------------------------------- ray casting
+@dataclass
+class RayGrid:
+    """Rays on an [Hs, Ws] sample grid.
+
+    origins: [3] (pinhole) or [Hs, Ws, 3] (orthographic); dirs: [Hs, Ws, 3] float32, scaled so
+    the ray parameter t is the camera z-depth (pinhole) or the distance (orthographic).
+    ``project(points [M, 3]) -> (cols, rows)`` maps world points to sample-grid coordinates, or
+    returns None when some point lies behind the camera (then the whole grid is tested).
+    """
+
+    origins: np.ndarray
+    dirs: np.ndarray
+    project: object
+
+
+def pinhole_rays(
+    viewmat: np.ndarray, K: np.ndarray, width: int, height: int, s: int, rng: np.random.Generator
+) -> RayGrid:
+    """Stratified jittered rays: sample (r, c) of the [H*s, W*s] grid sits at pixel coordinates
+    ((c + jx) / s, (r + jy) / s), jx, jy ~ U[0, 1), with pixel centres at (i + 0.5) (COLMAP)."""
+    R, t = viewmat[:3, :3], viewmat[:3, 3]
+    center = -R.T @ t
+    hs, ws = height * s, width * s
+    jit = rng.random((2, hs, ws), dtype=np.float32)
+    xs = (np.arange(ws, dtype=np.float32)[None, :] + jit[0]) / s
+    ys = (np.arange(hs, dtype=np.float32)[:, None] + jit[1]) / s
+    cam = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1)
+    dirs = (cam.reshape(-1, 3) @ R.astype(np.float32)).reshape(hs, ws, 3)  # R^T applied per row
+
+    def project(pts: np.ndarray):
+        pc = pts @ R.T + t
+        if (pc[:, 2] <= 0.05).any():
+            return None
+        return (K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]) * s, (
+            K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]
+        ) * s
+
+    return RayGrid(center.astype(np.float32), dirs, project)
+
+
+def _intersect_convex(o: np.ndarray, d: np.ndarray, planes: np.ndarray):
+    """Ray / convex polyhedron. o: [3] or [h, w, 3], d: [h, w, 3], planes: [P, 4] (n.x <= c).
+    Returns t_enter [h, w] (inf on miss) and the entry face index [h, w]."""
+    n, c = planes[:, :3].astype(np.float32), planes[:, 3].astype(np.float32)
+    denom = d @ n.T
+    num = c - o @ n.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tt = num / denom
+    t_in_all = np.where(denom < 0, tt, -np.inf)
+    face = t_in_all.argmax(-1)
+    t_in = np.take_along_axis(t_in_all, face[..., None], -1)[..., 0]
+    t_out = np.where(denom > 0, tt, np.inf).min(-1)
+    outside_parallel = ((denom == 0) & (num < 0)).any(-1)
+    hit = (t_in <= t_out) & (t_in > 1e-4) & ~outside_parallel
+    return np.where(hit, t_in, np.inf), face
+
+
+def _intersect_ellipsoid(o: np.ndarray, d: np.ndarray, center: np.ndarray, radii: np.ndarray):
+    inv = (1.0 / radii).astype(np.float32)
+    oo = (o - center.astype(np.float32)) * inv
+    dd = d * inv
+    a = (dd * dd).sum(-1)
+    b = (oo * dd).sum(-1)
+    c = (oo * oo).sum(-1) - 1.0
+    disc = b * b - a * c
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(np.maximum(disc, 0))) / a
+    return np.where((disc >= 0) & (t > 1e-4), t, np.inf)
+
+
+def cast(solids: list[tl.Solid], rays: RayGrid, ground: bool = True):
+    """Nearest hit per ray.
+
+    Returns:
+        t: [Hs, Ws] float32 ray parameter (inf = sky / nothing),
+        oid: [Hs, Ws] int32: -1 nothing, 0 ground, i + 1 = solids[i],
+        face: [Hs, Ws] int8 entry face of convex solids.
+    """
+    hs, ws = rays.dirs.shape[:2]
+    d = rays.dirs
+    t = np.full((hs, ws), np.inf, np.float32)
+    oid = np.full((hs, ws), -1, np.int32)
+    face = np.zeros((hs, ws), np.int8)
+    if ground:
+        oz = rays.origins[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tg = -oz / d[..., 2]
+        g = (d[..., 2] < 0) & (tg > 0)
+        t[g] = tg[g] if np.ndim(tg) == 2 else tg
+        oid[g] = 0
+    for i, sd in enumerate(solids):
+        proj = rays.project(sd.corners)
+        if proj is None:
+            r0, r1, c0, c1 = 0, hs, 0, ws
+        else:
+            cols, rows = proj
+            c0, c1 = max(int(np.floor(cols.min())) - 1, 0), min(int(np.ceil(cols.max())) + 1, ws)
+            r0, r1 = max(int(np.floor(rows.min())) - 1, 0), min(int(np.ceil(rows.max())) + 1, hs)
+            if c0 >= c1 or r0 >= r1:
+                continue
+        dd = d[r0:r1, c0:c1]
+        oo = rays.origins if rays.origins.ndim == 1 else rays.origins[r0:r1, c0:c1]
+        if sd.planes is not None:
+            ti, fi = _intersect_convex(oo, dd, sd.planes)
+        else:
+            ti, fi = _intersect_ellipsoid(oo, dd, sd.center, sd.radii), 0
+        sub_t = t[r0:r1, c0:c1]
+        closer = ti < sub_t
+        if not closer.any():
+            continue
+        sub_t[closer] = ti[closer]
+        oid[r0:r1, c0:c1][closer] = i + 1
+        if sd.planes is not None:
+            face[r0:r1, c0:c1][closer] = fi[closer]
+    return t, oid, face
+
+
+# --------------------------------------------------------------------------- shadow map
+@dataclass
+class ShadowMap:
+    """Orthographic depth map along the sun direction: ``depth[r, c]`` = distance from the map
+    plane (at ``dist`` along the sun from the origin) to the first occluder."""
+
+    sun: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    a0: float
+    b0: float
+    texel: float
+    dist: float
+    depth: np.ndarray
+
+    def visibility(self, p: np.ndarray, n_dot_l: np.ndarray) -> np.ndarray:
+        """[M] sun visibility in [0, 1] for points p [M, 3] (2x2 percentage-closer filter)."""
+        cf = (p @ self.e1 - self.a0) / self.texel - 0.5
+        rf = (p @ self.e2 - self.b0) / self.texel - 0.5
+        c0, r0 = np.floor(cf).astype(np.int64), np.floor(rf).astype(np.int64)
+        fc, fr = (cf - c0).astype(np.float32), (rf - r0).astype(np.float32)
+        dp = self.dist - p @ self.sun
+        # Slope-scaled bias against self-shadowing on lit faces.
+        bias = 0.06 + 0.05 / np.maximum(n_dot_l, 0.15)
+        h, w = self.depth.shape
+        vis = np.zeros(len(p), np.float32)
+        for dr in (0, 1):
+            for dc in (0, 1):
+                rr, cc = r0 + dr, c0 + dc
+                inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+                occ = np.full(len(p), np.inf, np.float32)
+                occ[inside] = self.depth[rr[inside], cc[inside]]
+                wgt = (fr if dr else 1 - fr) * (fc if dc else 1 - fc)
+                vis += wgt * (occ >= dp - bias)
+        return vis
+
+
+def shadow_map(town: tl.Town, texel: float = 0.08) -> ShadowMap:
+    sun = town.sun.astype(np.float64)
+    e1 = np.cross(sun, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(sun, e1)
+    pts = np.concatenate([s.corners for s in town.solids]) if town.solids else np.zeros((1, 3))
+    a, b = pts @ e1, pts @ e2
+    a0, b0 = a.min() - 1, b.min() - 1
+    ws = int(np.ceil((a.max() + 1 - a0) / texel))
+    hs = int(np.ceil((b.max() + 1 - b0) / texel))
+    dist = 1000.0
+    ca = a0 + (np.arange(ws) + 0.5) * texel
+    cb = b0 + (np.arange(hs) + 0.5) * texel
+    origins = (ca[None, :, None] * e1 + cb[:, None, None] * e2 + dist * sun).astype(np.float32)
+    dirs = np.broadcast_to(-sun.astype(np.float32), (hs, ws, 3))
+
+    def project(p: np.ndarray):
+        return (p @ e1 - a0) / texel, (p @ e2 - b0) / texel
+
+    t, _, _ = cast(town.solids, RayGrid(origins, dirs, project), ground=False)
+    return ShadowMap(sun, e1, e2, float(a0), float(b0), texel, dist, t)
+
+
+# --------------------------------------------------------------------------- object tables
+class Tables:
+    """Per-solid and per-building parameters as arrays, so shading gathers them per sample."""
+
+    def __init__(self, town: tl.Town):
+        ss = town.solids
+        n = len(ss) + 1  # index 0 = ground
+        self.kind = np.zeros(n, np.int32)
+        self.owner = np.full(n, -1, np.int32)
+        self.origin = np.zeros((n, 3), np.float32)
+        self.cos = np.ones(n, np.float32)
+        self.sin = np.zeros(n, np.float32)
+        self.size = np.zeros((n, 3), np.float32)
+        self.rgb = np.zeros((n, 3), np.float32)
+        self.normals = np.zeros((n, 6, 3), np.float32)
+        for i, s in enumerate(ss, start=1):
+            self.kind[i], self.owner[i] = s.kind, s.owner
+            self.origin[i], self.size[i], self.rgb[i] = s.origin, s.size, s.rgb
+            self.cos[i], self.sin[i] = np.cos(s.yaw), np.sin(s.yaw)
+            if s.planes is not None:
+                self.normals[i, : len(s.planes)] = s.planes[:, :3]
+        bs = town.buildings
+        nb = max(len(bs), 1)
+
+        def col(attr, dtype=np.float32):
+            out = np.zeros((nb,) + np.shape(getattr(bs[0], attr)) if bs else (nb,), dtype)
+            for b in bs:
+                out[b.index] = getattr(b, attr)
+            return out
+
+        if bs:
+            self.b = {
+                a: col(a)
+                for a in (
+                    "w", "d", "height", "floor_h", "ridge", "overhang", "win_spacing", "win_w",
+                    "win_h", "sill", "wall_rgb", "band_rgb", "frame_rgb", "glass_rgb", "roof_rgb",
+                )
+            }  # fmt: skip
+            self.b["floors"] = col("floors", np.int32)
+            self.b["style"] = col("style", np.int32)
+            self.b["door_face"] = col("door_face", np.int32)
+        else:
+            self.b = {}
+        self.is_building = np.isin(self.kind, tl.BUILDING_KINDS)
+        self.is_building[0] = False
+
+
+def _local(tb: Tables, oid: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """World points [M, 3] -> local frame of their solid (rotation about z by -yaw)."""
+    q = p - tb.origin[oid]
+    c, s = tb.cos[oid], tb.sin[oid]
+    return np.stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1], q[:, 2]], 1)
+
+
+def _lerp(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> np.ndarray:
+    return np.where(m[:, None], b, a)
+
+
+# --------------------------------------------------------------------------- materials
+def _facade(tb: Tables, bi: np.ndarray, face: np.ndarray, lx, ly, z, seed: int) -> np.ndarray:
+    """Facade colour [M, 3] of building ``bi`` on wall ``face`` (0..3) at local (lx, ly, z)."""
+    B = tb.b
+    w, d = B["w"][bi], B["d"][bi]
+    # u runs along the wall (metres from its left corner seen from outside), v = height.
+    u = np.select(
+        [face == 0, face == 1, face == 2], [ly + d / 2, d / 2 - ly, w / 2 - lx], lx + w / 2
+    )
+    L = np.where(face < 2, d, w)
+    v = z
+    style = B["style"][bi]
+    sp = B["win_spacing"][bi]
+    ww, wh, sill = B["win_w"][bi], B["win_h"][bi], B["sill"][bi]
+    fh, floors, height = B["floor_h"][bi], B["floors"][bi], B["height"][bi]
+    wall, band, frame = B["wall_rgb"][bi], B["band_rgb"][bi], B["frame_rgb"][bi]
+    glass = B["glass_rgb"][bi]
+
+    ncol = np.maximum(np.floor((L - 0.8) / sp), 1)
+    uu = u - (L - ncol * sp) / 2
+    col = np.floor(uu / sp)
+    fu = uu - (col + 0.5) * sp
+    fl = np.floor(v / fh)
+    fv = v - fl * fh
+    in_grid = (col >= 0) & (col < ncol) & (fl < floors) & (v < height - 0.25)
+    rnd = _hash(seed + 101, bi, face, col, fl)
+    fw = 0.09
+    out = wall * (0.93 + 0.07 * value_noise2(u * 0.7, v * 0.7, seed + 3))[:, None]
+
+    # --- punched windows (houses, blocks)
+    pun = style == tl.STYLE_PUNCHED
+    door_cell = (face == B["door_face"][bi]) & (fl == 0) & (col == np.floor(ncol / 2))
+    win = pun & in_grid & ~door_cell & (np.abs(fu) < ww / 2) & (fv > sill) & (fv < sill + wh)
+    frm = (
+        pun & in_grid & ~door_cell & (np.abs(fu) < ww / 2 + fw) & (fv > sill - fw)
+        & (fv < sill + wh + fw)
+    )  # fmt: skip
+    ledge = (
+        pun
+        & in_grid
+        & ~door_cell
+        & (np.abs(fu) < ww / 2 + 0.16)
+        & (fv > sill - 0.2)
+        & (fv <= sill - fw)
+    )
+    mull = win & ((np.abs(fu) < 0.035) | (np.abs(fv - sill - 0.64 * wh) < 0.035))
+    g = glass * (0.75 + 0.5 * rnd)[:, None]
+    curtain = win & (rnd > 0.78) & (fv > sill + 0.45 * wh)
+    g = np.where(curtain[:, None], np.array([0.78, 0.74, 0.64], np.float32) * 0.8, g)
+    door = pun & door_cell & (np.abs(fu) < 0.6) & (v < 2.25)
+    door_frm = pun & door_cell & (np.abs(fu) < 0.6 + fw) & (v < 2.25 + fw) & ~door
+    bands = pun & (((np.abs(v - np.round(v / fh) * fh) < 0.12) & (v > 1) & (v < height - 0.4))
+                   | (v > height - 0.35))  # fmt: skip
+    plinth = v < 0.45
+    out = np.where(bands[:, None], band, out)
+    out = np.where(plinth[:, None], wall * 0.62, out)
+    out = np.where(ledge[:, None], band * 0.95, out)
+    out = np.where(frm[:, None], frame, out)
+    out = np.where((win & ~mull)[:, None], g, out)
+    out = np.where((win & mull)[:, None], frame, out)
+    out = np.where(door_frm[:, None], frame * 0.9, out)
+    wood = (
+        np.array([0.36, 0.22, 0.12], np.float32)
+        * (0.9 + 0.2 * value_noise2(u * 8, v, seed))[:, None]
+    )
+    out = np.where(door[:, None], wood, out)
+
+    # --- curtain wall (towers): glass panels, mullions, spandrel bands, a lobby entrance
+    cur = style == tl.STYLE_CURTAIN
+    fu2 = np.mod(u, sp) - sp / 2
+    panel = cur & (fl < floors) & (v < height - 0.5)
+    spandrel = panel & (fv < 0.75)
+    mullion = panel & ((np.abs(fu2) > sp / 2 - 0.07) | (np.abs(fv - 0.75) < 0.06))
+    cg = glass * (0.85 + 0.3 * _hash(seed + 7, bi, face, np.floor(u / sp), fl))[:, None]
+    lobby = cur & (face == B["door_face"][bi]) & (np.abs(u - L / 2) < 2.2) & (v < 2.8)
+    out = np.where(panel[:, None], cg, out)
+    out = np.where(spandrel[:, None], wall * 0.8, out)
+    out = np.where(mullion[:, None], frame, out)
+    out = np.where(lobby[:, None], np.array([0.10, 0.12, 0.14], np.float32), out)
+    out = np.where((lobby & (np.abs(fu2) > sp / 2 - 0.08))[:, None], frame, out)
+    out = np.where((cur & (v > height - 0.5))[:, None], wall, out)
+
+    # --- ribbon windows (halls) over cladding with vertical grooves, a roller door
+    rib = style == tl.STYLE_RIBBON
+    clad = rib & (np.mod(u, 0.5) < 0.06)
+    out = np.where(clad[:, None], out * 0.88, out)
+    ribbon = rib & (fl < floors) & (fv > sill) & (fv < sill + wh) & (u > 0.8) & (u < L - 0.8)
+    rframe = (
+        rib & (fl < floors) & (fv > sill - fw) & (fv < sill + wh + fw) & (u > 0.7) & (u < L - 0.7)
+    )
+    rmull = ribbon & (np.abs(np.mod(u, sp) - sp / 2) < 0.05)
+    roller = rib & (face == B["door_face"][bi]) & (np.abs(u - L / 2) < 2.2) & (v < 3.6)
+    out = np.where(rframe[:, None], frame, out)
+    out = np.where((ribbon & ~rmull)[:, None], glass * (0.8 + 0.4 * rnd)[:, None], out)
+    out = np.where(rmull[:, None], frame, out)
+    slats = 0.86 + 0.14 * (np.mod(v, 0.18) > 0.03)
+    out = np.where(
+        roller[:, None], (np.array([0.64, 0.65, 0.66], np.float32) * slats[:, None]), out
+    )
+    out = np.where((rib & (v > height - 0.4))[:, None], band, out)
+    return out
+
+
+def _flat_roof(tb: Tables, bi, lx, ly, seed) -> np.ndarray:
+    B = tb.b
+    w, d = B["w"][bi], B["d"][bi]
+    edge = np.minimum(w / 2 - np.abs(lx), d / 2 - np.abs(ly))
+    n = fbm2(lx * 1.5, ly * 1.5, seed + 11, 2)
+    out = B["roof_rgb"][bi] * (0.85 + 0.3 * n)[:, None]
+    seams = np.mod(lx, 2.0) < 0.06
+    out = np.where(seams[:, None], out * 0.85, out)
+    out = np.where((edge < 0.35)[:, None], np.array([0.80, 0.79, 0.76], np.float32), out)
+    out = np.where(((edge >= 0.35) & (edge < 0.45))[:, None], out * 0.6, out)
+    return out
+
+
+def _gable_roof(tb: Tables, bi, face, lx, ly, z, seed) -> np.ndarray:
+    B = tb.b
+    w, d, o = B["w"][bi], B["d"][bi], B["overhang"][bi]
+    roof = B["roof_rgb"][bi]
+    ay = np.abs(ly)
+    row = np.floor(ay / 0.42)
+    fr = ay / 0.42 - row
+    colf = (lx + 0.5 * np.mod(row, 2) * 0.32) / 0.32
+    cidx = np.floor(colf)
+    tile = 0.84 + 0.3 * _hash(seed + 23, bi, row, cidx, face)
+    shade = np.where(fr > 0.82, 0.62, 1.0) * np.where(colf - cidx < 0.08, 0.85, 1.0)
+    out = roof * (tile * shade)[:, None]
+    out = np.where((ay < 0.2)[:, None], roof * 0.62, out)  # ridge cap
+    out = np.where((ay > d / 2 + o - 0.12)[:, None], np.array([0.58, 0.58, 0.6], np.float32), out)
+    out = np.where((np.abs(lx) > w / 2 + o - 0.12)[:, None], roof * 0.55, out)  # verge board
+    # Gable ends (faces 0, 1) carry the facade material; the soffit (4) is shaded wall.
+    ends = face < 2
+    if ends.any():
+        fac = _facade(tb, bi[ends], face[ends], lx[ends], ly[ends], z[ends], seed)
+        out[ends] = fac
+    out = np.where((face == 4)[:, None], B["wall_rgb"][bi] * 0.55, out)
+    return out
+
+
+def _ground(x: np.ndarray, y: np.ndarray, seed: int, half: float) -> np.ndarray:
+    """Ground albedo at world (x, y): grass, fields, asphalt with markings, sidewalks."""
+    ax, ay = np.abs(x), np.abs(y)
+    n = fbm2(x * 0.35, y * 0.35, seed + 1, 3)
+    grass = np.array([0.30, 0.44, 0.17], np.float32) * (0.78 + 0.45 * n)[:, None]
+    # Fields outside the town: 25 m parcels of different crops.
+    far = (ax > half + 10) | (ay > half + 10)
+    pid = _hash(seed + 5, np.floor(x / 25), np.floor(y / 25))
+    crops = np.array(
+        [[0.36, 0.48, 0.18], [0.55, 0.50, 0.28], [0.28, 0.38, 0.16], [0.46, 0.42, 0.26]],
+        np.float32,
+    )
+    field = crops[np.minimum((pid * 4).astype(np.int64), 3)] * (0.85 + 0.3 * n)[:, None]
+    out = np.where(far[:, None], field, grass)
+    dist = np.minimum(ax, ay)  # distance to the nearest road centre line
+    side = (dist >= tl.ROAD_HALF) & (dist < tl.SIDEWALK_OUT)
+    pave = (
+        np.array([0.66, 0.65, 0.62], np.float32)
+        * (0.92 + 0.1 * value_noise2(x * 3, y * 3, seed))[:, None]
+    )
+    joints = (np.mod(x, 1.0) < 0.05) | (np.mod(y, 1.0) < 0.05)
+    pave = np.where(joints[:, None], pave * 0.85, pave)
+    out = np.where(side[:, None], pave, out)
+    curb = side & (dist < tl.ROAD_HALF + 0.18)
+    out = np.where(curb[:, None], np.array([0.80, 0.80, 0.78], np.float32), out)
+    road = dist < tl.ROAD_HALF
+    asph = (
+        np.array([0.24, 0.24, 0.25], np.float32)
+        * (0.85 + 0.3 * value_noise2(x * 2, y * 2, seed + 9))[:, None]
+    )
+    out = np.where(road[:, None], asph, out)
+    # Markings. on_x: on the road along x (|y| small), outside the crossing.
+    on_x = (ay < tl.ROAD_HALF) & (ax > tl.SIDEWALK_OUT)
+    on_y = (ax < tl.ROAD_HALF) & (ay > tl.SIDEWALK_OUT)
+    white = np.array([0.92, 0.92, 0.90], np.float32)
+    dash_x = on_x & (ay < 0.08) & (np.mod(x, 6.0) < 3.0) & (ax > 11)
+    dash_y = on_y & (ax < 0.08) & (np.mod(y, 6.0) < 3.0) & (ay > 11)
+    edge_x = on_x & (np.abs(ay - 3.6) < 0.08)
+    edge_y = on_y & (np.abs(ax - 3.6) < 0.08)
+    zebra_x = on_x & (ax > 7) & (ax < 10) & (np.mod(y + 0.25, 1.0) < 0.5) & (ay < 3.4)
+    zebra_y = on_y & (ay > 7) & (ay < 10) & (np.mod(x + 0.25, 1.0) < 0.5) & (ax < 3.4)
+    stop_x = on_x & (np.abs(ax - 10.6) < 0.2) & (y * np.sign(x) < 0) & (ay < 3.6)
+    stop_y = on_y & (np.abs(ay - 10.6) < 0.2) & (x * np.sign(y) > 0) & (ax < 3.6)
+    marks = dash_x | dash_y | edge_x | edge_y | zebra_x | zebra_y | stop_x | stop_y
+    out = np.where(marks[:, None], white, out)
+    return out
+
+
+def shade(
+    town: tl.Town,
+    tb: Tables,
+    smap: ShadowMap | None,
+    origin: np.ndarray,
+    dirs: np.ndarray,
+    t: np.ndarray,
+    oid: np.ndarray,
+    face: np.ndarray,
+) -> np.ndarray:
+    """Colour [M, 3] float32 in [0, 1] for M samples (flattened rays and their hits)."""
+    seed = town.seed
+    M = len(t)
+    rgb = np.empty((M, 3), np.float32)
+    el = dirs[:, 2] / np.linalg.norm(dirs, axis=1)
+    sky = ~np.isfinite(t)
+    e = np.clip(el[sky], 0, 1)[:, None] ** 0.6
+    rgb[sky] = _HORIZON * (1 - e) + _ZENITH * e
+    hit = ~sky
+    if not hit.any():
+        return rgb
+    hi = np.nonzero(hit)[0]
+    o = origin[hi] if origin.ndim == 2 else origin
+    p = o + t[hi, None] * dirs[hi]
+    ob, fc = oid[hi], face[hi].astype(np.int64)
+    kind = tb.kind[ob]
+    albedo = np.zeros((len(hi), 3), np.float32)
+    normal = tb.normals[ob, np.minimum(fc, 5)]
+
+    g = ob == 0
+    if g.any():
+        albedo[g] = _ground(p[g, 0], p[g, 1], seed, town.half_size)
+        normal[g] = (0, 0, 1)
+    loc = _local(tb, ob, p)
+    bi = np.maximum(tb.owner[ob], 0)
+
+    m = kind == tl.WALLS
+    if m.any():
+        walls = m & (fc < 4)
+        if walls.any():
+            albedo[walls] = _facade(
+                tb, bi[walls], fc[walls], loc[walls, 0], loc[walls, 1], p[walls, 2], seed
+            )
+        top = m & (fc >= 4)
+        if top.any():
+            albedo[top] = _flat_roof(tb, bi[top], loc[top, 0], loc[top, 1], seed)
+    m = kind == tl.GABLE
+    if m.any():
+        albedo[m] = _gable_roof(tb, bi[m], fc[m], loc[m, 0], loc[m, 1], p[m, 2], seed)
+    m = kind == tl.CHIMNEY
+    if m.any():
+        mortar = (np.mod(p[m, 2], 0.25) < 0.04)[:, None]
+        c = tb.rgb[ob[m]]
+        albedo[m] = np.where(mortar, c * 0.7 + 0.2, c)
+        albedo[m & (fc == 4)] = (0.12, 0.11, 0.1)
+    m = kind == tl.ROOF_UNIT
+    if m.any():
+        c = tb.rgb[ob[m]]
+        lx, ly = loc[m, 0], loc[m, 1]
+        grooves = (np.mod(lx + ly, 0.3) < 0.05) & (fc[m] < 4)
+        sz = tb.size[ob[m]]
+        fan = (fc[m] == 4) & (lx**2 + ly**2 < (0.3 * np.minimum(sz[:, 0], sz[:, 1])) ** 2)
+        c = np.where(grooves[:, None], c * 0.85, c)
+        albedo[m] = np.where(fan[:, None], np.array([0.2, 0.2, 0.22], np.float32), c)
+    m = kind == tl.CAR_BODY
+    if m.any():
+        c = tb.rgb[ob[m]]
+        low = (p[m, 2] < 0.3)[:, None]
+        grille = ((fc[m] < 2) & (np.abs(p[m, 2] - 0.55) < 0.12))[:, None]
+        albedo[m] = np.where(low, np.float32(0.08), np.where(grille, c * 0.35, c))
+    m = kind == tl.CAR_CABIN
+    if m.any():
+        c = tb.rgb[ob[m]]
+        side = (fc[m] < 4)[:, None]
+        albedo[m] = np.where(side, np.array([0.07, 0.09, 0.12], np.float32), c)
+    m = kind == tl.TRUNK
+    if m.any():
+        albedo[m] = (
+            tb.rgb[ob[m]] * (0.85 + 0.3 * value_noise2(p[m, 2] * 4, p[m, 0] * 9, seed))[:, None]
+        )
+    m = kind == tl.CROWN
+    if m.any():
+        sz = tb.size[ob[m]]
+        q = (p[m] - tb.origin[ob[m]]) / sz
+        nrm = q / (sz + 1e-6)
+        normal[m] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+        leaf = 0.5 * value_noise3(p[m] * 1.6, seed + 31) + 0.5 * value_noise3(p[m] * 4.0, seed + 37)
+        albedo[m] = tb.rgb[ob[m]] * (0.55 + 0.9 * leaf)[:, None]
+
+    # Lighting: sky dome ambient (brighter for up-facing) + sun with shadows.
+    ndl = normal @ town.sun.astype(np.float32)
+    vis = smap.visibility(p, ndl) if smap is not None else np.ones(len(p), np.float32)
+    light = 0.30 + 0.16 * (0.5 + 0.5 * normal[:, 2]) + 0.78 * np.maximum(ndl, 0) * vis
+    col = albedo * light[:, None]
+    dist = t[hi] * np.linalg.norm(dirs[hi], axis=1)
+    f = np.exp(-dist / _HAZE_M)[:, None]
+    rgb[hi] = col * f + _HORIZON * (1 - f)
+    return np.clip(rgb, 0, 1)
+
+
+@dataclass
+class ViewRender:
+    """One rendered view.
+
+    image: [H, W, 3] float32 in [0, 1]; building_frac: [H, W] float32, fraction of a pixel's
+    samples that hit a building; zmin: [H, W] float32 nearest camera z-depth among a pixel's
+    samples (inf = sky); centre_p: [H, W, 3] world hit point of each pixel's central sample;
+    centre_oid: [H, W] int32 solid index of that sample (-1 sky, 0 ground, i + 1 solid i).
+    """
+
+    image: np.ndarray
+    building_frac: np.ndarray
+    zmin: np.ndarray
+    centre_p: np.ndarray
+    centre_oid: np.ndarray
+
+
+def render_view(
+    town: tl.Town,
+    tb: Tables,
+    smap: ShadowMap | None,
+    viewmat: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    samples: int,
+    rng: np.random.Generator,
+) -> ViewRender:
+    """Render one pinhole view with ``samples x samples`` stratified rays per pixel."""
+    s = samples
+    rays = pinhole_rays(viewmat, K, width, height, s, rng)
+    t, oid, face = cast(town.solids, rays)
+    flat_d = rays.dirs.reshape(-1, 3)
+    rgb = shade(town, tb, smap, rays.origins, flat_d, t.ravel(), oid.ravel(), face.ravel())
+    image = rgb.reshape(height, s, width, s, 3).mean((1, 3))
+    is_b = tb.is_building[np.maximum(oid, 0)] & (oid > 0)  # sky (-1) and ground (0) are not
+    bfrac = is_b.reshape(height, s, width, s).mean((1, 3))
+    zmin = t.reshape(height, s, width, s).min((1, 3))
+    c = s // 2
+    tc = t.reshape(height, s, width, s)[:, c, :, c]
+    dc = rays.dirs.reshape(height, s, width, s, 3)[:, c, :, c]
+    centre_p = rays.origins + np.where(np.isfinite(tc), tc, 0)[..., None] * dc
+    centre_oid = oid.reshape(height, s, width, s)[:, c, :, c]
+    return ViewRender(
+        image.astype(np.float32), bfrac.astype(np.float32), zmin, centre_p.astype(np.float32),
+        centre_oid.astype(np.int32),
+    )  # fmt: skip

@@ -11,7 +11,9 @@ import sys
 
 # verb -> (module, one-line help). Modules are imported lazily so `sharpsplat --help` is fast
 # and a verb's heavy dependencies (transformers, pycolmap) load only when that verb runs.
-VERBS: dict[str, tuple[str, str]] = {}
+VERBS: dict[str, tuple[str, str]] = {
+    "eval": ("sharpsplat.evaluate.cli_eval", "score a trained run or PLY on its held-out views"),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,386 @@
+"""Evaluate a trained model on the held-out views: render, score every metric, write JSON + CSV.
+
+Entry points:
+- :func:`evaluate_views`: any render function over a list of views (tests, third-party models);
+- :func:`evaluate_model`: a :class:`GaussianModel` over views, through ``render_view``;
+- :func:`evaluate_run`: a run folder (its ``config.json`` names the dataset) or a PLY plus a
+  dataset, with the camera checks that make a mismatched pair a clear error.
+
+Output folder (default ``RUN/eval/iteration_<N>/``): ``metrics.json`` (per image and mean),
+``metrics.csv`` (one row per image, then ``mean``), ``renders/<image stem>.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
+from sharpsplat.evaluate.report import _json_safe, atomic_write_text, write_csv
+
+# A render whose mean alpha is below this sees (almost) nothing of the model.
+_EMPTY_ALPHA = 1e-3
+
+
+@dataclass
+class EvalResult:
+    """Metrics of one model on a set of views.
+
+    Attributes:
+        per_image: one dict per view: {"name": image name, metric: value, ...,
+            "coverage": mean rendered alpha in [0, 1]}.
+        mean: metric -> mean over the views (nan-aware: a view with a nan value, e.g. an empty
+            edge band, is left out of that metric's mean).
+        info: where it came from (run, ply, data, iteration, backend, ...).
+    """
+
+    per_image: list[dict[str, Any]]
+    mean: dict[str, float]
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def write(self, out_dir: str | os.PathLike) -> tuple[Path, Path]:
+        """Writes ``metrics.json`` and ``metrics.csv`` into ``out_dir`` (atomically)."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        payload = {"mean": self.mean, "per_image": self.per_image, "info": self.info}
+        jpath, cpath = out / "metrics.json", out / "metrics.csv"
+        atomic_write_text(jpath, json.dumps(_json_safe(payload), indent=2) + "\n")
+        keys = ["name", *HIGHER_IS_BETTER, "coverage"]
+        recs = [{k: rec.get(k, "") for k in keys} for rec in self.per_image]
+        recs.append({"name": "mean", **{k: self.mean.get(k, "") for k in keys[1:]}})
+        write_csv(cpath, recs)
+        return jpath, cpath
+
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> EvalResult:
+        """Reads a ``metrics.json`` written by :meth:`write`."""
+        d = json.loads(Path(path).read_text())
+
+        def num(v: Any) -> Any:
+            if v is None:
+                return math.nan
+            if v in ("inf", "-inf"):
+                return float(v)
+            return v
+
+        per = [{k: num(v) for k, v in rec.items()} for rec in d["per_image"]]
+        return cls(per, {k: num(v) for k, v in d["mean"].items()}, d.get("info", {}))
+
+
+def _mean(values: list[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return float(np.mean(finite)) if finite else math.nan
+
+
+def _save_png(path: Path, image: np.ndarray) -> None:
+    import io
+
+    from PIL import Image
+
+    from sharpsplat.evaluate.report import _atomic_write_bytes
+
+    buf = io.BytesIO()
+    Image.fromarray((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)).save(buf, format="PNG")
+    _atomic_write_bytes(path, buf.getvalue())
+
+
+def evaluate_views(
+    render_fn: Callable[[Any], Any],
+    views: Sequence[Any],
+    *,
+    lpips: bool = True,
+    render_dir: str | os.PathLike | None = None,
+    band_radius: int = 3,
+    tolerance: int = 2,
+    progress: bool = False,
+) -> EvalResult:
+    """Renders each view with ``render_fn`` and scores it against the view's photo.
+
+    Args:
+        render_fn: view -> image [H, W, 3] in [0, 1] (tensor or array), or a RenderOutput
+            (then its ``alpha`` gives the coverage used by the camera check).
+        views: :class:`sharpsplat.scene.View` list (photo at ``image_path``, optional
+            ``building_mask_path``; no mask = the whole image is building).
+        lpips: also compute LPIPS (AlexNet v0.1).
+        render_dir: save each render as ``<image stem>.png`` there.
+    Raises:
+        ValueError: no views, or a render whose size differs from its view's photo.
+    """
+    import torch
+
+    from sharpsplat.evaluate.lpips import get_lpips
+    from sharpsplat.evaluate.metrics import image_metrics
+    from sharpsplat.scene import load_image, load_mask
+
+    if not views:
+        raise ValueError("no test views to evaluate (the dataset's split holds none)")
+    lp = get_lpips() if lpips else None
+    rdir = Path(render_dir) if render_dir is not None else None
+    per: list[dict[str, Any]] = []
+    it = views
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(views, desc="eval", unit="view", leave=False)
+    for view in it:
+        with torch.no_grad():
+            out = render_fn(view)
+        img = getattr(out, "image", out)
+        alpha = getattr(out, "alpha", None)
+        img = torch.as_tensor(img).detach().float().cpu().clamp(0, 1)
+        if img.shape != (view.height, view.width, 3):
+            raise ValueError(
+                f"render of {view.name} is {tuple(img.shape)}, expected "
+                f"({view.height}, {view.width}, 3): the model's cameras do not match the dataset"
+            )
+        gt = torch.from_numpy(load_image(view))
+        mask = None
+        if getattr(view, "building_mask_path", None) is not None:
+            mask = torch.from_numpy(load_mask(view.building_mask_path, (view.height, view.width)))
+        rec: dict[str, Any] = {"name": view.name}
+        rec.update(
+            image_metrics(img, gt, mask, lpips=lp, band_radius=band_radius, tolerance=tolerance)
+        )
+        rec["coverage"] = (
+            float(torch.as_tensor(alpha).float().mean()) if alpha is not None else math.nan
+        )
+        per.append(rec)
+        if rdir is not None:
+            _save_png(rdir / f"{Path(view.name).stem}.png", img.numpy())
+    mean = {k: _mean([r[k] for r in per]) for k in [*HIGHER_IS_BETTER, "coverage"]}
+    return EvalResult(per, mean)
+
+
+def _pick_device(backend: str, device: str) -> str:
+    import torch
+
+    if device != "auto":
+        return device
+    return "cuda" if backend in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
+
+
+def evaluate_model(
+    model: Any,
+    views: Sequence[Any],
+    *,
+    background: Sequence[float] = (0.0, 0.0, 0.0),
+    backend: str = "auto",
+    **kwargs: Any,
+) -> EvalResult:
+    """:func:`evaluate_views` for a GaussianModel rendered by ``render_view``.
+
+    Raises ValueError when every render is (nearly) empty: the cameras do not see the model,
+    which means the model and the dataset do not belong together.
+    """
+    import torch
+
+    from sharpsplat.train.render import render_view
+
+    bg = torch.tensor(list(background), dtype=torch.float32, device=model.device)
+
+    def fn(view: Any) -> Any:
+        return render_view(model, view, background=bg, backend=backend)
+
+    res = evaluate_views(fn, views, **kwargs)
+    cov = [r["coverage"] for r in res.per_image]
+    if cov and all(not math.isnan(c) and c < _EMPTY_ALPHA for c in cov):
+        raise ValueError(
+            f"no test view sees the model (mean alpha {max(cov):.1e} at best, e.g. "
+            f"{views[0].name}): the cameras of the dataset do not match the model"
+        )
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# Run folders and camera checks
+
+
+def list_iterations(run: Path) -> dict[int, Path]:
+    """{iteration: PLY path} of ``run/point_cloud/iteration_<N>/point_cloud.ply``."""
+    out = {}
+    for p in (run / "point_cloud").glob("iteration_*/point_cloud.ply"):
+        m = re.fullmatch(r"iteration_(\d+)", p.parent.name)
+        if m:
+            out[int(m.group(1))] = p
+    return dict(sorted(out.items()))
+
+
+def check_cameras(expected: Sequence[Any], actual: Sequence[Any], what: str) -> None:
+    """Raises ValueError unless ``actual`` views match ``expected``: names, sizes, K, pose.
+
+    ``expected`` are the views the model was trained with, ``actual`` the views it is about to
+    be evaluated on; ``what`` names the dataset in the message.
+    """
+    exp = {v.name: v for v in expected}
+    act = {v.name: v for v in actual}
+    missing = sorted(set(exp) - set(act))
+    extra = sorted(set(act) - set(exp))
+    if missing or extra:
+        detail = f"missing {missing[:3]}" if missing else f"unknown {extra[:3]}"
+        raise ValueError(
+            f"test views of {what} do not match the run's ({detail}): cameras do not match"
+        )
+    for name, a in act.items():
+        e = exp[name]
+        if (a.width, a.height) != (e.width, e.height):
+            raise ValueError(
+                f"image {name} is {a.width}x{a.height} in {what} but the model was trained at "
+                f"{e.width}x{e.height}: cameras do not match (check --downscale)"
+            )
+        if not np.allclose(a.K, e.K, rtol=1e-3, atol=1e-2):
+            raise ValueError(f"image {name}: intrinsics in {what} differ from the run's")
+        if not np.allclose(a.viewmat, e.viewmat, rtol=1e-4, atol=1e-4):
+            raise ValueError(f"image {name}: camera pose in {what} differs from the run's")
+
+
+def check_inria_cameras(cameras_json: Path, views: Sequence[Any]) -> None:
+    """Checks ``views`` against an Inria-style ``cameras.json`` (names, sizes, centres).
+
+    Only the views that appear in the file are compared (it lists the training views too);
+    a view whose resolution differs is an error, as is a dataset sharing no name with it.
+    """
+    cams = json.loads(cameras_json.read_text())
+    by_name = {str(c.get("img_name")): c for c in cams}
+    matched = 0
+    for v in views:
+        c = by_name.get(Path(v.name).stem) or by_name.get(v.name)
+        if c is None:
+            continue
+        matched += 1
+        # Inria stores the training resolution; our downscale may differ by a whole factor.
+        if "width" in c and "height" in c and (c["width"], c["height"]) != (v.width, v.height):
+            raise ValueError(
+                f"image {v.name} is {v.width}x{v.height} but {cameras_json} says "
+                f"{c['width']}x{c['height']}: cameras do not match (check --downscale)"
+            )
+        if "position" in c and not np.allclose(c["position"], v.camera_center, atol=1e-3):
+            raise ValueError(f"image {v.name}: camera centre differs from {cameras_json}")
+    if views and matched == 0:
+        raise ValueError(f"no test image of the dataset is listed in {cameras_json}")
+
+
+def evaluate_run(
+    run: str | os.PathLike | None = None,
+    *,
+    data: str | os.PathLike | None = None,
+    ply: str | os.PathLike | None = None,
+    iteration: int | None = None,
+    out: str | os.PathLike | None = None,
+    downscale: float | None = None,
+    test_every: int | None = None,
+    background: Sequence[float] | None = None,
+    backend: str = "auto",
+    device: str = "auto",
+    scene: Any = None,
+    lpips: bool = True,
+    save_renders: bool = True,
+    progress: bool = False,
+) -> EvalResult:
+    """Evaluates a run folder (or ``ply`` + ``data``) on its test views; writes the results.
+
+    Args:
+        run: run folder with ``config.json`` and ``point_cloud/iteration_<N>/point_cloud.ply``.
+        data: dataset to evaluate on; default the run's. When it is another folder, its test
+            views must match the run's (names, resolution, intrinsics, poses).
+        ply: evaluate this PLY instead of the run's; without ``run``, ``data`` is required and
+            an Inria ``cameras.json`` beside the model (``../../cameras.json``) is checked.
+        iteration: which ``iteration_<N>`` (default the last).
+        out: output folder (default ``RUN/eval/iteration_<N>``, or ``<ply folder>/eval``).
+        downscale, test_every, background: default the run's config (or 1, 8, black).
+        scene: an already loaded Scene for ``data`` (skips loading).
+    Returns:
+        the :class:`EvalResult`, also written as metrics.json / metrics.csv (+ renders).
+    Raises:
+        FileNotFoundError: no run / PLY / dataset; ValueError: cameras do not match.
+    """
+    from sharpsplat.gaussians.model import GaussianModel
+    from sharpsplat.scene import load_scene
+
+    cfg = None
+    run_dir = Path(run) if run is not None else None
+    if run_dir is not None:
+        from sharpsplat.config import load_config
+
+        if not run_dir.is_dir():
+            raise FileNotFoundError(f"run folder {run_dir} does not exist")
+        cfg = load_config(run_dir / "config.json")
+    elif ply is None or data is None:
+        raise ValueError("give a run folder, or --ply together with --data")
+
+    if ply is None:
+        its = list_iterations(run_dir)
+        if not its:
+            raise FileNotFoundError(f"{run_dir} holds no point_cloud/iteration_*/point_cloud.ply")
+        if iteration is None:
+            iteration = max(its)
+        if iteration not in its:
+            raise FileNotFoundError(
+                f"{run_dir} has no iteration {iteration} (saved: {', '.join(map(str, its))})"
+            )
+        ply_path = its[iteration]
+    else:
+        ply_path = Path(ply)
+        if not ply_path.is_file():
+            raise FileNotFoundError(f"PLY {ply_path} does not exist")
+        m = re.fullmatch(r"iteration_(\d+)", ply_path.parent.name)
+        iteration = iteration if iteration is not None else (int(m.group(1)) if m else None)
+
+    ds = float(downscale if downscale is not None else (cfg.downscale if cfg else 1))
+    te = int(test_every if test_every is not None else (cfg.test_every if cfg else 8))
+    bg = tuple(background if background is not None else (cfg.background if cfg else (0, 0, 0)))
+    data_path = Path(data) if data is not None else Path(cfg.data)
+
+    if scene is None:
+        scene = load_scene(data_path, downscale=ds, test_every=te)
+    if cfg is not None:
+        same = Path(cfg.data).resolve() == data_path.resolve()
+        same = same and float(cfg.downscale) == ds and int(cfg.test_every) == te
+        if not same:
+            trained = load_scene(cfg.data, downscale=cfg.downscale, test_every=cfg.test_every)
+            check_cameras(trained.test, scene.test, str(data_path))
+    else:
+        cams = ply_path.parent.parent.parent / "cameras.json"
+        if cams.is_file():
+            check_inria_cameras(cams, scene.test)
+    if not scene.test:
+        raise ValueError(f"{data_path} has no test views (test_every={te})")
+
+    model = GaussianModel.from_ply(ply_path).to(_pick_device(backend, device))
+    if out is None:
+        if run_dir is not None and ply is None:
+            out = run_dir / "eval" / f"iteration_{iteration}"
+        else:
+            out = ply_path.parent / "eval"
+    out = Path(out)
+    res = evaluate_model(
+        model,
+        scene.test,
+        background=bg,
+        backend=backend,
+        lpips=lpips,
+        render_dir=out / "renders" if save_renders else None,
+        progress=progress,
+    )
+    res.info = {
+        "run": str(run_dir) if run_dir else None,
+        "ply": str(ply_path),
+        "data": str(data_path),
+        "iteration": iteration,
+        "downscale": ds,
+        "test_every": te,
+        "background": list(bg),
+        "backend": backend,
+        "num_gaussians": model.num_gaussians,
+        "num_views": len(scene.test),
+        "out": str(out),
+    }
+    res.write(out)
+    return res

@@ -1,0 +1,1 @@
+"""The model's parameters and activations, initialisation, densification, and PLY I/O."""

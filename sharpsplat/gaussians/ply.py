@@ -1,0 +1,125 @@
+"""PLY files in the standard 3DGS layout (Inria ``save_ply``), readable by SuperSplat & co.
+
+Vertex properties, all float32, in this order:
+``x y z nx ny nz f_dc_0..2 f_rest_0..(3K-1) opacity scale_0..2 rot_0..3`` where
+- ``f_rest`` is channel-major as Inria writes it: ``f_rest_{c*K + k}`` = coefficient k (1-based
+  degree order, DC excluded) of channel c, K = (degree + 1)^2 - 1;
+- ``opacity`` is the logit, ``scale_*`` the natural log of the standard deviations (world units),
+  ``rot`` the quaternion w x y z (not necessarily normalised); normals are written as 0.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def write_gaussian_ply(
+    path: str | os.PathLike,
+    means: np.ndarray,
+    sh_dc: np.ndarray,
+    sh_rest: np.ndarray,
+    opacity_logits: np.ndarray,
+    log_scales: np.ndarray,
+    quats: np.ndarray,
+) -> None:
+    """Write a 3DGS PLY atomically (temporary file + os.replace).
+
+    Args:
+        means: [N, 3]; sh_dc: [N, 1, 3] or [N, 3]; sh_rest: [N, K, 3] (K may be 0);
+        opacity_logits: [N]; log_scales: [N, 3]; quats: [N, 4] w x y z.
+    """
+    from plyfile import PlyData, PlyElement
+
+    n = means.shape[0]
+    sh_dc = sh_dc.reshape(n, 3)
+    k = sh_rest.shape[1] if sh_rest.size else 0
+    # Inria: features_rest [N, K, 3] -> transpose(1, 2) -> flatten = channel-major.
+    rest = np.ascontiguousarray(sh_rest.reshape(n, k, 3).transpose(0, 2, 1)).reshape(n, 3 * k)
+    names = (
+        ["x", "y", "z", "nx", "ny", "nz"]
+        + [f"f_dc_{i}" for i in range(3)]
+        + [f"f_rest_{i}" for i in range(3 * k)]
+        + ["opacity"]
+        + [f"scale_{i}" for i in range(3)]
+        + [f"rot_{i}" for i in range(4)]
+    )
+    columns = np.concatenate(
+        [
+            means.reshape(n, 3),
+            np.zeros((n, 3), np.float32),
+            sh_dc,
+            rest,
+            opacity_logits.reshape(n, 1),
+            log_scales.reshape(n, 3),
+            quats.reshape(n, 4),
+        ],
+        axis=1,
+    ).astype(np.float32)
+    vertex = np.empty(n, dtype=[(name, "f4") for name in names])
+    for i, name in enumerate(names):
+        vertex[name] = columns[:, i]
+    ply = PlyData([PlyElement.describe(vertex, "vertex")])
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            ply.write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def read_gaussian_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a 3DGS PLY (ours or another tool's).
+
+    Returns:
+        dict with means [N, 3], sh_dc [N, 1, 3], sh_rest [N, K, 3], opacity_logits [N],
+        log_scales [N, 3], quats [N, 4] (w x y z), all float32.
+    Raises:
+        FileNotFoundError: no such file. ValueError: not a 3DGS PLY (names the missing field).
+    """
+    from plyfile import PlyData
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no PLY file at {path}")
+    try:
+        ply = PlyData.read(str(path))
+        v = ply["vertex"]
+    except Exception as exc:  # plyfile raises assorted errors on garbage input
+        raise ValueError(f"{path}: not a readable PLY with a vertex element ({exc})") from exc
+    present = {p.name for p in v.properties}
+    required = (
+        ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
+        + [f"scale_{i}" for i in range(3)]
+        + [f"rot_{i}" for i in range(4)]
+    )
+    missing = [name for name in required if name not in present]
+    if missing:
+        raise ValueError(f"{path}: not a 3DGS PLY, missing vertex properties {missing}")
+    n_rest = sum(1 for name in present if name.startswith("f_rest_"))
+    k = n_rest // 3
+    if n_rest % 3 or math.isqrt(k + 1) ** 2 != k + 1 or math.isqrt(k + 1) - 1 > 3:
+        raise ValueError(f"{path}: {n_rest} f_rest_* properties is not 3 x ((d+1)^2 - 1), d<=3")
+
+    def cols(names: list[str]) -> np.ndarray:
+        return np.stack([np.asarray(v[name], dtype=np.float32) for name in names], axis=1)
+
+    n = len(v.data)
+    rest = cols([f"f_rest_{i}" for i in range(n_rest)]) if n_rest else np.zeros((n, 0), np.float32)
+    return {
+        "means": cols(["x", "y", "z"]),
+        "sh_dc": cols([f"f_dc_{i}" for i in range(3)]).reshape(n, 1, 3),
+        "sh_rest": np.ascontiguousarray(rest.reshape(n, 3, k).transpose(0, 2, 1)),
+        "opacity_logits": np.asarray(v["opacity"], dtype=np.float32),
+        "log_scales": cols([f"scale_{i}" for i in range(3)]),
+        "quats": cols([f"rot_{i}" for i in range(4)]),
+    }

@@ -1,0 +1,497 @@
+"""The training loop: standard 3DGS plus the edge-alignment term.
+
+``train(config)`` builds a :class:`Trainer` and runs it; benchmarks drive ``Trainer.step``
+directly to time its phases. One step (iteration ``i``, 1-based)::
+
+    view  <- next of a shuffled pass over the training views
+    out   <- render_view(model, view, background)                       # render
+    loss  <- (1 - l_ssim) L1 + l_ssim (1 - SSIM) + l_edge L_edge         # loss
+    loss.backward()                                                      # backward
+    Adam step on every parameter; means lr follows its schedule          # optimizer
+    strategy.step_post_backward(...)  (clone / split / prune / reset)   # densify
+
+Run folder: config.json, metrics.jsonl, eval.jsonl, checkpoints/step_<N>.pt,
+point_cloud/iteration_<N>/point_cloud.ply.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sharpsplat.config import TrainConfig, atomic_write_text
+from sharpsplat.gaussians.model import GaussianModel
+from sharpsplat.gaussians.strategy import DefaultStrategy
+from sharpsplat.train import checkpoint as ckpt
+from sharpsplat.train.losses import dssim_loss, edge_loss, l1_loss, psnr
+from sharpsplat.train.render import render_view
+from sharpsplat.train.schedules import active_sh_degree, exponential_lr
+
+PHASES = ("render", "loss", "backward", "optimizer", "densify")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Raised after Ctrl-C / SIGTERM once the checkpoint of the last finished step is saved."""
+
+    def __init__(self, message: str, run_dir: Path, step: int) -> None:
+        super().__init__(message)
+        self.run_dir = run_dir
+        self.step = step
+
+
+def train(config: TrainConfig, scene=None, *, stop_after: int | None = None) -> Path:
+    """Train (or resume, when ``config.resume`` is set) and return the run folder.
+
+    Args:
+        config: the run's configuration (saved as config.json).
+        scene: an already loaded Scene; default ``load_scene(config.data, ...)``.
+        stop_after: stop after this iteration as if interrupted (checkpoint saved), for
+            training in chunks; the run can be continued with ``resume``.
+    Raises:
+        TrainingInterrupted on Ctrl-C / SIGTERM (after saving a checkpoint); RuntimeError when
+        the loss or the parameters become NaN/Inf (the last good checkpoint is kept);
+        ValueError / FileNotFoundError for bad inputs (missing edge cache, ...).
+    """
+    return Trainer(config, scene).run(stop_after=stop_after)
+
+
+def _pick_device(cfg: TrainConfig) -> torch.device:
+    if cfg.device != "auto":
+        return torch.device(cfg.device)
+    if cfg.backend == "cuda":
+        return torch.device("cuda")
+    if cfg.backend == "auto" and torch.cuda.is_available():
+        from sharpsplat.render.api import _gsplat_importable
+
+        if _gsplat_importable():
+            return torch.device("cuda")
+    return torch.device("cpu")
+
+
+def _load_rgb(path: Path, width: int, height: int) -> torch.Tensor:
+    """[1, 3, H, W] float32 in [0, 1]; the size must be the view's working resolution."""
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"training image not found: {path}")
+    with Image.open(path) as im:
+        if im.size != (width, height):
+            raise ValueError(
+                f"{path}: image is {im.size[0]}x{im.size[1]} but its camera says {width}x{height}"
+            )
+        arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+    return torch.from_numpy(arr).permute(2, 0, 1).unsqueeze(0).contiguous()
+
+
+def _load_mask(path: Path, width: int, height: int) -> torch.Tensor:
+    """[1, 1, H, W] float32 in {0, 1} (nonzero = pixel used by the loss)."""
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"loss mask not found: {path}")
+    with Image.open(path) as im:
+        if im.size != (width, height):
+            raise ValueError(f"{path}: mask is {im.size[0]}x{im.size[1]}, want {width}x{height}")
+        arr = np.asarray(im.convert("L")) > 0
+    return torch.from_numpy(arr.astype(np.float32))[None, None]
+
+
+class Trainer:
+    """Holds everything a run needs in memory: images, edge maps, model, strategy, RNG.
+
+    Construction loads the scene, the images (once, as tensors on the training device), the
+    edge maps when lambda_edge > 0, initialises or restores the model, and writes config.json.
+    """
+
+    def __init__(self, config: TrainConfig, scene=None) -> None:
+        cfg = config
+        self.cfg = cfg
+        self.device = _pick_device(cfg)
+        self.run_dir = Path(cfg.resume if cfg.resume else cfg.out)
+        resume_from = ckpt.latest_checkpoint(self.run_dir) if cfg.resume else None
+        if not cfg.resume and (self.run_dir / "config.json").exists():
+            raise ValueError(
+                f"{self.run_dir} already holds a run; continue it with --resume {self.run_dir} "
+                "or choose another --out"
+            )
+        if cfg.iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {cfg.iterations}")
+
+        if scene is None:
+            from sharpsplat.scene import load_scene
+
+            if not cfg.data:
+                raise ValueError("no dataset given (config.data is empty)")
+            scene = load_scene(cfg.data, downscale=cfg.downscale, test_every=cfg.test_every)
+        if not scene.train:
+            raise ValueError(f"{scene.root}: the scene has no training views")
+        self.scene = scene
+        self.views = list(scene.train)
+
+        # Images and masks loaded once: no disk I/O inside the loop.
+        self.images = [
+            _load_rgb(v.image_path, v.width, v.height).to(self.device) for v in self.views
+        ]
+        self.loss_masks = [
+            _load_mask(v.loss_mask_path, v.width, v.height).to(self.device)
+            if v.loss_mask_path
+            else None
+            for v in self.views
+        ]
+        self.edge_params = None
+        self.edge_maps: list[torch.Tensor] | None = None
+        if cfg.loss.lambda_edge > 0:
+            self._load_edges()
+
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.extent = float(scene.extent)
+        if cfg.init.ply:
+            self.model = GaussianModel.from_ply(cfg.init.ply, sh_degree=cfg.sh_degree)
+        else:
+            self.model = GaussianModel.from_scene(
+                scene,
+                sh_degree=cfg.sh_degree,
+                opacity=cfg.init.opacity,
+                random_points=cfg.init.random_points,
+                seed=cfg.seed,
+            )
+        self.model.to(self.device)
+        self.model.create_optimizers(cfg.optim, self.extent)
+        self.strategy = DefaultStrategy(
+            cfg.densify, self.extent, cfg.iterations, generator=self.generator
+        )
+        self.background = torch.tensor(cfg.background, dtype=torch.float32, device=self.device)
+        self.view_stack: list[int] = []
+        self.start_step = 0
+        if resume_from is not None:
+            self._restore(resume_from)
+
+        self.eval_steps = sorted({s for s in cfg.eval_at if 0 < s <= cfg.iterations})
+        self.eval_steps = sorted(set(self.eval_steps) | {cfg.iterations})
+        self.last_good_checkpoint: Path | None = resume_from
+        self._stop_signal: int | None = None
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        cfg.save(self.run_dir / "config.json")
+
+    # ------------------------------------------------------------------ setup helpers
+    def _load_edges(self) -> None:
+        cfg = self.cfg
+        if not cfg.edges:
+            raise ValueError(
+                f"edge weight is {cfg.loss.lambda_edge} but no edge cache was given; pass "
+                "--edges CACHE (from `sharpsplat edges`) or --edge-weight 0 for plain 3DGS"
+            )
+        from sharpsplat.edges.cache import EdgeCache
+
+        cache = EdgeCache.open(cfg.edges)
+        cache.check(self.views)  # clear error on missing images / wrong resolution
+        self.edge_params = getattr(cache, "params", None)
+        maps = []
+        for v in self.views:
+            e = cache.load(v.name)
+            if tuple(e.shape) != (v.height, v.width):
+                raise ValueError(
+                    f"edge cache {cfg.edges}: map of {v.name} is {tuple(e.shape)} (H, W) but "
+                    f"the training image is ({v.height}, {v.width}); rebuild the cache at "
+                    "this --downscale"
+                )
+            maps.append(e.to(torch.float32)[None, None].to(self.device))
+        self.edge_maps = maps
+
+    def _restore(self, path: Path) -> None:
+        state = ckpt.load_checkpoint(path)
+        self.model.load_state_dict(state["model"], self.cfg.optim, self.extent)
+        self.strategy.load_state_dict(
+            {
+                k: (v.to(self.device) if v is not None else None)
+                for k, v in state["strategy"].items()
+            }
+        )
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        self.view_stack = list(state["view_stack"])
+        self.start_step = int(state["step"])
+        if self.start_step >= self.cfg.iterations:
+            raise ValueError(
+                f"{path}: the run already reached step {self.start_step} of "
+                f"{self.cfg.iterations}; pass a larger --iterations to continue it"
+            )
+        for name in ("metrics.jsonl", "eval.jsonl"):  # drop lines of steps after the checkpoint
+            f = self.run_dir / name
+            if f.is_file():
+                keep = [
+                    line
+                    for line in f.read_text().splitlines()
+                    if line.strip() and json.loads(line)["step"] <= self.start_step
+                ]
+                atomic_write_text(f, "".join(line + "\n" for line in keep))
+
+    # ------------------------------------------------------------------ one step
+    def next_view(self) -> int:
+        """Index of the next training view: shuffled passes over all views (Inria)."""
+        if not self.view_stack:
+            self.view_stack = torch.randperm(len(self.views), generator=self.generator).tolist()
+        return self.view_stack.pop()
+
+    def step(self, step: int, timings: dict[str, float] | None = None) -> dict[str, Any]:
+        """Run iteration ``step`` (1-based). Returns the step's loss terms (tensors, detached)
+        and counts; adds seconds per phase to ``timings`` when given (synchronising on CUDA).
+        """
+        cfg = self.cfg
+        model = self.model
+        sync = self.device.type == "cuda" and timings is not None
+
+        def mark(phase: str, t0: float) -> float:
+            if timings is None:
+                return t0
+            if sync:
+                torch.cuda.synchronize()
+            t1 = time.perf_counter()
+            timings[phase] = timings.get(phase, 0.0) + (t1 - t0)
+            return t1
+
+        t = time.perf_counter()
+        idx = self.next_view()
+        view = self.views[idx]
+        gt = self.images[idx]
+        mask = self.loss_masks[idx]
+        if cfg.random_background:
+            bg = torch.rand(3, generator=self.generator).to(self.device)
+        else:
+            bg = self.background
+        degree = active_sh_degree(step, model.sh_degree, cfg.sh_degree_every)
+        out = render_view(model, view, background=bg, backend=cfg.backend, sh_degree=degree)
+        info = {
+            "means2d": out.means2d,
+            "radii": out.radii,
+            "width": view.width,
+            "height": view.height,
+        }
+        self.strategy.step_pre_backward(model, step, info)
+        img = out.image.permute(2, 0, 1).unsqueeze(0)  # [1, 3, H, W]
+        t = mark("render", t)
+
+        lam = cfg.loss.lambda_ssim
+        l1 = l1_loss(img, gt, mask)
+        dssim = dssim_loss(img, gt, mask, cfg.loss.ssim_window)
+        loss = (1.0 - lam) * l1 + lam * dssim
+        le = None
+        if self.edge_maps is not None and step >= cfg.loss.edge_start_iter:
+            le = edge_loss(img, self.edge_maps[idx], self.edge_params, mask)
+            loss = loss + cfg.loss.lambda_edge * le
+        loss_value = float(loss.detach())
+        if not math.isfinite(loss_value):
+            raise RuntimeError(self._diverged_message(step, f"the loss is {loss_value}", view))
+        t = mark("loss", t)
+
+        loss.backward()
+        t = mark("backward", t)
+
+        model.set_means_lr(
+            exponential_lr(
+                step,
+                cfg.optim.means_lr_init * self.extent,
+                cfg.optim.means_lr_final * self.extent,
+                cfg.iterations,
+            )
+        )
+        model.optimizer_step()
+        t = mark("optimizer", t)
+
+        report = self.strategy.step_post_backward(model, step, info)
+        if model.num_gaussians == 0:
+            raise RuntimeError(f"step {step}: densification pruned every Gaussian")
+        mark("densify", t)
+        return {
+            "loss": loss_value,
+            "l1": l1.detach(),
+            "dssim": dssim.detach(),
+            "edge": None if le is None else le.detach(),
+            "img": img.detach(),
+            "gt": gt,
+            "mask": mask,
+            "sh_degree": degree,
+            "densify": report,
+        }
+
+    def _diverged_message(self, step: int, what: str, view=None) -> str:
+        where = f" (view {view.name})" if view is not None else ""
+        last = self.last_good_checkpoint
+        keep = f"last good checkpoint: {last}" if last else "no checkpoint was written yet"
+        return (
+            f"training diverged at step {step}{where}: {what}; stopped, {keep}. "
+            "Try lower learning rates or another --seed"
+        )
+
+    # ------------------------------------------------------------------ saving
+    def save_checkpoint(self, step: int, keep: bool = False) -> Path:
+        """Checkpoint of the state after iteration ``step``; prunes old periodic ones."""
+        bad = self.model.check_finite()
+        if bad is not None:
+            raise RuntimeError(self._diverged_message(step, f"parameter {bad} holds NaN/Inf"))
+        path = ckpt.checkpoint_path(self.run_dir, step)
+        state = {
+            "step": step,
+            "model": self.model.state_dict(),
+            "strategy": self.strategy.state_dict(),
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "view_stack": list(self.view_stack),
+        }
+        ckpt.save_checkpoint(path, state)
+        self.last_good_checkpoint = path
+        # Evaluation checkpoints are kept; only periodic ones rotate.
+        periodic = [
+            p
+            for s, p in ckpt.list_checkpoints(self.run_dir)
+            if s not in self.eval_steps and not (keep and p == path)
+        ]
+        for old in periodic[: max(0, len(periodic) - max(1, self.cfg.keep_checkpoints))]:
+            if old != path:
+                old.unlink(missing_ok=True)
+        return path
+
+    @torch.no_grad()
+    def evaluate(self, step: int) -> dict[str, Any]:
+        """Save the PLY + a kept checkpoint and write the test views' PSNR to eval.jsonl."""
+        self.model.save_ply(self.run_dir / "point_cloud" / f"iteration_{step}" / "point_cloud.ply")
+        self.save_checkpoint(step, keep=True)
+        per_view = {}
+        for v in self.scene.test:
+            gt = _load_rgb(v.image_path, v.width, v.height).to(self.device)
+            out = render_view(self.model, v, background=self.background, backend=self.cfg.backend)
+            per_view[v.name] = psnr(out.image.permute(2, 0, 1)[None].clamp(0, 1), gt)
+        record = {
+            "step": step,
+            "num_gaussians": self.model.num_gaussians,
+            "test_psnr": float(np.mean(list(per_view.values()))) if per_view else None,
+            "views": per_view,
+        }
+        with open(self.run_dir / "eval.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        return record
+
+    # ------------------------------------------------------------------ the loop
+    def _on_signal(self, signum, frame) -> None:
+        if self._stop_signal is not None:  # second Ctrl-C: stop now, no checkpoint
+            raise KeyboardInterrupt
+        self._stop_signal = signum
+
+    def run(self, stop_after: int | None = None) -> Path:
+        """Train from ``start_step + 1`` to ``config.iterations`` (or ``stop_after``)."""
+        cfg = self.cfg
+        end = cfg.iterations if stop_after is None else min(stop_after, cfg.iterations)
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                handlers[sig] = signal.signal(sig, self._on_signal)
+        writer = self._tensorboard()
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=cfg.iterations,
+            initial=self.start_step,
+            disable=not cfg.progress,
+            dynamic_ncols=True,
+            unit="it",
+        )
+        metrics = open(self.run_dir / "metrics.jsonl", "a")
+        try:
+            window_t, window_n = 0.0, 0
+            for step in range(self.start_step + 1, end + 1):
+                t0 = time.perf_counter()
+                res = self.step(step)
+                window_t += time.perf_counter() - t0
+                window_n += 1
+                bar.update(1)
+                if step % cfg.log_every == 0 or step == end:
+                    rec = self._log(step, res, window_n / max(window_t, 1e-9))
+                    window_t, window_n = 0.0, 0
+                    metrics.write(json.dumps(rec) + "\n")
+                    metrics.flush()
+                    bar.set_postfix(
+                        loss=f"{rec['loss']:.4f}",
+                        psnr=f"{rec['psnr']:.2f}",
+                        n=rec["num_gaussians"],
+                    )
+                    if writer is not None:
+                        for k in ("loss", "l1", "ssim", "edge", "psnr", "num_gaussians"):
+                            if rec[k] is not None:
+                                writer.add_scalar(f"train/{k}", rec[k], step)
+                    bad = self.model.check_finite()
+                    if bad is not None:
+                        raise RuntimeError(
+                            self._diverged_message(step, f"parameter {bad} holds NaN/Inf")
+                        )
+                if step in self.eval_steps:
+                    ev = self.evaluate(step)
+                    if ev["test_psnr"] is not None:
+                        bar.write(
+                            f"[step {step}] test PSNR {ev['test_psnr']:.2f} dB, "
+                            f"{ev['num_gaussians']} Gaussians, saved {self.run_dir}"
+                        )
+                    if writer is not None and ev["test_psnr"] is not None:
+                        writer.add_scalar("test/psnr", ev["test_psnr"], step)
+                elif cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0:
+                    self.save_checkpoint(step)
+                if self._stop_signal is not None and step < end:
+                    if step not in self.eval_steps:
+                        self.save_checkpoint(step)
+                    name = signal.Signals(self._stop_signal).name
+                    msg = (
+                        f"{name}: stopped after step {step}; checkpoint saved. Continue with "
+                        f"`sharpsplat train --resume {self.run_dir}`"
+                    )
+                    bar.write(msg)
+                    raise TrainingInterrupted(msg, self.run_dir, step)
+            if end < cfg.iterations and end not in self.eval_steps:
+                self.save_checkpoint(end)  # stop_after: a resumable stopping point
+        finally:
+            metrics.close()
+            bar.close()
+            if writer is not None:
+                writer.close()
+            for sig, h in handlers.items():
+                signal.signal(sig, h)
+        return self.run_dir
+
+    def _log(self, step: int, res: dict[str, Any], it_per_s: float) -> dict[str, Any]:
+        ssim_value = 1.0 - float(res["dssim"])
+        return {
+            "step": step,
+            "loss": res["loss"],
+            "l1": float(res["l1"]),
+            "ssim": ssim_value,
+            "edge": None if res["edge"] is None else float(res["edge"]),
+            "psnr": psnr(res["img"].clamp(0, 1), res["gt"], res["mask"]),
+            "num_gaussians": self.model.num_gaussians,
+            "it_per_s": it_per_s,
+            "sh_degree": res["sh_degree"],
+            "lr_means": self.model.optimizers["means"].param_groups[0]["lr"],
+        }
+
+    def _tensorboard(self):
+        if not self.cfg.tensorboard:
+            return None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            warnings.warn(
+                "TensorBoard logging asked for but tensorboard is not installed "
+                "(pip install tensorboard); logging to metrics.jsonl only",
+                stacklevel=2,
+            )
+            return None
+        return SummaryWriter(str(self.run_dir / "tensorboard"))

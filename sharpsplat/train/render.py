@@ -1,0 +1,49 @@
+"""Render a GaussianModel from a View (the one place that maps a model onto `rasterize`)."""
+
+from __future__ import annotations
+
+import torch
+
+from sharpsplat.render import RenderOutput, rasterize
+
+
+def render_view(
+    model,  # sharpsplat.gaussians.model.GaussianModel
+    view,  # sharpsplat.scene.types.View
+    *,
+    background: torch.Tensor | None = None,
+    backend: str = "auto",
+    sh_degree: int | None = None,
+) -> RenderOutput:
+    """Differentiable render of ``model`` from ``view`` at the view's working resolution.
+
+    Args:
+        model: the Gaussians (any device; the camera follows it).
+        view: camera (viewmat world-to-camera, K in working-resolution pixels, width, height).
+        background: [3] RGB in [0, 1] behind the Gaussians; None = black.
+        backend: rasterizer backend ("auto", "cpu", "cuda", "reference").
+        sh_degree: SH degree to evaluate (<= model.sh_degree); default the model's.
+    Returns:
+        RenderOutput with image [H, W, 3], alpha [H, W, 1], depth [H, W, 1], radii [N],
+        means2d [N, 2] (pixels; its .grad after backward feeds densification), ...
+    """
+    device = model.device
+    degree = model.sh_degree if sh_degree is None else sh_degree
+    viewmat = torch.as_tensor(view.viewmat, dtype=torch.float32, device=device)
+    K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
+    if background is not None:
+        background = background.to(device=device, dtype=torch.float32)
+    return rasterize(
+        model.means,
+        model.params["quats"],  # the rasterizer normalises (and differentiates through it)
+        model.scales,
+        model.opacities,
+        model.sh(degree),
+        viewmat,
+        K,
+        int(view.width),
+        int(view.height),
+        sh_degree=degree,
+        background=background,
+        backend=backend,
+    )

@@ -13,6 +13,10 @@ import sys
 # and a verb's heavy dependencies (transformers, pycolmap) load only when that verb runs.
 VERBS: dict[str, tuple[str, str]] = {
     "eval": ("sharpsplat.evaluate.cli_eval", "score a trained run or PLY on its held-out views"),
+    "prepare": (
+        "sharpsplat.scene.cli_prepare",
+        "photos -> COLMAP dataset: SfM, or triangulation from known poses",
+    ),
 }
 
 

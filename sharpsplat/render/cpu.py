@@ -1,0 +1,147 @@
+"""The ``cpu`` backend: our C++ rasterizer (csrc/rasterizer.cpp) behind autograd Functions.
+
+Three Functions, each with a hand-written C++ backward: projection (means, quats, scales ->
+means2d, conics, depths), SH colour evaluation, and tile rasterization. ``means2d`` is the
+projection's output and the rasterizer's input, so after ``backward()`` its ``.grad`` is
+dL/d(means2d) as 3DGS densification expects.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from sharpsplat.render import _build
+from sharpsplat.render.api import TILE_SIZE, RenderOutput
+
+
+def _ext():
+    import os
+
+    return _build.load_extension(verbose=bool(os.environ.get("SHARPSPLAT_BUILD_VERBOSE")))
+
+
+class _Project(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, viewmat, K, width, height, eps2d, near, far):
+        means2d, conics, depths, radii, rects = _ext().project_forward(
+            means, quats, scales, viewmat, K, width, height, eps2d, near, far
+        )
+        ctx.save_for_backward(means, quats, scales, viewmat, K)
+        ctx.cfg = (width, height, eps2d, near, far)
+        ctx.mark_non_differentiable(radii, rects)
+        return means2d, conics, depths, radii, rects
+
+    @staticmethod
+    def backward(ctx, v_means2d, v_conics, v_depths, _v_radii, _v_rects):
+        means, quats, scales, viewmat, K = ctx.saved_tensors
+        v_means, v_quats, v_scales = _ext().project_backward(
+            means, quats, scales, viewmat, K, *ctx.cfg,
+            _dense(v_means2d, means, 2), _dense(v_conics, means, 3), _dense(v_depths, means, None),
+        )  # fmt: skip
+        return v_means, v_quats, v_scales, None, None, None, None, None, None, None
+
+
+class _SH(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, coeffs, means, campos, degree):
+        ctx.save_for_backward(coeffs, means, campos)
+        ctx.degree = degree
+        return _ext().sh_forward(degree, coeffs, means, campos)
+
+    @staticmethod
+    def backward(ctx, v_colors):
+        coeffs, means, campos = ctx.saved_tensors
+        v_coeffs, v_means = _ext().sh_backward(
+            ctx.degree, coeffs, means, campos, v_colors.contiguous()
+        )
+        return v_coeffs, v_means, None, None
+
+
+class _Rasterize(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx, means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
+    ):
+        image, alpha, depth, offsets, ids, last, tfinal = _ext().rasterize_forward(
+            means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
+        )
+        ctx.save_for_backward(
+            means2d, conics, colors, opacities, depths, bg, offsets, ids, last, tfinal, depth
+        )
+        ctx.cfg = (width, height, amax)
+        ctx.n_isect = int(ids.numel())
+        return image, alpha, depth, ids
+
+    @staticmethod
+    def backward(ctx, v_image, v_alpha, v_depth, _v_ids):
+        m2, con, col, op, dep, bg, offsets, ids, last, tfinal, depth = ctx.saved_tensors
+        width, height, amax = ctx.cfg
+        v_m2, v_con, v_col, v_op, v_dep = _ext().rasterize_backward(
+            m2, con, col, op, dep, width, height, bg, amax, offsets, ids, last, tfinal, depth,
+            _dense(v_image, depth, (height, width, 3)),
+            _dense(v_alpha, depth, (height, width, 1)),
+            _dense(v_depth, depth, (height, width, 1)),
+        )  # fmt: skip
+        return v_m2, v_con, v_col, v_op, v_dep, None, None, None, None, None, None
+
+
+def _dense(g: torch.Tensor | None, like: torch.Tensor, shape) -> torch.Tensor:
+    """A contiguous float32 gradient; zeros when autograd passes None for an unused output."""
+    if g is not None:
+        return g.contiguous()
+    if isinstance(shape, tuple):
+        return torch.zeros(shape, dtype=like.dtype)
+    n = like.shape[0]
+    return torch.zeros((n,) if shape is None else (n, shape), dtype=like.dtype)
+
+
+def rasterize_cpu(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmat: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    sh_degree: int | None,
+    background: torch.Tensor,
+    alpha_max: float,
+    near_plane: float,
+    far_plane: float,
+    eps2d: float,
+) -> RenderOutput:
+    """Validated float32 CPU inputs -> RenderOutput (contract: `sharpsplat.render.rasterize`)."""
+    means, quats, scales = means.contiguous(), quats.contiguous(), scales.contiguous()
+    opacities, colors = opacities.contiguous(), colors.contiguous()
+    vm, Kd = viewmat.detach().contiguous(), K.detach().contiguous()
+    means2d, conics, depths, radii, rects = _Project.apply(
+        means, quats, scales, vm, Kd, width, height, eps2d, near_plane, far_plane
+    )
+    if means2d.requires_grad:
+        means2d.retain_grad()
+    if sh_degree is None:
+        rgb = colors
+    else:
+        campos = (-vm[:3, :3].T @ vm[:3, 3]).contiguous()
+        rgb = _SH.apply(colors, means, campos, sh_degree)
+    image, alpha, depth, ids = _Rasterize.apply(
+        means2d, conics, rgb, opacities, depths, radii, rects, width, height,
+        background.detach().contiguous(), alpha_max,
+    )  # fmt: skip
+    assert math.ceil(width / TILE_SIZE) > 0
+    return RenderOutput(
+        image=image,
+        alpha=alpha,
+        depth=depth,
+        radii=radii,
+        visible=radii > 0,
+        means2d=means2d,
+        depths=depths,
+        n_intersections=int(ids.numel()),
+        backend="cpu",
+    )

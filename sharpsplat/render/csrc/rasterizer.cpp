@@ -1,0 +1,845 @@
+// SharpSplat CPU rasterizer: standard 3DGS forward and hand-written backward, OpenMP.
+//
+// Three stages, each with its own backward (wrapped by torch.autograd.Functions in cpu.py):
+//   project   means, quats, scales, camera -> means2d, conics, depths, radii, tile rects
+//   sh        SH coefficients, means, camera centre -> clamped RGB
+//   rasterize means2d, conics, colours, opacities, depths -> image, alpha, expected depth
+// Semantics (docs/rendering.md) mirror sharpsplat/render/reference.py, which the tests hold
+// this file to. Gaussians are binned into 16x16 tiles: one global radix sort by depth, then a
+// stable counting scatter into per-tile lists (so each list is depth-sorted, ties by index).
+// Pixels are processed a tile row (16 lanes) at a time so the per-Gaussian work vectorises
+// across pixels; backward walks each row back to front from the saved per-pixel stop index,
+// accumulating into per-thread gradient buffers that are summed at the end (no atomics).
+
+#include <torch/extension.h>
+
+#include <omp.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+namespace {
+
+constexpr int TILE = 16;
+constexpr float ALPHA_MIN = 1.0f / 255.0f;
+constexpr float T_MIN = 1e-4f;
+constexpr float RADIUS_MAX = 1e9f;
+
+// exp on [-87, 0] (Cephes-style polynomial, ~1 ulp); plain float ops so loops vectorise
+// without -ffast-math. Inputs are clamped to that range: below it every threshold here sees
+// 0 anyway, and a positive power (rounding only) is rejected by the caller.
+static inline float fexp(float x) {
+  x = std::min(std::max(x, -87.0f), 0.0f);
+  float n = std::floor(x * 1.44269504088896341f + 0.5f);
+  float r = x - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  float y = p * r * r + r + 1.0f;
+  int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(float));
+  return y * scale;
+}
+
+struct Mat3 {
+  float m[3][3];
+};
+
+static inline Mat3 mul(const Mat3& a, const Mat3& b) {
+  Mat3 c;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) c.m[i][j] = a.m[i][0] * b.m[0][j] + a.m[i][1] * b.m[1][j] + a.m[i][2] * b.m[2][j];
+  return c;
+}
+
+static inline Mat3 transpose(const Mat3& a) {
+  Mat3 c;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) c.m[i][j] = a.m[j][i];
+  return c;
+}
+
+static inline Mat3 quat_to_rot(float w, float x, float y, float z) {
+  Mat3 r;
+  r.m[0][0] = 1 - 2 * (y * y + z * z);
+  r.m[0][1] = 2 * (x * y - w * z);
+  r.m[0][2] = 2 * (x * z + w * y);
+  r.m[1][0] = 2 * (x * y + w * z);
+  r.m[1][1] = 1 - 2 * (x * x + z * z);
+  r.m[1][2] = 2 * (y * z - w * x);
+  r.m[2][0] = 2 * (x * z - w * y);
+  r.m[2][1] = 2 * (y * z + w * x);
+  r.m[2][2] = 1 - 2 * (x * x + y * y);
+  return r;
+}
+
+struct Camera {
+  Mat3 R;
+  float t[3];
+  float fx, fy, cx, cy;
+  float lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg;
+};
+
+static Camera make_camera(const torch::Tensor& viewmat, const torch::Tensor& K, int width, int height) {
+  auto v = viewmat.accessor<float, 2>();
+  auto k = K.accessor<float, 2>();
+  Camera c;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) c.R.m[i][j] = v[i][j];
+    c.t[i] = v[i][3];
+  }
+  c.fx = k[0][0];
+  c.fy = k[1][1];
+  c.cx = k[0][2];
+  c.cy = k[1][2];
+  float tan_fovx = 0.5f * width / c.fx, tan_fovy = 0.5f * height / c.fy;
+  c.lim_x_pos = (width - c.cx) / c.fx + 0.3f * tan_fovx;
+  c.lim_x_neg = c.cx / c.fx + 0.3f * tan_fovx;
+  c.lim_y_pos = (height - c.cy) / c.fy + 0.3f * tan_fovy;
+  c.lim_y_neg = c.cy / c.fy + 0.3f * tan_fovy;
+  return c;
+}
+
+// Camera-space covariance R_v (Rq S)(Rq S)^T R_v^T; returns Rq and M = Rq S too.
+static inline Mat3 cam_cov(const Camera& cam, const float* q, const float* s, Mat3& rq, Mat3& M,
+                           float qn[4], float& qnorm) {
+  qnorm = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+  for (int k = 0; k < 4; ++k) qn[k] = q[k] / qnorm;
+  rq = quat_to_rot(qn[0], qn[1], qn[2], qn[3]);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) M.m[i][j] = rq.m[i][j] * s[j];
+  Mat3 sigma = mul(M, transpose(M));
+  return mul(mul(cam.R, sigma), transpose(cam.R));
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------------------------
+// Projection
+// ---------------------------------------------------------------------------------------------
+
+std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                           torch::Tensor viewmat, torch::Tensor K, int64_t width,
+                                           int64_t height, double eps2d, double near_plane, double far_plane) {
+  const int64_t N = means.size(0);
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto means2d = torch::zeros({N, 2}, f32);
+  auto conics = torch::zeros({N, 3}, f32);
+  auto depths = torch::zeros({N}, f32);
+  auto radii = torch::zeros({N}, torch::TensorOptions().dtype(torch::kInt32));
+  auto rects = torch::zeros({N, 4}, torch::TensorOptions().dtype(torch::kInt32));
+  const Camera cam = make_camera(viewmat, K, (int)width, (int)height);
+  const float* pm = means.data_ptr<float>();
+  const float* pq = quats.data_ptr<float>();
+  const float* ps = scales.data_ptr<float>();
+  float* o2 = means2d.data_ptr<float>();
+  float* oc = conics.data_ptr<float>();
+  float* od = depths.data_ptr<float>();
+  int32_t* orad = radii.data_ptr<int32_t>();
+  int32_t* orect = rects.data_ptr<int32_t>();
+  const int tiles_x = (int)((width + TILE - 1) / TILE), tiles_y = (int)((height + TILE - 1) / TILE);
+  const float fnear = (float)near_plane, ffar = (float)far_plane, feps = (float)eps2d;
+
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < N; ++i) {
+    const float* m = pm + 3 * i;
+    float p[3];
+    for (int r = 0; r < 3; ++r) p[r] = cam.R.m[r][0] * m[0] + cam.R.m[r][1] * m[1] + cam.R.m[r][2] * m[2] + cam.t[r];
+    od[i] = p[2];
+    if (!(p[2] > fnear && p[2] < ffar)) continue;
+    const float z = p[2];
+    Mat3 rq, M;
+    float qn[4], qnorm;
+    Mat3 S = cam_cov(cam, pq + 4 * i, ps + 3 * i, rq, M, qn, qnorm);
+    float u = std::max(std::min(p[0] / z, cam.lim_x_pos), -cam.lim_x_neg);
+    float v = std::max(std::min(p[1] / z, cam.lim_y_pos), -cam.lim_y_neg);
+    // J = [[j00, 0, j02], [0, j11, j12]]
+    float j00 = cam.fx / z, j02 = -cam.fx * u / z, j11 = cam.fy / z, j12 = -cam.fy * v / z;
+    // rows of J S
+    float a0 = j00 * S.m[0][0] + j02 * S.m[2][0], a1 = j00 * S.m[0][1] + j02 * S.m[2][1],
+          a2 = j00 * S.m[0][2] + j02 * S.m[2][2];
+    float b0 = j11 * S.m[1][0] + j12 * S.m[2][0], b1 = j11 * S.m[1][1] + j12 * S.m[2][1],
+          b2 = j11 * S.m[1][2] + j12 * S.m[2][2];
+    float ca = a0 * j00 + a2 * j02 + feps;
+    float cb = a1 * j11 + a2 * j12;
+    float cc = b1 * j11 + b2 * j12 + feps;
+    (void)b0;
+    float det = ca * cc - cb * cb;
+    if (!(det > 0.f)) continue;
+    float mx = cam.fx * p[0] / z + cam.cx, my = cam.fy * p[1] / z + cam.cy;
+    float mid = 0.5f * (ca + cc);
+    float lam = mid + std::sqrt(std::max(mid * mid - det, 0.1f));
+    float rad = std::min(std::ceil(3.f * std::sqrt(lam)), RADIUS_MAX);
+    float x0 = std::min(std::max(std::floor((mx - rad) / TILE), 0.f), (float)tiles_x);
+    float x1 = std::min(std::max(std::ceil((mx + rad) / TILE), 0.f), (float)tiles_x);
+    float y0 = std::min(std::max(std::floor((my - rad) / TILE), 0.f), (float)tiles_y);
+    float y1 = std::min(std::max(std::ceil((my + rad) / TILE), 0.f), (float)tiles_y);
+    o2[2 * i] = mx;
+    o2[2 * i + 1] = my;
+    oc[3 * i] = cc / det;
+    oc[3 * i + 1] = -cb / det;
+    oc[3 * i + 2] = ca / det;
+    if (!(x1 > x0 && y1 > y0)) continue;
+    orad[i] = (int32_t)rad;
+    orect[4 * i] = (int32_t)x0;
+    orect[4 * i + 1] = (int32_t)x1;
+    orect[4 * i + 2] = (int32_t)y0;
+    orect[4 * i + 3] = (int32_t)y1;
+  }
+  return {means2d, conics, depths, radii, rects};
+}
+
+// Gradients of means, quats, scales from those of means2d [N,2], conics [N,3], depths [N].
+std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                            torch::Tensor viewmat, torch::Tensor K, int64_t width,
+                                            int64_t height, double eps2d, double near_plane, double far_plane,
+                                            torch::Tensor v_means2d, torch::Tensor v_conics, torch::Tensor v_depths) {
+  const int64_t N = means.size(0);
+  auto v_means = torch::zeros({N, 3}, means.options());
+  auto v_quats = torch::zeros({N, 4}, means.options());
+  auto v_scales = torch::zeros({N, 3}, means.options());
+  const Camera cam = make_camera(viewmat, K, (int)width, (int)height);
+  const float* pm = means.data_ptr<float>();
+  const float* pq = quats.data_ptr<float>();
+  const float* ps = scales.data_ptr<float>();
+  const float* g2 = v_means2d.data_ptr<float>();
+  const float* gc = v_conics.data_ptr<float>();
+  const float* gd = v_depths.data_ptr<float>();
+  float* om = v_means.data_ptr<float>();
+  float* oq = v_quats.data_ptr<float>();
+  float* os = v_scales.data_ptr<float>();
+  const float fnear = (float)near_plane, ffar = (float)far_plane, feps = (float)eps2d;
+
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < N; ++i) {
+    const float* m = pm + 3 * i;
+    float p[3];
+    for (int r = 0; r < 3; ++r) p[r] = cam.R.m[r][0] * m[0] + cam.R.m[r][1] * m[1] + cam.R.m[r][2] * m[2] + cam.t[r];
+    float vp[3] = {0.f, 0.f, gd[i]};  // dL/d(camera-space mean)
+    const float z = p[2];
+    bool ok = p[2] > fnear && p[2] < ffar;
+    Mat3 rq, M, S;
+    float qn[4], qnorm;
+    float ca = 0, cb = 0, cc = 0, det = 0;
+    float u = 0, v = 0, j00 = 0, j02 = 0, j11 = 0, j12 = 0;
+    bool ux = false, uy = false;
+    if (ok) {
+      S = cam_cov(cam, pq + 4 * i, ps + 3 * i, rq, M, qn, qnorm);
+      float xz = p[0] / z, yz = p[1] / z;
+      ux = xz <= cam.lim_x_pos && xz >= -cam.lim_x_neg;
+      uy = yz <= cam.lim_y_pos && yz >= -cam.lim_y_neg;
+      u = std::max(std::min(xz, cam.lim_x_pos), -cam.lim_x_neg);
+      v = std::max(std::min(yz, cam.lim_y_pos), -cam.lim_y_neg);
+      j00 = cam.fx / z;
+      j02 = -cam.fx * u / z;
+      j11 = cam.fy / z;
+      j12 = -cam.fy * v / z;
+      float a0 = j00 * S.m[0][0] + j02 * S.m[2][0], a1 = j00 * S.m[0][1] + j02 * S.m[2][1],
+            a2 = j00 * S.m[0][2] + j02 * S.m[2][2];
+      float b1 = j11 * S.m[1][1] + j12 * S.m[2][1], b2 = j11 * S.m[1][2] + j12 * S.m[2][2];
+      ca = a0 * j00 + a2 * j02 + feps;
+      cb = a1 * j11 + a2 * j12;
+      cc = b1 * j11 + b2 * j12 + feps;
+      det = ca * cc - cb * cb;
+      ok = det > 0.f;
+    }
+    if (ok) {
+      // means2d = (fx x / z + cx, fy y / z + cy)
+      vp[0] += cam.fx / z * g2[2 * i];
+      vp[1] += cam.fy / z * g2[2 * i + 1];
+      vp[2] += -cam.fx * p[0] / (z * z) * g2[2 * i] - cam.fy * p[1] / (z * z) * g2[2 * i + 1];
+      // conic = inverse(cov2d): dL/dcov = -Q (dL/dQ) Q, with Q symmetric, dL/dQ01 = dL/db / 2.
+      float qa = cc / det, qb = -cb / det, qc = ca / det;
+      float ga = gc[3 * i], gb = 0.5f * gc[3 * i + 1], gcc = gc[3 * i + 2];
+      // T = Q G
+      float t00 = qa * ga + qb * gb, t01 = qa * gb + qb * gcc;
+      float t10 = qb * ga + qc * gb, t11 = qb * gb + qc * gcc;
+      float V00 = -(t00 * qa + t01 * qb), V01 = -(t00 * qb + t01 * qc);
+      float V11 = -(t10 * qb + t11 * qc);
+      float V[2][2] = {{V00, V01}, {V01, V11}};
+      float J[2][3] = {{j00, 0.f, j02}, {0.f, j11, j12}};
+      // dL/dJ = 2 V J S ; dL/dS = J^T V J
+      float JS[2][3];
+      for (int r = 0; r < 2; ++r)
+        for (int c = 0; c < 3; ++c) JS[r][c] = J[r][0] * S.m[0][c] + J[r][1] * S.m[1][c] + J[r][2] * S.m[2][c];
+      float vJ[2][3];
+      for (int r = 0; r < 2; ++r)
+        for (int c = 0; c < 3; ++c) vJ[r][c] = 2.f * (V[r][0] * JS[0][c] + V[r][1] * JS[1][c]);
+      Mat3 vS;
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) {
+          float acc = 0.f;
+          for (int a = 0; a < 2; ++a)
+            for (int b = 0; b < 2; ++b) acc += J[a][r] * V[a][b] * J[b][c];
+          vS.m[r][c] = acc;
+        }
+      // J entries as functions of the camera-space mean (u, v clamped to the FOV limits).
+      float z2 = z * z, z3 = z2 * z;
+      vp[2] += -cam.fx / z2 * vJ[0][0] - cam.fy / z2 * vJ[1][1];
+      if (ux) {
+        vp[0] += -cam.fx / z2 * vJ[0][2];
+        vp[2] += 2.f * cam.fx * p[0] / z3 * vJ[0][2];
+      } else {
+        vp[2] += cam.fx * u / z2 * vJ[0][2];
+      }
+      if (uy) {
+        vp[1] += -cam.fy / z2 * vJ[1][2];
+        vp[2] += 2.f * cam.fy * p[1] / z3 * vJ[1][2];
+      } else {
+        vp[2] += cam.fy * v / z2 * vJ[1][2];
+      }
+      // Sigma_cam = R Sigma R^T -> dL/dSigma = R^T vS R ; Sigma = M M^T -> dL/dM = 2 dSigma M
+      Mat3 vSig = mul(mul(transpose(cam.R), vS), cam.R);
+      Mat3 vM = mul(vSig, M);
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) vM.m[r][c] *= 2.f;
+      const float* s = ps + 3 * i;
+      Mat3 G;
+      for (int c = 0; c < 3; ++c) {
+        float acc = 0.f;
+        for (int r = 0; r < 3; ++r) {
+          G.m[r][c] = vM.m[r][c] * s[c];
+          acc += vM.m[r][c] * rq.m[r][c];
+        }
+        os[3 * i + c] = acc;
+      }
+      float w = qn[0], x = qn[1], y = qn[2], zq = qn[3];
+      float g[4];
+      g[0] = 2.f * (-zq * G.m[0][1] + y * G.m[0][2] + zq * G.m[1][0] - x * G.m[1][2] - y * G.m[2][0] + x * G.m[2][1]);
+      g[1] = 2.f * (y * G.m[0][1] + zq * G.m[0][2] + y * G.m[1][0] - 2.f * x * G.m[1][1] - w * G.m[1][2] +
+                    zq * G.m[2][0] + w * G.m[2][1] - 2.f * x * G.m[2][2]);
+      g[2] = 2.f * (-2.f * y * G.m[0][0] + x * G.m[0][1] + w * G.m[0][2] + x * G.m[1][0] + zq * G.m[1][2] -
+                    w * G.m[2][0] + zq * G.m[2][1] - 2.f * y * G.m[2][2]);
+      g[3] = 2.f * (-2.f * zq * G.m[0][0] - w * G.m[0][1] + x * G.m[0][2] + w * G.m[1][0] - 2.f * zq * G.m[1][1] +
+                    y * G.m[1][2] + x * G.m[2][0] + y * G.m[2][1]);
+      float dot = qn[0] * g[0] + qn[1] * g[1] + qn[2] * g[2] + qn[3] * g[3];
+      for (int k = 0; k < 4; ++k) oq[4 * i + k] = (g[k] - qn[k] * dot) / qnorm;
+    }
+    // world mean: p = R m + t -> dL/dm = R^T dL/dp
+    for (int c = 0; c < 3; ++c)
+      om[3 * i + c] = cam.R.m[0][c] * vp[0] + cam.R.m[1][c] * vp[1] + cam.R.m[2][c] * vp[2];
+  }
+  return {v_means, v_quats, v_scales};
+}
+
+// ---------------------------------------------------------------------------------------------
+// Spherical harmonics
+// ---------------------------------------------------------------------------------------------
+
+namespace {
+constexpr float C0 = 0.28209479177387814f, C1 = 0.4886025119029199f;
+constexpr float C2[5] = {1.0925484305920792f, -1.0925484305920792f, 0.31539156525252005f, -1.0925484305920792f,
+                         0.5462742152960396f};
+constexpr float C3[7] = {-0.5900435899266435f, 2.890611442640554f, -0.4570457994644658f, 0.3731763325901154f,
+                         -0.4570457994644658f, 1.445305721320277f, -0.5900435899266435f};
+
+// Basis values b[16] and optionally their gradients db[16][3] w.r.t. the unit direction.
+static inline void sh_basis(int degree, float x, float y, float z, float* b, float (*db)[3]) {
+  const int nb = (degree + 1) * (degree + 1);
+  b[0] = C0;
+  if (db) std::memset(db, 0, sizeof(float) * 3 * nb);
+  if (degree < 1) return;
+  b[1] = -C1 * y;
+  b[2] = C1 * z;
+  b[3] = -C1 * x;
+  if (db) {
+    db[1][1] = -C1;
+    db[2][2] = C1;
+    db[3][0] = -C1;
+  }
+  if (degree < 2) return;
+  float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+  b[4] = C2[0] * xy;
+  b[5] = C2[1] * yz;
+  b[6] = C2[2] * (2.f * zz - xx - yy);
+  b[7] = C2[3] * xz;
+  b[8] = C2[4] * (xx - yy);
+  if (db) {
+    db[4][0] = C2[0] * y, db[4][1] = C2[0] * x;
+    db[5][1] = C2[1] * z, db[5][2] = C2[1] * y;
+    db[6][0] = -2.f * C2[2] * x, db[6][1] = -2.f * C2[2] * y, db[6][2] = 4.f * C2[2] * z;
+    db[7][0] = C2[3] * z, db[7][2] = C2[3] * x;
+    db[8][0] = 2.f * C2[4] * x, db[8][1] = -2.f * C2[4] * y;
+  }
+  if (degree < 3) return;
+  b[9] = C3[0] * y * (3.f * xx - yy);
+  b[10] = C3[1] * xy * z;
+  b[11] = C3[2] * y * (4.f * zz - xx - yy);
+  b[12] = C3[3] * z * (2.f * zz - 3.f * xx - 3.f * yy);
+  b[13] = C3[4] * x * (4.f * zz - xx - yy);
+  b[14] = C3[5] * z * (xx - yy);
+  b[15] = C3[6] * x * (xx - 3.f * yy);
+  if (db) {
+    db[9][0] = 6.f * C3[0] * xy, db[9][1] = C3[0] * (3.f * xx - 3.f * yy);
+    db[10][0] = C3[1] * yz, db[10][1] = C3[1] * xz, db[10][2] = C3[1] * xy;
+    db[11][0] = -2.f * C3[2] * xy, db[11][1] = C3[2] * (4.f * zz - xx - 3.f * yy), db[11][2] = 8.f * C3[2] * yz;
+    db[12][0] = -6.f * C3[3] * xz, db[12][1] = -6.f * C3[3] * yz, db[12][2] = C3[3] * (6.f * zz - 3.f * xx - 3.f * yy);
+    db[13][0] = C3[4] * (4.f * zz - 3.f * xx - yy), db[13][1] = -2.f * C3[4] * xy, db[13][2] = 8.f * C3[4] * xz;
+    db[14][0] = 2.f * C3[5] * xz, db[14][1] = -2.f * C3[5] * yz, db[14][2] = C3[5] * (xx - yy);
+    db[15][0] = C3[6] * (3.f * xx - 3.f * yy), db[15][1] = -6.f * C3[6] * xy;
+  }
+}
+
+static inline float unit_dir(const float* m, const float* campos, float d[3]) {
+  float v[3] = {m[0] - campos[0], m[1] - campos[1], m[2] - campos[2]};
+  float n = std::max(std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]), 1e-12f);
+  for (int k = 0; k < 3; ++k) d[k] = v[k] / n;
+  return n;
+}
+}  // namespace
+
+// coeffs [N, K, 3], means [N, 3], campos [3] -> colours [N, 3] = max(SH(dir) + 0.5, 0)
+torch::Tensor sh_forward(int64_t degree, torch::Tensor coeffs, torch::Tensor means, torch::Tensor campos) {
+  const int64_t N = coeffs.size(0), KC = coeffs.size(1);
+  const int nb = (int)((degree + 1) * (degree + 1));
+  auto out = torch::empty({N, 3}, means.options());
+  const float* pc = coeffs.data_ptr<float>();
+  const float* pm = means.data_ptr<float>();
+  const float* cp = campos.data_ptr<float>();
+  float* po = out.data_ptr<float>();
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < N; ++i) {
+    float d[3], b[16];
+    unit_dir(pm + 3 * i, cp, d);
+    sh_basis((int)degree, d[0], d[1], d[2], b, nullptr);
+    const float* c = pc + i * KC * 3;
+    for (int ch = 0; ch < 3; ++ch) {
+      float acc = 0.f;
+      for (int k = 0; k < nb; ++k) acc += b[k] * c[3 * k + ch];
+      po[3 * i + ch] = std::max(acc + 0.5f, 0.f);
+    }
+  }
+  return out;
+}
+
+// -> v_coeffs [N, K, 3] (zero beyond the degree's bases), v_means [N, 3] (through the direction)
+std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, torch::Tensor means,
+                                       torch::Tensor campos, torch::Tensor v_colors) {
+  const int64_t N = coeffs.size(0), KC = coeffs.size(1);
+  const int nb = (int)((degree + 1) * (degree + 1));
+  auto v_coeffs = torch::zeros_like(coeffs);
+  auto v_means = torch::zeros_like(means);
+  const float* pc = coeffs.data_ptr<float>();
+  const float* pm = means.data_ptr<float>();
+  const float* cp = campos.data_ptr<float>();
+  const float* gv = v_colors.data_ptr<float>();
+  float* oc = v_coeffs.data_ptr<float>();
+  float* om = v_means.data_ptr<float>();
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < N; ++i) {
+    float d[3], b[16], db[16][3];
+    float n = unit_dir(pm + 3 * i, cp, d);
+    sh_basis((int)degree, d[0], d[1], d[2], b, db);
+    const float* c = pc + i * KC * 3;
+    float g[3];
+    for (int ch = 0; ch < 3; ++ch) {
+      float acc = 0.f;
+      for (int k = 0; k < nb; ++k) acc += b[k] * c[3 * k + ch];
+      g[ch] = (acc + 0.5f >= 0.f) ? gv[3 * i + ch] : 0.f;  // clamp at 0 passes only unclamped
+    }
+    float vd[3] = {0.f, 0.f, 0.f};
+    for (int k = 0; k < nb; ++k) {
+      float s = 0.f;
+      for (int ch = 0; ch < 3; ++ch) {
+        oc[i * KC * 3 + 3 * k + ch] = b[k] * g[ch];
+        s += c[3 * k + ch] * g[ch];
+      }
+      for (int a = 0; a < 3; ++a) vd[a] += s * db[k][a];
+    }
+    if (degree > 0) {
+      float dot = d[0] * vd[0] + d[1] * vd[1] + d[2] * vd[2];
+      bool guarded = n <= 1e-12f;  // the reference clamps the norm there: plain division
+      for (int a = 0; a < 3; ++a) om[3 * i + a] = guarded ? vd[a] / n : (vd[a] - d[a] * dot) / n;
+    }
+  }
+  return {v_coeffs, v_means};
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tile binning and rasterization
+// ---------------------------------------------------------------------------------------------
+
+namespace {
+
+// Visible Gaussian ids sorted by depth (stable: ties keep index order). LSD radix sort on the
+// float bits, which are monotone for the positive depths that survive the near plane.
+static std::vector<int32_t> depth_order(const float* depths, const int32_t* radii, int64_t N) {
+  std::vector<int32_t> ids;
+  ids.reserve(N);
+  for (int64_t i = 0; i < N; ++i)
+    if (radii[i] > 0) ids.push_back((int32_t)i);
+  const size_t n = ids.size();
+  std::vector<uint32_t> key(n), key2(n);
+  std::vector<int32_t> ids2(n);
+  for (size_t k = 0; k < n; ++k) std::memcpy(&key[k], &depths[ids[k]], 4);
+  for (int shift = 0; shift < 32; shift += 11) {
+    size_t count[2049] = {0};
+    for (size_t k = 0; k < n; ++k) ++count[((key[k] >> shift) & 2047u) + 1];
+    for (int b = 0; b < 2048; ++b) count[b + 1] += count[b];
+    for (size_t k = 0; k < n; ++k) {
+      size_t dst = count[(key[k] >> shift) & 2047u]++;
+      key2[dst] = key[k];
+      ids2[dst] = ids[k];
+    }
+    key.swap(key2);
+    ids.swap(ids2);
+  }
+  return ids;
+}
+
+struct Bins {
+  std::vector<int32_t> offsets;  // [n_tiles + 1]
+  std::vector<int32_t> ids;      // [n_isect] Gaussian ids, per tile in depth order
+};
+
+static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* rects, int64_t N, int tiles_x,
+                      int tiles_y) {
+  const int n_tiles = tiles_x * tiles_y;
+  std::vector<int32_t> order = depth_order(depths, radii, N);
+  const int64_t n = (int64_t)order.size();
+  const int nt = omp_get_max_threads();
+  // Each thread takes a contiguous chunk of the depth order and counts per tile; a thread's
+  // slots in a tile come after those of earlier chunks, so per-tile lists stay depth-sorted.
+  std::vector<int64_t> counts((size_t)nt * n_tiles, 0);
+  Bins bins;
+  bins.offsets.assign(n_tiles + 1, 0);
+#pragma omp parallel num_threads(nt)
+  {
+    const int t = omp_get_thread_num();
+    const int64_t lo = n * t / nt, hi = n * (t + 1) / nt;
+    int64_t* cnt = counts.data() + (size_t)t * n_tiles;
+    for (int64_t k = lo; k < hi; ++k) {
+      const int32_t* r = rects + 4 * order[k];
+      for (int ty = r[2]; ty < r[3]; ++ty)
+        for (int tx = r[0]; tx < r[1]; ++tx) ++cnt[ty * tiles_x + tx];
+    }
+#pragma omp barrier
+#pragma omp single
+    {
+      int64_t total = 0;
+      for (int tile = 0; tile < n_tiles; ++tile) {
+        bins.offsets[tile] = (int32_t)total;
+        for (int tt = 0; tt < nt; ++tt) {
+          int64_t c = counts[(size_t)tt * n_tiles + tile];
+          counts[(size_t)tt * n_tiles + tile] = total;  // becomes this thread's write cursor
+          total += c;
+        }
+      }
+      TORCH_CHECK(total < INT32_MAX, "too many tile-Gaussian intersections (", total, ")");
+      bins.offsets[n_tiles] = (int32_t)total;
+      bins.ids.resize(total);
+    }
+    for (int64_t k = lo; k < hi; ++k) {
+      const int32_t g = order[k];
+      const int32_t* r = rects + 4 * g;
+      for (int ty = r[2]; ty < r[3]; ++ty)
+        for (int tx = r[0]; tx < r[1]; ++tx) bins.ids[cnt[ty * tiles_x + tx]++] = g;
+    }
+  }
+  return bins;
+}
+
+// Per-tile copy of the Gaussians' data, structure-of-arrays, so the lane loops read contiguously.
+struct TileData {
+  std::vector<float> x, y, a, b, c, o, r, g, bl, z, rowq, rowthr;
+  void load(const int32_t* ids, int n, const float* m2, const float* con, const float* col, const float* op,
+            const float* dep) {
+    for (auto* v : {&x, &y, &a, &b, &c, &o, &r, &g, &bl, &z, &rowq, &rowthr}) v->resize(n);
+    for (int k = 0; k < n; ++k) {
+      const int i = ids[k];
+      x[k] = m2[2 * i];
+      y[k] = m2[2 * i + 1];
+      a[k] = con[3 * i];
+      b[k] = con[3 * i + 1];
+      c[k] = con[3 * i + 2];
+      o[k] = op[i];
+      r[k] = col[3 * i];
+      g[k] = col[3 * i + 1];
+      bl[k] = col[3 * i + 2];
+      z[k] = dep[i];
+      // Row cull: along a row at offset dy the largest power is -dy^2 (c - b^2/a) / 2, so the
+      // row can be skipped when o exp(that) < 1/255 for sure (margins keep this conservative).
+      rowq[k] = std::max(c[k] - b[k] * b[k] / a[k], 0.f) * (1.f - 1e-4f);
+      rowthr[k] = o[k] > ALPHA_MIN ? std::log(o[k] * 255.f) + 1e-3f : -1.f;
+    }
+  }
+  inline bool skip_row(int k, float py) const {
+    const float dy = y[k] - py;
+    return 0.5f * dy * dy * rowq[k] > rowthr[k];
+  }
+};
+
+// The one formula for a Gaussian's power at a pixel, shared by forward and backward so both
+// make the same skip decisions bit for bit.
+static inline float gauss_power(float a, float b, float c, float dx, float dy) {
+  return -0.5f * (a * dx * dx + c * dy * dy) - b * dx * dy;
+}
+
+}  // namespace
+
+// -> image [H,W,3], alpha [H,W,1], depth [H,W,1], tile offsets, tile ids, last [H*W] (number of
+// list entries up to and including each pixel's last contributor), T_final [H*W]
+std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
+                                             torch::Tensor opacities, torch::Tensor depths, torch::Tensor radii,
+                                             torch::Tensor rects, int64_t width, int64_t height,
+                                             torch::Tensor background, double alpha_max) {
+  const int64_t N = means2d.size(0);
+  const int W = (int)width, H = (int)height;
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto i32 = torch::TensorOptions().dtype(torch::kInt32);
+  auto image = torch::empty({H, W, 3}, f32);
+  auto alpha = torch::empty({H, W, 1}, f32);
+  auto depth = torch::empty({H, W, 1}, f32);
+  auto last = torch::empty({(int64_t)H * W}, i32);
+  auto tfinal = torch::empty({(int64_t)H * W}, f32);
+  Bins bins = bin_tiles(depths.data_ptr<float>(), radii.data_ptr<int32_t>(), rects.data_ptr<int32_t>(), N,
+                        tiles_x, tiles_y);
+  const float* m2 = means2d.data_ptr<float>();
+  const float* con = conics.data_ptr<float>();
+  const float* col = colors.data_ptr<float>();
+  const float* op = opacities.data_ptr<float>();
+  const float* dep = depths.data_ptr<float>();
+  const float* bgp = background.data_ptr<float>();
+  const float bg[3] = {bgp[0], bgp[1], bgp[2]};
+  const float amax = (float)alpha_max;
+  float* oimg = image.data_ptr<float>();
+  float* oa = alpha.data_ptr<float>();
+  float* od = depth.data_ptr<float>();
+  int32_t* olast = last.data_ptr<int32_t>();
+  float* oT = tfinal.data_ptr<float>();
+
+#pragma omp parallel
+  {
+    TileData td;
+#pragma omp for schedule(dynamic, 1)
+    for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
+      const int tx = tile % tiles_x, ty = tile / tiles_x;
+      const int start = bins.offsets[tile], n = bins.offsets[tile + 1] - start;
+      td.load(bins.ids.data() + start, n, m2, con, col, op, dep);
+      const int xb = tx * TILE;
+      float px[TILE];
+      for (int l = 0; l < TILE; ++l) px[l] = (float)(xb + l) + 0.5f;
+      for (int yy = ty * TILE; yy < std::min(H, (ty + 1) * TILE); ++yy) {
+        const float py = (float)yy + 0.5f;
+        float T[TILE], Cr[TILE], Cg[TILE], Cb[TILE], Cd[TILE];
+        int32_t lst[TILE];
+        int32_t alive[TILE];
+        for (int l = 0; l < TILE; ++l) {
+          T[l] = 1.f;
+          Cr[l] = Cg[l] = Cb[l] = Cd[l] = 0.f;
+          lst[l] = 0;
+          alive[l] = (xb + l < W) ? 1 : 0;
+        }
+        for (int k = 0; k < n; ++k) {
+          if (td.skip_row(k, py)) continue;
+          const float gx = td.x[k], dy = td.y[k] - py, ga = td.a[k], gb = td.b[k], gc = td.c[k], go = td.o[k];
+          const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
+          int32_t any = 0;
+#pragma omp simd reduction(| : any)
+          for (int l = 0; l < TILE; ++l) {
+            const float dx = gx - px[l];
+            const float power = gauss_power(ga, gb, gc, dx, dy);
+            const float al = std::min(amax, go * fexp(power));
+            const bool valid = alive[l] && power <= 0.f && al >= ALPHA_MIN;
+            const float testT = T[l] * (1.f - al);
+            const bool stop = valid && testT < T_MIN;
+            const bool contrib = valid && !stop;
+            const float w = contrib ? al * T[l] : 0.f;
+            Cr[l] += w * cr;
+            Cg[l] += w * cg;
+            Cb[l] += w * cbl;
+            Cd[l] += w * cz;
+            T[l] = contrib ? testT : T[l];
+            lst[l] = contrib ? k + 1 : lst[l];
+            alive[l] = stop ? 0 : alive[l];
+            any |= alive[l];
+          }
+          if (!any) break;
+        }
+        for (int l = 0; l < TILE && xb + l < W; ++l) {
+          const int64_t pix = (int64_t)yy * W + xb + l;
+          oimg[3 * pix] = Cr[l] + T[l] * bg[0];
+          oimg[3 * pix + 1] = Cg[l] + T[l] * bg[1];
+          oimg[3 * pix + 2] = Cb[l] + T[l] * bg[2];
+          const float acc = 1.f - T[l];
+          oa[pix] = acc;
+          od[pix] = acc > 0.f ? Cd[l] / acc : 0.f;
+          olast[pix] = lst[l];
+          oT[pix] = T[l];
+        }
+      }
+    }
+  }
+  auto offsets = torch::from_blob(bins.offsets.data(), {(int64_t)bins.offsets.size()}, i32).clone();
+  auto ids = torch::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, i32).clone();
+  return {image, alpha, depth, offsets, ids, last, tfinal};
+}
+
+// -> v_means2d [N,2], v_conics [N,3], v_colors [N,3], v_opacities [N], v_depths [N]
+std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
+                                              torch::Tensor opacities, torch::Tensor depths, int64_t width,
+                                              int64_t height, torch::Tensor background, double alpha_max,
+                                              torch::Tensor offsets, torch::Tensor ids, torch::Tensor last,
+                                              torch::Tensor tfinal, torch::Tensor depth_out, torch::Tensor v_image,
+                                              torch::Tensor v_alpha, torch::Tensor v_depth) {
+  const int64_t N = means2d.size(0);
+  const int W = (int)width, H = (int)height;
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+  constexpr int NG = 10;  // per-Gaussian gradient slots: mx my a b c r g b o z
+  const int nt = omp_get_max_threads();
+  std::vector<float> buf((size_t)nt * N * NG, 0.f);
+  const float* m2 = means2d.data_ptr<float>();
+  const float* con = conics.data_ptr<float>();
+  const float* col = colors.data_ptr<float>();
+  const float* op = opacities.data_ptr<float>();
+  const float* dep = depths.data_ptr<float>();
+  const float* bgp = background.data_ptr<float>();
+  const float bg[3] = {bgp[0], bgp[1], bgp[2]};
+  const float amax = (float)alpha_max;
+  const int32_t* offs = offsets.data_ptr<int32_t>();
+  const int32_t* pid = ids.data_ptr<int32_t>();
+  const int32_t* plast = last.data_ptr<int32_t>();
+  const float* pT = tfinal.data_ptr<float>();
+  const float* pdo = depth_out.data_ptr<float>();
+  const float* gimg = v_image.data_ptr<float>();
+  const float* galpha = v_alpha.data_ptr<float>();
+  const float* gdepth = v_depth.data_ptr<float>();
+
+#pragma omp parallel num_threads(nt)
+  {
+    TileData td;
+    float* mybuf = buf.data() + (size_t)omp_get_thread_num() * N * NG;
+#pragma omp for schedule(dynamic, 1)
+    for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
+      const int tx = tile % tiles_x, ty = tile / tiles_x;
+      const int start = offs[tile], n = offs[tile + 1] - start;
+      if (n == 0) continue;
+      td.load(pid + start, n, m2, con, col, op, dep);
+      const int xb = tx * TILE;
+      float px[TILE];
+      for (int l = 0; l < TILE; ++l) px[l] = (float)(xb + l) + 0.5f;
+      for (int yy = ty * TILE; yy < std::min(H, (ty + 1) * TILE); ++yy) {
+        const float py = (float)yy + 0.5f;
+        float T[TILE], Tf[TILE], gR[TILE], gG[TILE], gB[TILE], gD[TILE], gAb[TILE];
+        float Sr[TILE], Sg[TILE], Sb[TILE], Sd[TILE];
+        int32_t lst[TILE];
+        int kmax = 0;
+        for (int l = 0; l < TILE; ++l) {
+          Sr[l] = Sg[l] = Sb[l] = Sd[l] = 0.f;
+          if (xb + l >= W) {
+            lst[l] = 0;
+            T[l] = Tf[l] = 1.f;
+            gR[l] = gG[l] = gB[l] = gD[l] = gAb[l] = 0.f;
+            continue;
+          }
+          const int64_t pix = (int64_t)yy * W + xb + l;
+          lst[l] = plast[pix];
+          kmax = std::max(kmax, (int)lst[l]);
+          T[l] = Tf[l] = pT[pix];
+          gR[l] = gimg[3 * pix];
+          gG[l] = gimg[3 * pix + 1];
+          gB[l] = gimg[3 * pix + 2];
+          const float acc = 1.f - Tf[l];
+          // depth = D / A: dL/dD = g / A and an extra -g depth / A on dL/dA.
+          gD[l] = acc > 0.f ? gdepth[pix] / acc : 0.f;
+          float gA = galpha[pix] - (acc > 0.f ? gdepth[pix] * pdo[pix] / acc : 0.f);
+          // The background enters as T_final * bg: fold it into the alpha-output term.
+          gAb[l] = gA - (gR[l] * bg[0] + gG[l] * bg[1] + gB[l] * bg[2]);
+        }
+        for (int k = kmax - 1; k >= 0; --k) {
+          if (td.skip_row(k, py)) continue;
+          const float gx = td.x[k], dy = td.y[k] - py, ga = td.a[k], gb = td.b[k], gc = td.c[k], go = td.o[k];
+          const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
+          float s_mx = 0, s_my = 0, s_a = 0, s_b = 0, s_c = 0, s_r = 0, s_g = 0, s_bl = 0, s_o = 0, s_z = 0;
+#pragma omp simd reduction(+ : s_mx, s_my, s_a, s_b, s_c, s_r, s_g, s_bl, s_o, s_z)
+          for (int l = 0; l < TILE; ++l) {
+            const float dx = gx - px[l];
+            const float power = gauss_power(ga, gb, gc, dx, dy);
+            const float G = fexp(power);
+            const float al = std::min(amax, go * G);
+            const bool valid = k < lst[l] && power <= 0.f && al >= ALPHA_MIN;
+            const float om = 1.f - al;
+            const float Tb = T[l] / om;  // transmittance in front of this Gaussian
+            const float w = valid ? al * Tb : 0.f;
+            s_r += w * gR[l];
+            s_g += w * gG[l];
+            s_bl += w * gB[l];
+            s_z += w * gD[l];
+            float dLda = Tb * (gR[l] * (cr - Sr[l]) + gG[l] * (cg - Sg[l]) + gB[l] * (cbl - Sb[l]) +
+                               gD[l] * (cz - Sd[l])) +
+                         gAb[l] * Tf[l] / om;
+            dLda = (valid && go * G <= amax) ? dLda : 0.f;  // alpha clamped at alpha_max: no grad
+            Sr[l] = valid ? al * cr + om * Sr[l] : Sr[l];
+            Sg[l] = valid ? al * cg + om * Sg[l] : Sg[l];
+            Sb[l] = valid ? al * cbl + om * Sb[l] : Sb[l];
+            Sd[l] = valid ? al * cz + om * Sd[l] : Sd[l];
+            T[l] = valid ? Tb : T[l];
+            const float vpow = go * G * dLda;
+            s_o += G * dLda;
+            s_mx += -vpow * (ga * dx + gb * dy);
+            s_my += -vpow * (gc * dy + gb * dx);
+            s_a += -0.5f * vpow * dx * dx;
+            s_b += -vpow * dx * dy;
+            s_c += -0.5f * vpow * dy * dy;
+          }
+          float* dst = mybuf + (size_t)pid[start + k] * NG;
+          dst[0] += s_mx;
+          dst[1] += s_my;
+          dst[2] += s_a;
+          dst[3] += s_b;
+          dst[4] += s_c;
+          dst[5] += s_r;
+          dst[6] += s_g;
+          dst[7] += s_bl;
+          dst[8] += s_o;
+          dst[9] += s_z;
+        }
+      }
+    }
+  }
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto v_means2d = torch::empty({N, 2}, f32);
+  auto v_conics = torch::empty({N, 3}, f32);
+  auto v_colors = torch::empty({N, 3}, f32);
+  auto v_opac = torch::empty({N}, f32);
+  auto v_depths = torch::empty({N}, f32);
+  float *o2 = v_means2d.data_ptr<float>(), *oc = v_conics.data_ptr<float>(), *ocl = v_colors.data_ptr<float>();
+  float *oo = v_opac.data_ptr<float>(), *oz = v_depths.data_ptr<float>();
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < N; ++i) {
+    float s[NG] = {0};
+    for (int t = 0; t < nt; ++t) {
+      const float* b = buf.data() + ((size_t)t * N + i) * NG;
+      for (int k = 0; k < NG; ++k) s[k] += b[k];
+    }
+    o2[2 * i] = s[0];
+    o2[2 * i + 1] = s[1];
+    oc[3 * i] = s[2];
+    oc[3 * i + 1] = s[3];
+    oc[3 * i + 2] = s[4];
+    ocl[3 * i] = s[5];
+    ocl[3 * i + 1] = s[6];
+    ocl[3 * i + 2] = s[7];
+    oo[i] = s[8];
+    oz[i] = s[9];
+  }
+  return {v_means2d, v_conics, v_colors, v_opac, v_depths};
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("project_forward", &project_forward);
+  m.def("project_backward", &project_backward);
+  m.def("sh_forward", &sh_forward);
+  m.def("sh_backward", &sh_backward);
+  m.def("rasterize_forward", &rasterize_forward);
+  m.def("rasterize_backward", &rasterize_backward);
+}

@@ -14,7 +14,7 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.epilog = "examples:" + __doc__.split(":", 1)[1].split("\n\n")[1].rstrip()
+    parser.epilog = "examples:\n" + __doc__.split("\n\n")[1].rstrip()
     parser.add_argument(
         "photos", metavar="PHOTOS_DIR", type=Path, help="folder of photos, or a dataset folder"
     )

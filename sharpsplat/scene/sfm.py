@@ -168,11 +168,16 @@ def _extract(
                 ro.camera_model = camera_model
                 if cam_id >= 0 and not known_cameras:
                     ro.existing_camera_id = cam_id
+                # Known cameras: PER_IMAGE makes the reader take each image's own camera from
+                # the database (SINGLE would force the first one onto all of them).
+                mode = (
+                    pycolmap.CameraMode.PER_IMAGE if known_cameras else pycolmap.CameraMode.SINGLE
+                )
                 pycolmap.extract_features(
                     str(db_path),
                     str(image_dir),
                     image_names=chunk,
-                    camera_mode=pycolmap.CameraMode.SINGLE,
+                    camera_mode=mode,
                     reader_options=ro,
                     extraction_options=eo,
                     device=_cpu_device(),
@@ -183,6 +188,25 @@ def _extract(
                 bar.update(len(chunk))
     finally:
         bar.close()
+    # COLMAP skips images it cannot use with only a log line; make that an error.
+    names = [n for g in groups for n in g]
+    with _open_db(db_path) as db:
+        failed = []
+        for n in names:
+            try:
+                ok = db.num_keypoints_for_image(db.read_image_with_name(n).image_id) > 0
+            except Exception:
+                ok = False
+            if not ok:
+                failed.append(n)
+    if len(failed) == len(names):
+        raise RuntimeError(
+            f"feature extraction failed for all {len(names)} images in {image_dir} "
+            "(run with --verbose for COLMAP's log)"
+        )
+    if failed:
+        shown = ", ".join(failed[:5]) + (" ..." if len(failed) > 5 else "")
+        _say(f"  no features in {len(failed)} of {len(names)} images: {shown}")
 
 
 @contextlib.contextmanager

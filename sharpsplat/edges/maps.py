@@ -46,9 +46,9 @@ class EdgeParams:
             all zero instead of dividing 0 by 0.
     """
 
-    bilateral_kernel: int = 7
+    bilateral_kernel: int = 5
     sigma_color: float = 0.1
-    sigma_space: float = 2.0
+    sigma_space: float = 1.5
     bilateral_on: Literal["gray", "rgb"] = "gray"
     dilate_kernel: int = 5
     normalize: NormMode = "max"

@@ -1,0 +1,158 @@
+"""Small file helpers of the edges stage: image/mask decoding, hashing, atomic writes.
+
+Every reader raises a one-line ValueError/FileNotFoundError naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+
+# How many names an error lists before it says "and N more".
+MAX_LISTED = 10
+
+
+def list_names(names: list[str], limit: int = MAX_LISTED) -> str:
+    """'a, b, c and 7 more' for error messages."""
+    shown = ", ".join(names[:limit])
+    return shown if len(names) <= limit else f"{shown} and {len(names) - limit} more"
+
+
+def read_bytes(path: Path, what: str = "image") -> bytes:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    return path.read_bytes()
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: Path) -> str:
+    """Content hash of a file (streamed, for large weight files)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def decode_rgb(data: bytes, path: Path) -> np.ndarray:
+    """Decode image bytes to [H, W, 3] uint8 RGB (greyscale replicated, alpha dropped).
+
+    16-bit images are reduced to 8 bits. EXIF orientation is not applied (pixels must match
+    the camera model's width and height, as in COLMAP).
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+            if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+                arr = np.asarray(im, dtype=np.float32) / 257.0
+                arr = np.clip(np.rint(arr), 0, 255).astype(np.uint8)
+                return np.repeat(arr[..., None], 3, axis=2)
+            return np.array(im.convert("RGB"), dtype=np.uint8)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise ValueError(f"cannot read image {path}: {exc}") from None
+
+
+def decode_mask(data: bytes, path: Path) -> np.ndarray:
+    """Decode a mask file to [H, W] bool (True = building).
+
+    Rule: the file is converted to 8-bit luminance; if its maximum is above 1 a pixel is on when
+    >= 128 (0/255 masks, robust to JPEG noise and anti-aliased outlines), otherwise when
+    nonzero (0/1 masks saved straight from numpy). A mask with an alpha channel and constant
+    colour is read from its alpha.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+            if im.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
+                arr = np.asarray(im, dtype=np.float64)
+                peak = arr.max(initial=0.0)
+                return arr >= peak / 2.0 if peak > 1 else arr > 0
+            if im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info):
+                rgba = np.asarray(im.convert("RGBA"))
+                if np.ptp(rgba[..., :3]) == 0:  # constant colour: the alpha is the mask
+                    gray = rgba[..., 3]
+                else:
+                    gray = np.asarray(im.convert("L"))
+            else:
+                gray = np.asarray(im.convert("L"))
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise ValueError(f"cannot read mask {path}: {exc}") from None
+    if gray.size and gray.max() > 1:
+        return gray >= 128
+    return gray > 0
+
+
+def resize_mask(mask: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resize of a bool [H, W] mask to [height, width] (keeps it binary)."""
+    from PIL import Image
+
+    im = Image.fromarray(mask.astype(np.uint8) * 255)
+    return np.asarray(im.resize((width, height), Image.Resampling.NEAREST)) >= 128
+
+
+def same_aspect(w0: int, h0: int, w1: int, h1: int, tol: float = 0.01) -> bool:
+    """True when two sizes differ by a uniform scale (within `tol`, relative)."""
+    return abs((w0 / h0) / (w1 / h1) - 1.0) <= tol
+
+
+def atomic_save(dst: Path, write: Callable[[BinaryIO], object]) -> None:
+    """Call `write(file)` on a temp file beside `dst`, fsync-free rename over `dst`."""
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        os.replace(tmp, dst)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(dst: Path, text: str) -> None:
+    atomic_save(dst, lambda f: f.write(text.encode("utf-8")))
+
+
+def write_png16(dst: Path, values: np.ndarray) -> None:
+    """[H, W] float in [0, 1] -> 16-bit grayscale PNG (value * 65535, rounded), atomically."""
+    from PIL import Image
+
+    q = np.clip(np.rint(values * 65535.0), 0, 65535).astype(np.uint16)
+    im = Image.fromarray(q)  # uint16 -> mode "I;16"
+    # Level 1: edge maps are mostly zeros, so fast deflate already compresses them well.
+    atomic_save(dst, lambda f: im.save(f, format="PNG", compress_level=1))
+
+
+def read_png16(path: Path) -> np.ndarray:
+    """Inverse of `write_png16`: [H, W] float32 in [0, 1]."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        im.load()
+        arr = np.asarray(im)
+    if arr.dtype == np.uint8:  # an 8-bit file (hand-made): scale accordingly
+        return arr.astype(np.float32) / 255.0
+    return arr.astype(np.float32) / 65535.0
+
+
+def write_mask_png(dst: Path, mask: np.ndarray) -> None:
+    """[H, W] bool -> 8-bit PNG, 255 = building, atomically."""
+    from PIL import Image
+
+    im = Image.fromarray(mask.astype(np.uint8) * 255)
+    atomic_save(dst, lambda f: im.save(f, format="PNG", compress_level=1))

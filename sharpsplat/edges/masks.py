@@ -1,0 +1,246 @@
+"""Building-mask sources behind one interface: sam3, folder, scene, none.
+
+A source turns training views (and their decoded photos) into bool [H, W] building masks at
+the view's working resolution. `validate(views)` checks everything it can before the long loop
+and raises ONE error listing every problem, so a user fixes them all in one go.
+
+Mask files (folder, scene): single-channel or colour PNG/JPEG/..., 255 (or 1) = building.
+Size rule: a mask of the image's exact size is used as is; a mask with the same aspect ratio
+(within 1 %) is resized with nearest neighbour (masks made at the original resolution of a
+downscaled dataset); any other size is an error naming the image, the mask and both sizes.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sharpsplat.edges.io import (
+    decode_mask,
+    list_names,
+    read_bytes,
+    resize_mask,
+    same_aspect,
+    sha256_bytes,
+)
+from sharpsplat.scene.types import View
+
+MASK_SOURCES = ("sam3", "folder", "scene", "none")
+MASK_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+class MaskSource(ABC):
+    """Produces building masks for views.
+
+    Subclasses set `name`, and implement `key` and `masks`; sources that read files also
+    override `mask_key` (so an edited mask file invalidates the cache) and `validate`.
+    """
+
+    name: str = ""
+    #: how many images `masks` wants at once (SAM 3 batches its vision encoder).
+    batch_size: int = 1
+    #: True when `masks` is expensive and multi-threaded itself (SAM 3): the cache builder then
+    #: calls it in its own thread with torch's full thread pool.
+    heavy: bool = False
+
+    @abstractmethod
+    def key(self) -> dict[str, Any]:
+        """JSON-able settings that determine this source's output (part of the cache key)."""
+
+    def mask_key(self, view: View) -> str:
+        """Per-image identity of the mask input beyond the photo itself (e.g. a file hash)."""
+        return ""
+
+    def validate(self, views: Sequence[View]) -> None:  # noqa: B027 (optional hook)
+        """Raise one ValueError/FileNotFoundError listing every view this source cannot serve."""
+
+    @abstractmethod
+    def masks(self, images: Sequence[Any], views: Sequence[View]) -> list[np.ndarray]:
+        """Masks for a batch.
+
+        Args:
+            images: per view a torch float32 [H, W, 3] photo in [0, 1] at working resolution.
+            views: the matching views.
+        Returns:
+            per view a bool [H, W] numpy array, True = building.
+        """
+
+    def info(self, view: View) -> dict[str, Any]:
+        """Diagnostics of the last mask made for `view` (stored in the cache manifest)."""
+        return {}
+
+    def __call__(self, image: Any, view: View) -> np.ndarray:
+        """One image: float32 [H, W, 3] in [0, 1] -> bool [H, W]."""
+        return self.masks([image], [view])[0]
+
+
+class NoMasks(MaskSource):
+    """`none`: the whole image is building (all-building scenes; isolates the masks' effect)."""
+
+    name = "none"
+
+    def key(self) -> dict[str, Any]:
+        return {"source": "none"}
+
+    def masks(self, images: Sequence[Any], views: Sequence[View]) -> list[np.ndarray]:
+        return [np.ones((v.height, v.width), dtype=bool) for v in views]
+
+
+class _FileMasks(MaskSource):
+    """Masks read from one file per view; subclasses say where the file is."""
+
+    @abstractmethod
+    def path_for(self, view: View) -> Path | None:
+        """The mask file for `view`, or None when there is none."""
+
+    def mask_key(self, view: View) -> str:
+        path = self.path_for(view)
+        if path is None:
+            raise FileNotFoundError(f"no {self.name} mask for image {view.name}")
+        return sha256_bytes(read_bytes(path, "mask"))
+
+    def validate(self, views: Sequence[View]) -> None:
+        missing: list[str] = []
+        unreadable: list[str] = []
+        wrong_size: list[str] = []
+        for view in views:
+            path = self.path_for(view)
+            if path is None or not path.is_file():
+                missing.append(view.name)
+                continue
+            try:
+                mask = decode_mask(path.read_bytes(), path)
+            except (OSError, ValueError):
+                unreadable.append(str(path.name))
+                continue
+            h, w = mask.shape
+            if (w, h) != (view.width, view.height) and not same_aspect(
+                w, h, view.width, view.height
+            ):
+                wrong_size.append(
+                    f"{path.name} is {w}x{h}, image {view.name} is {view.width}x{view.height}"
+                )
+        problems = []
+        if missing:
+            problems.append(f"missing for {len(missing)} image(s): {list_names(missing)}")
+        if unreadable:
+            problems.append(f"unreadable: {list_names(unreadable)}")
+        if wrong_size:
+            problems.append(
+                "wrong size (not the image's size nor the same aspect ratio): "
+                + list_names(wrong_size, 5)
+            )
+        if problems:
+            where = self._where()
+            raise ValueError(f"{self.name} masks {where}: " + "; ".join(problems))
+
+    def _where(self) -> str:
+        return ""
+
+    def masks(self, images: Sequence[Any], views: Sequence[View]) -> list[np.ndarray]:
+        out = []
+        for view in views:
+            path = self.path_for(view)
+            if path is None:
+                raise FileNotFoundError(f"no {self.name} mask for image {view.name}")
+            mask = decode_mask(read_bytes(path, "mask"), path)
+            h, w = mask.shape
+            if (w, h) != (view.width, view.height):
+                if not same_aspect(w, h, view.width, view.height):
+                    raise ValueError(
+                        f"mask {path} is {w}x{h} but image {view.name} is "
+                        f"{view.width}x{view.height} (different aspect ratio)"
+                    )
+                mask = resize_mask(mask, view.width, view.height)
+            out.append(mask)
+        return out
+
+
+class FolderMasks(_FileMasks):
+    """`folder`: PNGs a user made with any tool, matched by image name.
+
+    For image "sub/0001.jpg" the first file found among DIR/sub/0001.<ext> and DIR/0001.<ext>
+    (ext in .png, .jpg, ...; .png first) is its mask.
+    """
+
+    name = "folder"
+
+    def __init__(self, mask_dir: Path | str) -> None:
+        self.mask_dir = Path(mask_dir)
+        if not self.mask_dir.is_dir():
+            raise FileNotFoundError(f"mask folder not found: {self.mask_dir}")
+
+    def key(self) -> dict[str, Any]:
+        # The folder's location is not part of the key: the mask file's hash is (mask_key).
+        return {"source": "folder"}
+
+    def _where(self) -> str:
+        return f"in {self.mask_dir}"
+
+    def path_for(self, view: View) -> Path | None:
+        rel = Path(view.name).with_suffix("")
+        for base in dict.fromkeys([rel, Path(rel.name)]):
+            for ext in MASK_EXTENSIONS:
+                candidate = self.mask_dir / base.parent / (base.name + ext)
+                if candidate.is_file():
+                    return candidate
+        return None
+
+
+class SceneMasks(_FileMasks):
+    """`scene`: ground-truth building masks shipped with the dataset (View.building_mask_path)."""
+
+    name = "scene"
+
+    def key(self) -> dict[str, Any]:
+        return {"source": "scene"}
+
+    def _where(self) -> str:
+        return "of the dataset (masks/<image stem>.png)"
+
+    def path_for(self, view: View) -> Path | None:
+        return None if view.building_mask_path is None else Path(view.building_mask_path)
+
+
+def make_mask_source(
+    kind: str,
+    *,
+    mask_dir: Path | str | None = None,
+    sam3_model: str = "facebook/sam3",
+    prompts: Sequence[str] | None = None,
+    score_threshold: float = 0.5,
+    mask_threshold: float = 0.5,
+    device: str = "auto",
+    dtype: str = "float32",
+    batch_size: int = 1,
+) -> MaskSource:
+    """Build a mask source by name ("sam3", "folder", "scene", "none").
+
+    SAM 3 is loaded lazily, on the first image that needs a mask, so an up-to-date cache never
+    loads the model.
+    """
+    if kind == "none":
+        return NoMasks()
+    if kind == "scene":
+        return SceneMasks()
+    if kind == "folder":
+        if mask_dir is None:
+            raise ValueError("--masks folder needs --mask-dir DIR")
+        return FolderMasks(mask_dir)
+    if kind == "sam3":
+        from sharpsplat.edges.sam3 import DEFAULT_PROMPTS, Sam3Masks
+
+        return Sam3Masks(
+            sam3_model,
+            prompts=DEFAULT_PROMPTS if prompts is None else prompts,
+            score_threshold=score_threshold,
+            mask_threshold=mask_threshold,
+            device=device,
+            dtype=dtype,
+            batch_size=batch_size,
+        )
+    raise ValueError(f"unknown mask source {kind!r}; choose one of {', '.join(MASK_SOURCES)}")

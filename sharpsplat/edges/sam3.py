@@ -1,0 +1,389 @@
+"""SAM 3 text-prompted building masks through Hugging Face transformers' `Sam3Model`.
+
+No `Sam3Processor` (it needs torchvision): the image is resized and normalised here as the
+model's preprocessor_config.json says (SAM 3: 1008 x 1008, bilinear, mean = std = 0.5), and
+prompts go through the tokenizer saved with the model (a CLIP BPE tokenizer).
+
+Per image: the vision encoder runs once; its features are shared (broadcast, not copied) by
+all prompts, which go through the DETR encoder/decoder and mask head as one batch. Prompt
+embeddings are computed once per run. A query counts when sigmoid(logit) * sigmoid(presence)
+> score_threshold; the mask is the union over prompts and kept queries of mask prob >
+mask_threshold.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sharpsplat.edges.io import list_names, sha256_file
+from sharpsplat.edges.masks import MaskSource
+from sharpsplat.scene.types import View
+
+# The paper's five prompts.
+DEFAULT_PROMPTS: tuple[str, ...] = (
+    "building",
+    "concrete structure",
+    "modern architecture",
+    "white building facade",
+    "roof",
+)
+DEFAULT_MODEL = "facebook/sam3"
+
+_WEIGHT_PATTERNS = ("*.safetensors", "pytorch_model*.bin")
+_TOKENIZER_FILES = ("tokenizer.json", "vocab.json")
+# PIL resample codes used in preprocessor configs -> torch interpolate modes.
+_RESAMPLE = {0: "nearest", 2: "bilinear", 3: "bicubic"}
+
+
+def _access_help(model: str) -> str:
+    return (
+        f"{model} is a gated model: request access at https://huggingface.co/{model}, then run "
+        "`huggingface-cli login` (or set HF_TOKEN); or copy the model folder (config.json, "
+        "model.safetensors, tokenizer files, preprocessor_config.json) from a machine that has "
+        "it and pass --sam3-model /path/to/folder"
+    )
+
+
+def _looks_like_path(model: str) -> bool:
+    return (
+        model.startswith(("/", "./", "../", "~", "."))
+        or "\\" in model
+        or model.count("/") > 1
+        or Path(model).expanduser().exists()
+    )
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def resolve_model_folder(model: str) -> Path:
+    """A local folder holding the SAM 3 files: `model` itself or a Hub download/cache hit.
+
+    Raises:
+        FileNotFoundError: a path that does not exist.
+        RuntimeError: the Hub id cannot be fetched (gated, offline, unknown); the message says
+            how to get access or how to point at a local copy.
+    """
+    if _looks_like_path(model):
+        folder = Path(model).expanduser()
+        if not folder.is_dir():
+            raise FileNotFoundError(f"SAM 3 model folder not found: {folder}")
+        return folder
+    from huggingface_hub import snapshot_download
+
+    try:
+        local = snapshot_download(
+            model,
+            allow_patterns=["*.json", "*.txt", "*.safetensors", "*.model"],
+        )
+    except Exception as exc:  # gated, offline, unknown repo: all end in the same advice
+        raise RuntimeError(
+            f"cannot load SAM 3 weights {model!r} ({type(exc).__name__}: {_first_line(exc)}). "
+            + _access_help(model)
+        ) from None
+    return Path(local)
+
+
+def _check_folder(folder: Path) -> None:
+    missing = []
+    if not (folder / "config.json").is_file():
+        missing.append("config.json")
+    if not any(any(folder.glob(p)) for p in _WEIGHT_PATTERNS):
+        missing.append("model.safetensors")
+    if not any((folder / f).is_file() for f in _TOKENIZER_FILES):
+        missing.append("tokenizer.json (or vocab.json + merges.txt)")
+    if missing:
+        raise FileNotFoundError(
+            f"SAM 3 model folder {folder} lacks {list_names(missing)}; "
+            "it must hold a transformers Sam3Model checkpoint and its tokenizer"
+        )
+
+
+def folder_identity(folder: Path) -> dict[str, Any]:
+    """Content identity of a local model folder without hashing gigabytes of weights.
+
+    config.json, preprocessor and tokenizer files are hashed; weight files contribute their
+    names and sizes (a re-trained checkpoint of the same architecture and size would collide:
+    pass a new folder name and `--force` in that rare case).
+    """
+    ident: dict[str, Any] = {}
+    for name in ("config.json", "preprocessor_config.json", "tokenizer.json", "vocab.json"):
+        if (folder / name).is_file():
+            ident[name] = sha256_file(folder / name)[:16]
+    weights = sorted(p for pat in _WEIGHT_PATTERNS for p in folder.glob(pat))
+    ident["weights"] = [[p.name, p.stat().st_size] for p in weights]
+    return ident
+
+
+@dataclass
+class Preprocess:
+    """How the model wants its pixels: resize to (height, width), then (x * rescale - mean) / std
+    with x in 0..255 (we hold x / 255, so the factor applied is rescale * 255)."""
+
+    height: int
+    width: int
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+    rescale: float
+    mode: str
+
+    @classmethod
+    def from_folder(cls, folder: Path, default_size: int) -> Preprocess:
+        cfg: dict[str, Any] = {}
+        path = folder / "preprocessor_config.json"
+        if path.is_file():
+            try:
+                cfg = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise ValueError(f"cannot read {path}: {exc}") from None
+        size = cfg.get("size") or {}
+        if isinstance(size, int):
+            h = w = size
+        else:
+            h = int(size.get("height", size.get("shortest_edge", default_size)))
+            w = int(size.get("width", size.get("shortest_edge", default_size)))
+        mean = tuple(float(v) for v in cfg.get("image_mean", (0.5, 0.5, 0.5)))
+        std = tuple(float(v) for v in cfg.get("image_std", (0.5, 0.5, 0.5)))
+        rescale = (
+            float(cfg.get("rescale_factor", 1.0 / 255.0)) if cfg.get("do_rescale", True) else 1.0
+        )
+        mode = _RESAMPLE.get(int(cfg.get("resample", 2)), "bilinear")
+        return cls(h, w, mean, std, rescale, mode)  # type: ignore[arg-type]
+
+    def __call__(self, images: Sequence[Any], device: Any, dtype: Any) -> Any:
+        """[H, W, 3] float tensors in [0, 1] (sizes may differ) -> [B, 3, h, w] model input."""
+        import torch
+        import torch.nn.functional as F
+
+        batch = []
+        for img in images:
+            x = img.permute(2, 0, 1)[None].to(device=device, dtype=torch.float32)
+            # antialias=True matches the torchvision resize that Sam3ImageProcessor uses.
+            x = F.interpolate(
+                x,
+                size=(self.height, self.width),
+                mode=self.mode,
+                align_corners=False if self.mode != "nearest" else None,
+                antialias=self.mode in ("bilinear", "bicubic"),
+            )
+            batch.append(x)
+        x = torch.cat(batch) * (self.rescale * 255.0)
+        mean = torch.tensor(self.mean, device=device).view(1, 3, 1, 1)
+        std = torch.tensor(self.std, device=device).view(1, 3, 1, 1)
+        return ((x - mean) / std).to(dtype)
+
+
+class Sam3Masks(MaskSource):
+    """`sam3`: union of SAM 3 instance masks over text prompts.
+
+    Args:
+        model: local folder or Hub id of a transformers Sam3Model checkpoint.
+        prompts: text prompts (default: the paper's five).
+        score_threshold: keep a query when sigmoid(logit) * sigmoid(presence) exceeds this.
+        mask_threshold: a kept query's pixel is building when its mask probability exceeds it.
+        device: "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
+        dtype: "float32" (default), "bfloat16" or "float16" (CUDA).
+        batch_size: images per vision-encoder batch.
+    """
+
+    name = "sam3"
+    heavy = True
+
+    def __init__(
+        self,
+        model: str = DEFAULT_MODEL,
+        *,
+        prompts: Sequence[str] = DEFAULT_PROMPTS,
+        score_threshold: float = 0.5,
+        mask_threshold: float = 0.5,
+        device: str = "auto",
+        dtype: str = "float32",
+        batch_size: int = 1,
+    ) -> None:
+        cleaned = [" ".join(p.split()) for p in prompts]
+        if not cleaned:
+            raise ValueError(
+                "no SAM 3 prompts given: pass at least one --prompt TEXT "
+                f"(default: {', '.join(DEFAULT_PROMPTS)})"
+            )
+        if any(not p for p in cleaned):
+            raise ValueError("empty SAM 3 prompt: every --prompt needs some text")
+        self.prompts = list(dict.fromkeys(cleaned))  # drop duplicates, keep order
+        for name, t in (("score_threshold", score_threshold), ("mask_threshold", mask_threshold)):
+            if not 0.0 < t < 1.0:
+                raise ValueError(f"{name} must be in (0, 1), got {t}")
+        if dtype not in ("float32", "bfloat16", "float16"):
+            raise ValueError(f"dtype must be float32, bfloat16 or float16, got {dtype!r}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.model_id = str(model)
+        self.score_threshold = float(score_threshold)
+        self.mask_threshold = float(mask_threshold)
+        self.device_name = device
+        self.dtype_name = dtype
+        self.batch_size = int(batch_size)
+        self._loaded: dict[str, Any] | None = None
+        self._text: tuple[Any, Any] | None = None
+        self.stats: dict[str, dict[str, Any]] = {}
+
+    # ---- identity -------------------------------------------------------------------------
+    def key(self) -> dict[str, Any]:
+        if _looks_like_path(self.model_id):
+            folder = Path(self.model_id).expanduser()
+            if not folder.is_dir():
+                raise FileNotFoundError(f"SAM 3 model folder not found: {folder}")
+            model: Any = folder_identity(folder)
+        else:
+            model = self.model_id  # a Hub id: its name (the revision is not known offline)
+        return {
+            "source": "sam3",
+            "model": model,
+            "prompts": self.prompts,
+            "score_threshold": self.score_threshold,
+            "mask_threshold": self.mask_threshold,
+            "dtype": self.dtype_name,
+        }
+
+    def validate(self, views: Sequence[View]) -> None:
+        if _looks_like_path(self.model_id):
+            folder = Path(self.model_id).expanduser()
+            if not folder.is_dir():
+                raise FileNotFoundError(f"SAM 3 model folder not found: {folder}")
+            _check_folder(folder)
+
+    # ---- loading --------------------------------------------------------------------------
+    def load(self) -> dict[str, Any]:
+        """Load model, tokenizer and preprocessing (once). Errors are one line with advice."""
+        if self._loaded is not None:
+            return self._loaded
+        import torch
+
+        folder = resolve_model_folder(self.model_id)
+        _check_folder(folder)
+        device = self.device_name
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise RuntimeError("--device cuda requested but no CUDA GPU is available")
+        dtype = getattr(torch, self.dtype_name)
+        if dtype is not torch.float32 and device == "cpu":
+            raise ValueError(f"--sam3-dtype {self.dtype_name} needs CUDA; use float32 on CPU")
+        from transformers import AutoTokenizer, Sam3Model
+
+        try:
+            model = Sam3Model.from_pretrained(str(folder), dtype=dtype)
+        except Exception as exc:
+            raise RuntimeError(
+                f"cannot load SAM 3 weights from {folder} ({type(exc).__name__}: "
+                f"{_first_line(exc)})"
+            ) from None
+        try:
+            tokenizer = AutoTokenizer.from_pretrained(str(folder))
+        except Exception as exc:
+            raise RuntimeError(
+                f"cannot load the SAM 3 tokenizer from {folder} ({_first_line(exc)})"
+            ) from None
+        model = model.to(device).eval()
+        cfg = model.config
+        pre = Preprocess.from_folder(folder, int(cfg.vision_config.backbone_config.image_size))
+        max_len = int(getattr(cfg.text_config, "max_position_embeddings", 32))
+        self._loaded = {
+            "model": model,
+            "tokenizer": tokenizer,
+            "pre": pre,
+            "device": torch.device(device),
+            "dtype": dtype,
+            "max_len": max_len,
+            "folder": folder,
+        }
+        return self._loaded
+
+    def _text_embeds(self) -> tuple[Any, Any]:
+        """Prompt features [P, L, D] and attention mask [P, L], computed once per run."""
+        if self._text is None:
+            import torch
+
+            m = self.load()
+            tok = m["tokenizer"](
+                self.prompts,
+                padding="max_length",
+                max_length=m["max_len"],
+                truncation=True,
+                return_tensors="pt",
+            )
+            ids = tok["input_ids"].to(m["device"])
+            att = tok["attention_mask"].to(m["device"])
+            with torch.inference_mode():
+                feats = m["model"].get_text_features(input_ids=ids, attention_mask=att)
+            self._text = (feats.pooler_output, att)
+        return self._text
+
+    # ---- inference ------------------------------------------------------------------------
+    def masks(self, images: Sequence[Any], views: Sequence[View]) -> list[np.ndarray]:
+        import torch
+        import torch.nn.functional as F
+        from transformers.modeling_outputs import BaseModelOutputWithPooling
+        from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
+
+        m = self.load()
+        model, device = m["model"], m["device"]
+        text, att = self._text_embeds()
+        n_prompts = text.shape[0]
+        mask_logit = math.log(self.mask_threshold / (1.0 - self.mask_threshold))
+        out: list[np.ndarray] = []
+        with torch.inference_mode():
+            pixels = m["pre"](images, device, m["dtype"])
+            vision = model.get_vision_features(pixel_values=pixels)
+            for b, (img, view) in enumerate(zip(images, views, strict=True)):
+                # Image b's features, broadcast to the P prompts (expand: no copy).
+                def pick(t: torch.Tensor, b: int = b) -> torch.Tensor:
+                    return t[b : b + 1].expand(n_prompts, *t.shape[1:])
+
+                shared = Sam3VisionEncoderOutput(
+                    last_hidden_state=pick(vision.last_hidden_state),
+                    fpn_hidden_states=tuple(pick(t) for t in vision.fpn_hidden_states),
+                    fpn_position_encoding=tuple(pick(t) for t in vision.fpn_position_encoding),
+                )
+                res = model(
+                    vision_embeds=shared,
+                    text_embeds=BaseModelOutputWithPooling(pooler_output=text),
+                    attention_mask=att,
+                )
+                scores = res.pred_logits.float().sigmoid()  # [P, Q]
+                if res.presence_logits is not None:
+                    scores = scores * res.presence_logits.float().sigmoid()  # [P, 1] broadcast
+                keep = scores > self.score_threshold  # [P, Q]
+                h, w = int(img.shape[0]), int(img.shape[1])
+                self.stats[view.name] = {
+                    "kept_per_prompt": dict(zip(self.prompts, keep.sum(1).tolist(), strict=True)),
+                    "best_score": float(scores.max()) if scores.numel() else 0.0,
+                }
+                if not bool(keep.any()):
+                    out.append(np.zeros((h, w), dtype=bool))
+                    continue
+                logits = res.pred_masks.float()[keep]  # [K, h', w']
+                # Union before upsampling: max of logits over kept queries, one resize, one
+                # threshold (equal to the per-query union except where two queries' upsampled
+                # boundaries interleave within one low-res pixel).
+                union = logits.amax(dim=0)[None, None]
+                union = F.interpolate(union, size=(h, w), mode="bilinear", align_corners=False)
+                out.append((union[0, 0] > mask_logit).cpu().numpy())
+        return out
+
+    def info(self, view: View) -> dict[str, Any]:
+        return self.stats.get(view.name, {})
+
+
+def _env_model() -> str | None:
+    """SHARPSPLAT_SAM3_MODEL: where tests and benchmarks find real weights, when set."""
+    return os.environ.get("SHARPSPLAT_SAM3_MODEL") or None

@@ -138,6 +138,47 @@ def _pick_points(vr, rng: np.random.Generator, count: int, max_dist: float) -> n
     return rng.choice(len(w), size=k, replace=False, p=w / w.sum())
 
 
+_JOB: dict | None = None  # the render job, inherited by forked workers
+
+
+def _resolve_workers(workers: int | None, n_views: int) -> int:
+    import multiprocessing as mp
+
+    if workers is None:
+        workers = min(os.cpu_count() or 1, 8)
+    if "fork" not in mp.get_all_start_methods():
+        workers = 1  # no fork (Windows): render in this process
+    return max(1, min(int(workers), n_views))
+
+
+def _progress(it, total: int, show: bool):
+    if not show:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, total=total, desc="town: rendering", unit="view")
+
+
+def _render_one(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render view i of the current job, write its image and mask; return its depth buffer
+    ([H, W] min z over the pixel's samples) and the picked SfM-like points (xyz [k, 3], rgb)."""
+    from sharpsplat.scene import town_render
+
+    job = _JOB
+    assert job is not None
+    p = job["params"]
+    vr = town_render.render_view(
+        job["town"], job["tables"], job["smap"], job["plan"][i]["viewmat"], job["K"], p.width,
+        p.height, p.samples, job["cam"],
+    )  # fmt: skip
+    name = job["names"][i]
+    _save_png(job["dir"] / "images" / name, _to_u8(vr.image))
+    mask = np.where(vr.building_frac > 0.5, 255, 0).astype(np.uint8)
+    _save_png(job["dir"] / "masks" / name, mask)
+    pk = _pick_points(vr, np.random.default_rng([p.seed, 3, i]), p.points_per_view, job["max_dist"])
+    return vr.zmin, vr.centre_p.reshape(-1, 3)[pk], vr.image.reshape(-1, 3)[pk]
+
+
 def generate_town(
     out_dir: str | os.PathLike,
     *,
@@ -151,6 +192,7 @@ def generate_town(
     samples: int = 3,
     overwrite: bool = False,
     progress: bool = False,
+    workers: int | None = None,
 ) -> Path:
     """Generate the procedural UAV town as a COLMAP dataset in ``out_dir``.
 
@@ -166,7 +208,9 @@ def generate_town(
         num_buildings, num_trees, num_cars: object counts.
         samples: supersampling, ``samples x samples`` rays per pixel (>= 1).
         overwrite: replace an existing ``out_dir``.
-        progress: show a tqdm progress bar.
+        progress: show a tqdm progress bar and a summary line.
+        workers: processes rendering views in parallel (None: one per CPU core, at most 8;
+            1: in this process). The output does not depend on it.
 
     Returns:
         The dataset folder.
@@ -180,6 +224,7 @@ def generate_town(
         num_buildings=int(num_buildings), num_trees=int(num_trees), num_cars=int(num_cars),
         samples=int(samples),
     )  # fmt: skip
+    # (workers is not a parameter of the town: it never changes the output.)
     if params.width < 8 or params.height < 8:
         raise ValueError(f"town: image size {params.width}x{params.height} is too small (min 8x8)")
     if params.samples < 1:
@@ -204,38 +249,38 @@ def generate_town(
     rng = np.random.default_rng([params.seed, 1])
     plan = flight_plan(params.num_views, town.half_size, rng)
     K = intrinsics(params.width, params.height, params.hfov_deg)
+    cam = town_render.camera_dirs(
+        K, params.width, params.height, params.samples, np.random.default_rng([params.seed, 2])
+    )
 
-    renders, names = [], []
-    iterator = range(len(plan))
-    if progress:
-        from tqdm import tqdm
+    names = [f"{i:04d}.png" for i in range(len(plan))]
+    global _JOB
+    _JOB = {
+        "town": town, "tables": tables, "smap": smap, "plan": plan, "K": K, "cam": cam,
+        "params": params, "dir": tmp, "names": names, "max_dist": town.half_size * 1.6,
+    }  # fmt: skip
+    workers = _resolve_workers(workers, len(plan))
+    try:
+        if workers > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
 
-        iterator = tqdm(iterator, desc="town: rendering", unit="view")
-    max_dist = town.half_size * 1.6
-    picks = []
-    for i in iterator:
-        vr = town_render.render_view(
-            town, tables, smap, plan[i]["viewmat"], K, params.width, params.height,
-            params.samples, np.random.default_rng([params.seed, 2, i]),
-        )  # fmt: skip
-        name = f"{i:04d}.png"
-        _save_png(tmp / "images" / name, _to_u8(vr.image))
-        mask = np.where(vr.building_frac > 0.5, 255, 0).astype(np.uint8)
-        _save_png(tmp / "masks" / name, mask)
-        prng = np.random.default_rng([params.seed, 3, i])
-        picks.append(_pick_points(vr, prng, params.points_per_view, max_dist))
-        # Keep only what the point cloud needs (memory: a few MB per view).
-        renders.append((vr.zmin, vr.centre_p, vr.image))
-        names.append(name)
+            # fork: workers inherit the town (no pickling); each view is seeded by its index,
+            # so the output does not depend on the number of workers.
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as ex:
+                results = list(
+                    _progress(ex.map(_render_one, range(len(plan))), len(plan), progress)
+                )
+        else:
+            results = list(_progress(map(_render_one, range(len(plan))), len(plan), progress))
+    finally:
+        _JOB = None
     t_render = time.perf_counter() - t0
 
     # --- sparse points: exact 3D of the picked pixels, tracks by visibility in every view.
-    xyz_l, rgb_l = [], []
-    for (_, cp, img), pk in zip(renders, picks, strict=True):
-        xyz_l.append(cp.reshape(-1, 3)[pk])
-        rgb_l.append(img.reshape(-1, 3)[pk])
-    xyz = np.concatenate(xyz_l).astype(np.float64) if xyz_l else np.zeros((0, 3))
-    rgb = np.concatenate(rgb_l) if rgb_l else np.zeros((0, 3))
+    zbufs = [r[0] for r in results]
+    xyz = np.concatenate([r[1] for r in results]).astype(np.float64)
+    rgb = np.concatenate([r[2] for r in results])
     W, H = params.width, params.height
     obs_uv = np.zeros((len(plan), len(xyz), 2))
     seen = np.zeros((len(plan), len(xyz)), bool)
@@ -249,7 +294,7 @@ def generate_town(
         inside = (z > 0.1) & (u >= 0.5) & (u < W - 0.5) & (v >= 0.5) & (v < H - 0.5)
         ui = np.clip(u.astype(np.int64), 0, W - 1)
         vi = np.clip(v.astype(np.int64), 0, H - 1)
-        zb = renders[j][0][vi, ui]
+        zb = zbufs[j][vi, ui]
         # Visible: nothing in that pixel is clearly nearer than the point (2% + 5 cm slack).
         vis = inside & (z <= zb * 1.02 + 0.05)
         seen[j], obs_uv[j] = vis, np.stack([u, v], 1)

@@ -11,7 +11,7 @@ the whole layout.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -303,6 +303,14 @@ def _pick(rng: np.random.Generator, table: np.ndarray) -> tuple[float, float, fl
     return tuple(float(x) for x in np.clip(v, 0, 1))
 
 
+def _door_face(cx: float, cy: float, yaw: float) -> int:
+    """The wall (0..3 = +x, -x, +y, -y local) facing the nearest road (x = 0 or y = 0)."""
+    to_road = np.array([-np.sign(cx), 0.0]) if abs(cx) < abs(cy) else np.array([0.0, -np.sign(cy)])
+    c, s = np.cos(yaw), np.sin(yaw)
+    normals = np.array([[c, s], [-c, -s], [-s, c], [s, -c]])
+    return int(np.argmax(normals @ to_road))
+
+
 def _make_building(rng: np.random.Generator, index: int, kind: str, cx, cy, yaw) -> Building:
     floor_h = 3.0
     if kind == "house":
@@ -339,10 +347,7 @@ def _make_building(rng: np.random.Generator, index: int, kind: str, cx, cy, yaw)
     else:
         glass = tuple(rng.uniform([0.10, 0.13, 0.17], [0.20, 0.24, 0.30]))
     # Door on the wall facing the nearest road (roads along x = 0 and y = 0).
-    to_road = np.array([-np.sign(cx), 0.0]) if abs(cx) < abs(cy) else np.array([0.0, -np.sign(cy)])
-    c, s = np.cos(yaw), np.sin(yaw)
-    normals = np.array([[c, s], [-c, -s], [-s, c], [s, -c]])
-    door_face = int(np.argmax(normals @ to_road))
+    door_face = _door_face(cx, cy, yaw)
     return Building(
         index=index, kind=kind, cx=float(cx), cy=float(cy), yaw=float(yaw), w=float(w),
         d=float(d), height=float(height), floors=floors, floor_h=floor_h, roof=roof,
@@ -359,7 +364,7 @@ def build_town(
     num_buildings: int = 10,
     num_trees: int = 26,
     num_cars: int = 10,
-    half_size: float = 32.0,
+    half_size: float = 34.0,
 ) -> Town:
     """Lay out a town deterministically from ``seed``.
 
@@ -381,30 +386,54 @@ def build_town(
     occ.add_rect(0, 0, 0, big, SIDEWALK_OUT + 0.5)
     occ.add_rect(0, 0, 0, SIDEWALK_OUT + 0.5, big)
 
-    kinds = ["house", "block", "house", "tower", "hall", "house", "block", "house"]
+    # Big buildings first (they need the room), then houses; a kind that finds no room after
+    # many tries degrades to a smaller one, and the town stops growing when even a house fails.
+    first = ["tower", "hall", "block", "block"]
+    plan = [first[i] if i < len(first) else ("block" if i % 6 == 5 else "house")
+            for i in range(num_buildings)]  # fmt: skip
+    smaller = {"tower": "block", "hall": "block", "block": "house", "house": None}
     buildings: list[Building] = []
-    attempts = 0
-    while len(buildings) < num_buildings and attempts < 400 * max(1, num_buildings):
-        attempts += 1
-        kind = (
-            kinds[len(buildings) % len(kinds)] if attempts < 60 * (len(buildings) + 1) else "house"
-        )
-        quad = len(buildings) % 4 if attempts % 3 else int(rng.integers(4))
-        sx, sy = (1 if quad in (0, 3) else -1), (1 if quad in (0, 1) else -1)
-        cx = sx * rng.uniform(SIDEWALK_OUT + 4, half_size - 3)
-        cy = sy * rng.uniform(SIDEWALK_OUT + 4, half_size - 3)
-        base = 0.0 if rng.random() < 0.5 else np.pi / 2
-        yaw = base + (0.0 if rng.random() < 0.45 else rng.uniform(-0.6, 0.6))
-        b = _make_building(rng, len(buildings), kind, cx, cy, yaw)
-        hw, hd = b.w / 2 + b.overhang, b.d / 2 + b.overhang
-        corners = _rect_corners_xy(cx, cy, yaw, hw, hd)
-        if np.abs(corners).max() > half_size + 2:
-            continue
-        # 1.5 m clearance between buildings and from the sidewalks.
-        if not occ.rect_free(cx, cy, yaw, hw + 1.5, hd + 1.5):
-            continue
-        occ.add_rect(cx, cy, yaw, hw, hd)
-        buildings.append(b)
+    quad0 = int(rng.integers(4))
+    for n, want in enumerate(plan):
+        kind, placed = want, None
+        while kind is not None and placed is None:
+            for attempt in range(200):
+                quad = (quad0 + n + attempt // 50) % 4  # spread over all four quadrants
+                sx, sy = (1 if quad in (0, 3) else -1), (1 if quad in (0, 1) else -1)
+                b = _make_building(rng, len(buildings), kind, sx * 20.0, sy * 20.0, 0.0)
+                ex, ey = b.w / 2 + b.overhang, b.d / 2 + b.overhang
+                if kind != "house" or rng.random() < 0.6:
+                    # Street front: aligned with a road, set back a little behind the sidewalk;
+                    # big buildings always (they would block a quadrant's middle otherwise).
+                    turn = bool(rng.random() < 0.5)
+                    yaw = (np.pi / 2 if turn else 0.0) + rng.normal(0, 0.03)
+                    wx, wy = (ey, ex) if turn else (ex, ey)  # world-axis half extents
+                    back = SIDEWALK_OUT + 2.0 + rng.uniform(0, 1.0 if kind != "house" else 3.0)
+                    if rng.random() < 0.5:  # fronting the road along x
+                        cy = sy * (back + wy)
+                        cx = sx * rng.uniform(SIDEWALK_OUT + 2 + wx, half_size + 2 - wx)
+                    else:
+                        cx = sx * (back + wx)
+                        cy = sy * rng.uniform(SIDEWALK_OUT + 2 + wy, half_size + 2 - wy)
+                else:  # free placement, any rotation
+                    cx = sx * rng.uniform(SIDEWALK_OUT + 4, half_size - 3)
+                    cy = sy * rng.uniform(SIDEWALK_OUT + 4, half_size - 3)
+                    yaw = rng.uniform(0, np.pi)
+                b = replace(b, cx=float(cx), cy=float(cy), yaw=float(yaw),
+                            door_face=_door_face(cx, cy, yaw))  # fmt: skip
+                hw, hd = b.w / 2 + b.overhang, b.d / 2 + b.overhang
+                if np.abs(_rect_corners_xy(cx, cy, yaw, hw, hd)).max() > half_size + 2:
+                    continue
+                # 1.2 m clearance between buildings and from the sidewalks.
+                if occ.rect_free(cx, cy, yaw, hw + 1.2, hd + 1.2):
+                    occ.add_rect(cx, cy, yaw, hw, hd)
+                    placed = b
+                    break
+            else:
+                kind = smaller[kind]
+        if placed is None:
+            break
+        buildings.append(placed)
 
     solids: list[Solid] = []
     for b in buildings:

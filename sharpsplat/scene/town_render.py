@@ -76,6 +76,12 @@ def fbm2(x: np.ndarray, y: np.ndarray, seed: int, octaves: int = 3) -> np.ndarra
 
 
 # --------------------------------------------------------------------------- ray casting
+def _dot3(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """a [..., 3] . v [3] -> [...]; written out because BLAS matvec on [M, 3] is slow and
+    spawns threads for no gain."""
+    return a[..., 0] * v[0] + a[..., 1] * v[1] + a[..., 2] * v[2]
+
+
 @dataclass
 class RayGrid:
     """Rays on an [Hs, Ws] sample grid.
@@ -91,19 +97,29 @@ class RayGrid:
     project: object
 
 
-def pinhole_rays(
-    viewmat: np.ndarray, K: np.ndarray, width: int, height: int, s: int, rng: np.random.Generator
-) -> RayGrid:
-    """Stratified jittered rays: sample (r, c) of the [H*s, W*s] grid sits at pixel coordinates
-    ((c + jx) / s, (r + jy) / s), jx, jy ~ U[0, 1), with pixel centres at (i + 0.5) (COLMAP)."""
-    R, t = viewmat[:3, :3], viewmat[:3, 3]
-    center = -R.T @ t
+def camera_dirs(
+    K: np.ndarray, width: int, height: int, s: int, rng: np.random.Generator
+) -> np.ndarray:
+    """[H*s, W*s, 3] float32 camera-space ray directions (z = 1), stratified and jittered:
+    sample (r, c) sits at pixel coordinates ((c + jx) / s, (r + jy) / s), jx, jy ~ U[0, 1),
+    pixel centres at (i + 0.5) as in COLMAP. Computed once and shared by all views."""
     hs, ws = height * s, width * s
     jit = rng.random((2, hs, ws), dtype=np.float32)
     xs = (np.arange(ws, dtype=np.float32)[None, :] + jit[0]) / s
     ys = (np.arange(hs, dtype=np.float32)[:, None] + jit[1]) / s
-    cam = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1)
-    dirs = (cam.reshape(-1, 3) @ R.astype(np.float32)).reshape(hs, ws, 3)  # R^T applied per row
+    return np.stack(
+        [(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1
+    ).astype(np.float32)
+
+
+def pinhole_rays(viewmat: np.ndarray, K: np.ndarray, cam: np.ndarray, s: int) -> RayGrid:
+    """World rays of a pinhole view from camera-space directions ``cam`` ([Hs, Ws, 3])."""
+    R, t = viewmat[:3, :3], viewmat[:3, 3]
+    center = -R.T @ t
+    hs, ws = cam.shape[:2]
+    Rf = R.astype(np.float32)
+    # world dir = R^T cam, written out (numpy's matmul with a 3-wide inner dim is slow here).
+    dirs = cam[..., 0:1] * Rf[0] + cam[..., 1:2] * Rf[1] + cam[..., 2:3] * Rf[2]
 
     def project(pts: np.ndarray):
         pc = pts @ R.T + t
@@ -120,8 +136,8 @@ def _intersect_convex(o: np.ndarray, d: np.ndarray, planes: np.ndarray):
     """Ray / convex polyhedron. o: [3] or [h, w, 3], d: [h, w, 3], planes: [P, 4] (n.x <= c).
     Returns t_enter [h, w] (inf on miss) and the entry face index [h, w]."""
     n, c = planes[:, :3].astype(np.float32), planes[:, 3].astype(np.float32)
-    denom = d @ n.T
-    num = c - o @ n.T
+    denom = np.stack([_dot3(d, nk) for nk in n], -1)
+    num = c - (o @ n.T if o.ndim == 1 else np.stack([_dot3(o, nk) for nk in n], -1))
     with np.errstate(divide="ignore", invalid="ignore"):
         tt = num / denom
     t_in_all = np.where(denom < 0, tt, -np.inf)
@@ -209,25 +225,17 @@ class ShadowMap:
     depth: np.ndarray
 
     def visibility(self, p: np.ndarray, n_dot_l: np.ndarray) -> np.ndarray:
-        """[M] sun visibility in [0, 1] for points p [M, 3] (2x2 percentage-closer filter)."""
-        cf = (p @ self.e1 - self.a0) / self.texel - 0.5
-        rf = (p @ self.e2 - self.b0) / self.texel - 0.5
-        c0, r0 = np.floor(cf).astype(np.int64), np.floor(rf).astype(np.int64)
-        fc, fr = (cf - c0).astype(np.float32), (rf - r0).astype(np.float32)
-        dp = self.dist - p @ self.sun
+        """[M] float32 sun visibility (0 or 1) for points p [M, 3]; nearest texel (the
+        supersampling of the views already softens shadow edges)."""
+        c = ((_dot3(p, self.e1) - self.a0) / self.texel).astype(np.int64)
+        r = ((_dot3(p, self.e2) - self.b0) / self.texel).astype(np.int64)
+        dp = self.dist - _dot3(p, self.sun)
         # Slope-scaled bias against self-shadowing on lit faces.
         bias = 0.06 + 0.05 / np.maximum(n_dot_l, 0.15)
         h, w = self.depth.shape
-        vis = np.zeros(len(p), np.float32)
-        for dr in (0, 1):
-            for dc in (0, 1):
-                rr, cc = r0 + dr, c0 + dc
-                inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-                occ = np.full(len(p), np.inf, np.float32)
-                occ[inside] = self.depth[rr[inside], cc[inside]]
-                wgt = (fr if dr else 1 - fr) * (fc if dc else 1 - fc)
-                vis += wgt * (occ >= dp - bias)
-        return vis
+        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        occ = self.depth[np.clip(r, 0, h - 1), np.clip(c, 0, w - 1)]
+        return ((occ >= dp - bias) | ~inside).astype(np.float32)
 
 
 def shadow_map(town: tl.Town, texel: float = 0.08) -> ShadowMap:
@@ -250,7 +258,9 @@ def shadow_map(town: tl.Town, texel: float = 0.08) -> ShadowMap:
         return (p @ e1 - a0) / texel, (p @ e2 - b0) / texel
 
     t, _, _ = cast(town.solids, RayGrid(origins, dirs, project), ground=False)
-    return ShadowMap(sun, e1, e2, float(a0), float(b0), texel, dist, t)
+    f32 = np.float32
+    return ShadowMap(sun.astype(f32), e1.astype(f32), e2.astype(f32), float(a0), float(b0), texel,
+                     dist, t)  # fmt: skip
 
 
 # --------------------------------------------------------------------------- object tables
@@ -452,89 +462,63 @@ def _gable_roof(tb: Tables, bi, face, lx, ly, z, seed) -> np.ndarray:
 
 
 def _ground(x: np.ndarray, y: np.ndarray, seed: int, half: float) -> np.ndarray:
-    """Ground albedo at world (x, y): grass, fields, asphalt with markings, sidewalks."""
+    """Ground albedo [M, 3] at world (x, y) [M]: grass, fields, asphalt with markings,
+    sidewalks. Each texture is evaluated only where it applies (the ground is most samples)."""
     ax, ay = np.abs(x), np.abs(y)
-    n = fbm2(x * 0.35, y * 0.35, seed + 1, 3)
-    grass = np.array([0.30, 0.44, 0.17], np.float32) * (0.78 + 0.45 * n)[:, None]
-    # Fields outside the town: 25 m parcels of different crops.
-    far = (ax > half + 10) | (ay > half + 10)
-    pid = _hash(seed + 5, np.floor(x / 25), np.floor(y / 25))
-    crops = np.array(
-        [[0.36, 0.48, 0.18], [0.55, 0.50, 0.28], [0.28, 0.38, 0.16], [0.46, 0.42, 0.26]],
-        np.float32,
-    )
-    field = crops[np.minimum((pid * 4).astype(np.int64), 3)] * (0.85 + 0.3 * n)[:, None]
-    out = np.where(far[:, None], field, grass)
+    out = np.empty((len(x), 3), np.float32)
     dist = np.minimum(ax, ay)  # distance to the nearest road centre line
-    side = (dist >= tl.ROAD_HALF) & (dist < tl.SIDEWALK_OUT)
-    pave = (
-        np.array([0.66, 0.65, 0.62], np.float32)
-        * (0.92 + 0.1 * value_noise2(x * 3, y * 3, seed))[:, None]
-    )
-    joints = (np.mod(x, 1.0) < 0.05) | (np.mod(y, 1.0) < 0.05)
-    pave = np.where(joints[:, None], pave * 0.85, pave)
-    out = np.where(side[:, None], pave, out)
-    curb = side & (dist < tl.ROAD_HALF + 0.18)
-    out = np.where(curb[:, None], np.array([0.80, 0.80, 0.78], np.float32), out)
     road = dist < tl.ROAD_HALF
-    asph = (
-        np.array([0.24, 0.24, 0.25], np.float32)
-        * (0.85 + 0.3 * value_noise2(x * 2, y * 2, seed + 9))[:, None]
-    )
-    out = np.where(road[:, None], asph, out)
-    # Markings. on_x: on the road along x (|y| small), outside the crossing.
-    on_x = (ay < tl.ROAD_HALF) & (ax > tl.SIDEWALK_OUT)
-    on_y = (ax < tl.ROAD_HALF) & (ay > tl.SIDEWALK_OUT)
-    white = np.array([0.92, 0.92, 0.90], np.float32)
-    dash_x = on_x & (ay < 0.08) & (np.mod(x, 6.0) < 3.0) & (ax > 11)
-    dash_y = on_y & (ax < 0.08) & (np.mod(y, 6.0) < 3.0) & (ay > 11)
-    edge_x = on_x & (np.abs(ay - 3.6) < 0.08)
-    edge_y = on_y & (np.abs(ax - 3.6) < 0.08)
-    zebra_x = on_x & (ax > 7) & (ax < 10) & (np.mod(y + 0.25, 1.0) < 0.5) & (ay < 3.4)
-    zebra_y = on_y & (ay > 7) & (ay < 10) & (np.mod(x + 0.25, 1.0) < 0.5) & (ax < 3.4)
-    stop_x = on_x & (np.abs(ax - 10.6) < 0.2) & (y * np.sign(x) < 0) & (ay < 3.6)
-    stop_y = on_y & (np.abs(ay - 10.6) < 0.2) & (x * np.sign(y) > 0) & (ax < 3.6)
-    marks = dash_x | dash_y | edge_x | edge_y | zebra_x | zebra_y | stop_x | stop_y
-    out = np.where(marks[:, None], white, out)
+    side = ~road & (dist < tl.SIDEWALK_OUT)
+    green = ~road & ~side
+    if green.any():
+        gx, gy = x[green], y[green]
+        n = fbm2(gx * 0.35, gy * 0.35, seed + 1, 2)
+        grass = np.array([0.30, 0.44, 0.17], np.float32) * (0.78 + 0.45 * n)[:, None]
+        # Fields outside the town: 25 m parcels of different crops.
+        far = (np.abs(gx) > half + 10) | (np.abs(gy) > half + 10)
+        pid = _hash(seed + 5, np.floor(gx / 25), np.floor(gy / 25))
+        crops = np.array(
+            [[0.36, 0.48, 0.18], [0.55, 0.50, 0.28], [0.28, 0.38, 0.16], [0.46, 0.42, 0.26]],
+            np.float32,
+        )
+        field = crops[np.minimum((pid * 4).astype(np.int64), 3)] * (0.85 + 0.3 * n)[:, None]
+        out[green] = np.where(far[:, None], field, grass)
+    if side.any():
+        sx, sy, sd = x[side], y[side], dist[side]
+        slab = _hash(seed + 13, np.floor(sx), np.floor(sy))  # 1 m paving slabs
+        pave = np.array([0.66, 0.65, 0.62], np.float32) * (0.93 + 0.1 * slab)[:, None]
+        joints = (np.mod(sx, 1.0) < 0.05) | (np.mod(sy, 1.0) < 0.05)
+        pave = np.where(joints[:, None], pave * 0.85, pave)
+        curb = sd < tl.ROAD_HALF + 0.18
+        out[side] = np.where(curb[:, None], np.array([0.80, 0.80, 0.78], np.float32), pave)
+    if road.any():
+        rx, ry = x[road], y[road]
+        arx, ary = np.abs(rx), np.abs(ry)
+        asph = np.array([0.24, 0.24, 0.25], np.float32)
+        col = asph * (0.85 + 0.3 * value_noise2(rx * 2, ry * 2, seed + 9))[:, None]
+        # Markings. on_x: on the road along x (|y| small), outside the crossing.
+        on_x = arx > tl.SIDEWALK_OUT
+        on_y = ary > tl.SIDEWALK_OUT
+        dash_x = on_x & (ary < 0.08) & (np.mod(rx, 6.0) < 3.0) & (arx > 11)
+        dash_y = on_y & (arx < 0.08) & (np.mod(ry, 6.0) < 3.0) & (ary > 11)
+        edge_x = on_x & (np.abs(ary - 3.6) < 0.08)
+        edge_y = on_y & (np.abs(arx - 3.6) < 0.08)
+        zebra_x = on_x & (arx > 7) & (arx < 10) & (np.mod(ry + 0.25, 1.0) < 0.5) & (ary < 3.4)
+        zebra_y = on_y & (ary > 7) & (ary < 10) & (np.mod(rx + 0.25, 1.0) < 0.5) & (arx < 3.4)
+        stop_x = on_x & (np.abs(arx - 10.6) < 0.2) & (ry * np.sign(rx) < 0) & (ary < 3.6)
+        stop_y = on_y & (np.abs(ary - 10.6) < 0.2) & (rx * np.sign(ry) > 0) & (arx < 3.6)
+        marks = dash_x | dash_y | edge_x | edge_y | zebra_x | zebra_y | stop_x | stop_y
+        out[road] = np.where(marks[:, None], np.array([0.92, 0.92, 0.90], np.float32), col)
     return out
 
 
-def shade(
-    town: tl.Town,
-    tb: Tables,
-    smap: ShadowMap | None,
-    origin: np.ndarray,
-    dirs: np.ndarray,
-    t: np.ndarray,
-    oid: np.ndarray,
-    face: np.ndarray,
-) -> np.ndarray:
-    """Colour [M, 3] float32 in [0, 1] for M samples (flattened rays and their hits)."""
-    seed = town.seed
-    M = len(t)
-    rgb = np.empty((M, 3), np.float32)
-    el = dirs[:, 2] / np.linalg.norm(dirs, axis=1)
-    sky = ~np.isfinite(t)
-    e = np.clip(el[sky], 0, 1)[:, None] ** 0.6
-    rgb[sky] = _HORIZON * (1 - e) + _ZENITH * e
-    hit = ~sky
-    if not hit.any():
-        return rgb
-    hi = np.nonzero(hit)[0]
-    o = origin[hi] if origin.ndim == 2 else origin
-    p = o + t[hi, None] * dirs[hi]
-    ob, fc = oid[hi], face[hi].astype(np.int64)
+def _objects_albedo(tb: Tables, seed: int, p: np.ndarray, ob: np.ndarray, fc: np.ndarray):
+    """Albedo [M, 3] and normal [M, 3] of M hits on solids (ob = solid index + 1)."""
     kind = tb.kind[ob]
-    albedo = np.zeros((len(hi), 3), np.float32)
+    albedo = np.zeros((len(ob), 3), np.float32)
     normal = tb.normals[ob, np.minimum(fc, 5)]
-
-    g = ob == 0
-    if g.any():
-        albedo[g] = _ground(p[g, 0], p[g, 1], seed, town.half_size)
-        normal[g] = (0, 0, 1)
     loc = _local(tb, ob, p)
     bi = np.maximum(tb.owner[ob], 0)
-
     m = kind == tl.WALLS
     if m.any():
         walls = m & (fc < 4)
@@ -588,15 +572,51 @@ def shade(
         leaf = 0.5 * value_noise3(p[m] * 1.6, seed + 31) + 0.5 * value_noise3(p[m] * 4.0, seed + 37)
         albedo[m] = tb.rgb[ob[m]] * (0.55 + 0.9 * leaf)[:, None]
 
-    # Lighting: sky dome ambient (brighter for up-facing) + sun with shadows.
-    ndl = normal @ town.sun.astype(np.float32)
+    return albedo, normal
+
+
+def _light(sun, smap, albedo, normal, p) -> np.ndarray:
+    """Sky-dome ambient (brighter for up-facing surfaces) plus sun with shadows."""
+    ndl = _dot3(normal, sun)
     vis = smap.visibility(p, ndl) if smap is not None else np.ones(len(p), np.float32)
     light = 0.30 + 0.16 * (0.5 + 0.5 * normal[:, 2]) + 0.78 * np.maximum(ndl, 0) * vis
-    col = albedo * light[:, None]
-    dist = t[hi] * np.linalg.norm(dirs[hi], axis=1)
-    f = np.exp(-dist / _HAZE_M)[:, None]
-    rgb[hi] = col * f + _HORIZON * (1 - f)
-    return np.clip(rgb, 0, 1)
+    return albedo * light[:, None]
+
+
+def shade(
+    town: tl.Town,
+    tb: Tables,
+    smap: ShadowMap | None,
+    origin: np.ndarray,
+    dirs: np.ndarray,
+    t: np.ndarray,
+    oid: np.ndarray,
+    face: np.ndarray,
+) -> np.ndarray:
+    """Colour [M, 3] float32 in [0, 1] of M samples: origin [3], dirs [M, 3], and the hits
+    t [M], oid [M], face [M] from ``cast`` (flattened)."""
+    seed = town.seed
+    sun = town.sun.astype(np.float32)
+    rgb = np.empty((len(t), 3), np.float32)
+    dn = np.linalg.norm(dirs, axis=1)
+    sky = oid < 0
+    e = np.clip(dirs[sky, 2] / dn[sky], 0, 1)[:, None] ** 0.6
+    rgb[sky] = _HORIZON * (1 - e) + _ZENITH * e
+    for ground in (True, False):
+        idx = np.nonzero(oid == 0 if ground else oid > 0)[0]
+        if len(idx) == 0:
+            continue
+        ti = t[idx]
+        p = origin + ti[:, None] * dirs[idx]
+        if ground:
+            albedo = _ground(p[:, 0], p[:, 1], seed, town.half_size)
+            normal = np.broadcast_to(np.array([0, 0, 1], np.float32), p.shape)
+        else:
+            albedo, normal = _objects_albedo(tb, seed, p, oid[idx], face[idx].astype(np.int64))
+        col = _light(sun, smap, albedo, normal, p)
+        f = np.exp(-ti * dn[idx] / _HAZE_M)[:, None]  # haze over the ray length in metres
+        rgb[idx] = col * f + _HORIZON * (1 - f)
+    return np.clip(rgb, 0, 1, out=rgb)
 
 
 @dataclass
@@ -625,11 +645,12 @@ def render_view(
     width: int,
     height: int,
     samples: int,
-    rng: np.random.Generator,
+    cam: np.ndarray,
 ) -> ViewRender:
-    """Render one pinhole view with ``samples x samples`` stratified rays per pixel."""
+    """Render one pinhole view with ``samples x samples`` stratified rays per pixel;
+    ``cam`` = ``camera_dirs(K, width, height, samples, rng)``."""
     s = samples
-    rays = pinhole_rays(viewmat, K, width, height, s, rng)
+    rays = pinhole_rays(viewmat, K, cam, s)
     t, oid, face = cast(town.solids, rays)
     flat_d = rays.dirs.reshape(-1, 3)
     rgb = shade(town, tb, smap, rays.origins, flat_d, t.ravel(), oid.ravel(), face.ravel())

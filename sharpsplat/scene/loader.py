@@ -29,8 +29,6 @@ from . import colmap
 from .io import atomic_write_text, image_size, read_rgb, resize_image_file
 from .types import Scene, View
 
-MASK_SUFFIXES = (".png", ".PNG")
-
 
 def load_image(view: View) -> np.ndarray:
     """Decode a view's image at its working resolution.
@@ -113,12 +111,12 @@ def _find_dataset(path: Path) -> tuple[Path, Path | None, Path | None]:
 
 
 def _find_mask(folder: Path, name: str) -> Path | None:
-    """DATA/masks/<stem>.png, or COLMAP's own convention DATA/masks/<name>.png."""
+    """masks/<name without extension>.png, COLMAP's masks/<name>.png, or masks/<basename>.png."""
     if not folder.is_dir():
         return None
     stem = Path(name).with_suffix("")
-    for cand in (folder / f"{stem}.png", folder / f"{name}.png", folder / stem.name):
-        if cand.is_file() and cand.suffix in MASK_SUFFIXES:
+    for cand in (folder / f"{stem}.png", folder / f"{name}.png", folder / f"{stem.name}.png"):
+        if cand.is_file():
             return cand
     return None
 

@@ -229,33 +229,38 @@ def build_cache(
             )
         bar.update(1)
 
+    pool = ThreadPoolExecutor(max_workers=1 if heavy else n_workers)
+    inflight: deque[Future] = deque()
+
+    def submit(*args: Any) -> None:
+        inflight.append(pool.submit(_process, ctx, *args))
+        while len(inflight) > 2 * n_workers:  # bounded memory
+            collect(inflight.popleft())
+
     try:
-        with ThreadPoolExecutor(max_workers=1 if heavy else n_workers) as pool:
-            inflight: deque[Future] = deque()
-
-            def submit(*args: Any) -> None:
-                inflight.append(pool.submit(_process, ctx, *args))
-                while len(inflight) > 2 * n_workers:  # bounded memory
-                    collect(inflight.popleft())
-
-            if heavy:
-                edges_items = [p for p in pending if p[4] == "edges"]
-                full_items = [p for p in pending if p[4] == "full"]
-                for item in edges_items:
-                    submit(item, None, None)
-                bs = max(1, int(source.batch_size))
-                for start in range(0, len(full_items), bs):
-                    chunk = full_items[start : start + bs]
-                    images = [_decode_checked(c[0], c[1]) for c in chunk]
-                    masks = _source_masks(source, images, [c[0] for c in chunk])
-                    for item, image, mask in zip(chunk, images, masks, strict=True):
-                        submit(item, image, mask)
-            else:
-                for item in pending:
-                    submit(item, None, None)
-            while inflight:
-                collect(inflight.popleft())
+        if heavy:
+            for item in (p for p in pending if p[4] == "edges"):
+                submit(item, None, None)
+            full_items = [p for p in pending if p[4] == "full"]
+            bs = max(1, int(source.batch_size))
+            for start in range(0, len(full_items), bs):
+                chunk = full_items[start : start + bs]
+                images = [_decode_checked(c[0], c[1]) for c in chunk]
+                masks = _source_masks(source, images, [c[0] for c in chunk])
+                for item, image, mask in zip(chunk, images, masks, strict=True):
+                    submit(item, image, mask)
+        else:
+            for item in pending:
+                submit(item, None, None)
+        while inflight:
+            collect(inflight.popleft())
+    except BaseException:
+        # Ctrl-C or an error: drop queued images; running ones finish (atomically).
+        for fut in inflight:
+            fut.cancel()
+        raise
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
         if old_threads is not None:
             torch_threads(old_threads)

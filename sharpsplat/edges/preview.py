@@ -1,7 +1,8 @@
 """Previews a person can check at a glance: mask outline + edges over the photo, a contact sheet.
 
-Colours: outside the mask the photo is darkened; the mask outline is cyan; edge strength is
-blended in as yellow (opaque where the edge map is 1).
+Colours: the photo is dimmed (to 50 % inside the mask, 20 % outside); the mask outline is cyan;
+edges are blended in as yellow with opacity sqrt(edge) (opaque where the edge map is 1; the
+square root makes the many mid-strength facade edges visible in a thumbnail).
 """
 
 from __future__ import annotations
@@ -45,8 +46,9 @@ def overlay(image: np.ndarray, mask: np.ndarray, edges: np.ndarray) -> np.ndarra
 
     img = torch.from_numpy(np.ascontiguousarray(image)).to(torch.float32)
     m = torch.from_numpy(np.ascontiguousarray(mask))
-    a = torch.from_numpy(np.ascontiguousarray(edges, dtype=np.float32)).clamp(0, 1)[..., None]
-    dim = torch.where(m, 0.7, 0.3)[..., None]
+    e = torch.from_numpy(np.ascontiguousarray(edges, dtype=np.float32))
+    a = e.clamp(0, 1).sqrt()[..., None]
+    dim = torch.where(m, 0.5, 0.2)[..., None]
     base = img * dim
     out = torch.lerp(base, torch.from_numpy(_EDGE_RGB), a).round_().clamp_(0, 255)
     out = out.to(torch.uint8).numpy()

@@ -12,6 +12,10 @@ import sys
 # verb -> (module, one-line help). Modules are imported lazily so `sharpsplat --help` is fast
 # and a verb's heavy dependencies (transformers, pycolmap) load only when that verb runs.
 VERBS: dict[str, tuple[str, str]] = {
+    "edges": (
+        "sharpsplat.edges.cli_edges",
+        "building masks (SAM 3, folder, scene, none) + edge maps, cached for training",
+    ),
     "town": ("sharpsplat.scene.town_cli", "generate the procedural UAV town example dataset"),
     "train": ("sharpsplat.train.cli_train", "train 3DGS (+ the edge loss) into a run folder"),
     "eval": ("sharpsplat.evaluate.cli_eval", "score a trained run or PLY on its held-out views"),

@@ -27,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="?",
         const="auto",
         default=None,
-        help="the photos have known poses in this COLMAP model (default: PHOTOS_DIR's "
-        "sparse/0): keep them fixed and only create points",
+        help="the photos have known poses in this COLMAP model or transforms.json (default: "
+        "PHOTOS_DIR's sparse/0 or transforms.json): keep them fixed and only create points",
     )
     parser.add_argument(
         "--init",
@@ -74,6 +74,8 @@ def _known_model(photos: Path, given: str) -> Path:
 
     if given != "auto":
         model = Path(given)
+        if model.is_file() and model.suffix.lower() == ".json":
+            return model  # nerfstudio transforms.json
         if not is_model_dir(model):
             found = find_model_dir(model) if model.is_dir() else None
             if found is None:
@@ -85,6 +87,9 @@ def _known_model(photos: Path, given: str) -> Path:
             found = find_model_dir(cand)
             if found is not None:
                 return found
+    for cand in (photos, photos.parent):
+        if (cand / "transforms.json").is_file():
+            return cand / "transforms.json"
     raise FileNotFoundError(
         f"--known-poses: no COLMAP model found in {photos}/sparse/0; give its folder"
     )

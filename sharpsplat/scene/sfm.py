@@ -467,12 +467,25 @@ def _result(out: Path, n_images: int, model_dir: Path, seconds: dict) -> Prepare
 
 
 def _read_known_model(model_dir: Path, photos: Path):
-    """Read a posed model and check its images exist and match their cameras."""
-    recon = colmap.read_model(model_dir)
+    """Read a posed model (COLMAP folder, or a nerfstudio transforms.json whose image paths
+    resolve beside it) and check its images exist and match their cameras.
+
+    Returns:
+        (pycolmap.Reconstruction, folder the image names resolve in).
+    """
+    if model_dir.is_file() and model_dir.suffix.lower() == ".json":
+        from .nerfstudio import read_transforms
+
+        tm = read_transforms(model_dir)
+        recon, photos, cams_label = tm.recon, tm.image_dir, model_dir
+        recon.delete_all_points2D_and_points3D()  # its ply points are replaced
+    else:
+        recon = colmap.read_model(model_dir)
+        cams_label = colmap.model_file(model_dir, "cameras")
     posed = colmap.registered_images(recon)
     if not posed:
         raise ValueError(f"{model_dir}: empty model (no images with a pose)")
-    colmap.check_cameras(recon, colmap.model_file(model_dir, "cameras"))
+    colmap.check_cameras(recon, cams_label)
     for im in posed:
         cam = recon.cameras[im.camera_id]
         w, h = image_size(photos / im.name)
@@ -481,7 +494,7 @@ def _read_known_model(model_dir: Path, photos: Path):
                 f"image {photos / im.name} is {w}x{h} but its camera {im.camera_id} in "
                 f"{model_dir} is {cam.width}x{cam.height}"
             )
-    return recon
+    return recon, photos
 
 
 def pose_pairs(centers: np.ndarray, dirs: np.ndarray, k: int = 20) -> list[tuple[int, int]]:
@@ -532,7 +545,8 @@ def triangulate_known_poses(
     Args:
         photos_dir: folder the model's image names resolve in (or a dataset folder with
             ``images/``).
-        model_dir: COLMAP model with poses (its points, if any, are replaced).
+        model_dir: COLMAP model with poses (its points, if any, are replaced), or a
+            nerfstudio transforms.json (image paths relative to it; ``photos_dir`` unused).
         out_dir: output dataset (``images/``, ``sparse/0``, ``distorted/database.db``).
         matcher: ``auto`` (exhaustive up to 60 images, else pairs of nearby cameras that look
             the same way), ``exhaustive``, ``sequential`` or ``pairs``.
@@ -542,7 +556,7 @@ def triangulate_known_poses(
 
     photos = resolve_photos_dir(Path(photos_dir))
     model_dir = Path(model_dir)
-    recon = _read_known_model(model_dir, photos)
+    recon, photos = _read_known_model(model_dir, photos)
     posed = colmap.registered_images(recon)
     names = [im.name for im in posed]
     distorted = any(
@@ -772,7 +786,7 @@ def random_init(
 
     photos = resolve_photos_dir(Path(photos_dir))
     model_dir = Path(model_dir)
-    recon = _read_known_model(model_dir, photos)
+    recon, photos = _read_known_model(model_dir, photos)
     posed = colmap.registered_images(recon)
     t0 = time.perf_counter()
     cams, imgs = [], []

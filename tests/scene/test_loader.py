@@ -443,3 +443,67 @@ def test_transforms_bad_json(tmp_path: Path) -> None:
     (tmp_path / "transforms.json").write_text("{not json")
     with pytest.raises(ValueError, match="cannot read .*transforms.json"):
         load_scene(tmp_path)
+
+
+def test_multi_camera_rig_poses_are_composed(tmp_path: Path) -> None:
+    """A two-camera rig (COLMAP >= 3.12 model): image pose = sensor_from_rig * rig_from_world."""
+    from scipy.spatial.transform import Rotation
+
+    def rigid(rotvec, t) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+        m[:3, 3] = t
+        return m
+
+    cam_t = pycolmap.SensorType.CAMERA
+    rec = pycolmap.Reconstruction()
+    for cid, f in ((1, 60.0), (2, 50.0)):
+        rec.add_camera(
+            pycolmap.Camera(
+                model="PINHOLE", width=64, height=48, params=[f, f, 32, 24], camera_id=cid
+            )
+        )
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(pycolmap.sensor_t(type=cam_t, id=1))
+    s2 = ([0.0, 0.3, 0.0], [-0.5, 0.0, 0.0])
+    rig.add_sensor(
+        pycolmap.sensor_t(type=cam_t, id=2),
+        pycolmap.Rigid3d(pycolmap.Rotation3d(np.array(s2[0])), np.array(s2[1])),
+    )
+    rec.add_rig(rig)
+    rig_from_world = {}
+    for f in range(3):
+        rw = ([0.1 * f, -0.05 * f, 0.0], [float(f), 0.0, 2.0])
+        rig_from_world[f] = rigid(*rw)
+        frame = pycolmap.Frame(frame_id=f + 1, rig_id=1)
+        for k, cid in ((2 * f + 1, 1), (2 * f + 2, 2)):
+            frame.add_data_id(
+                pycolmap.data_t(sensor_id=pycolmap.sensor_t(type=cam_t, id=cid), id=k)
+            )
+        frame.rig_from_world = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(np.array(rw[0])), np.array(rw[1])
+        )
+        rec.add_frame(frame)
+        for k, cid in ((2 * f + 1, 1), (2 * f + 2, 2)):
+            image = pycolmap.Image(name=f"cam{cid}/{f:03d}.png", camera_id=cid, image_id=k)
+            image.frame_id = f + 1
+            rec.add_image(image)
+            (tmp_path / "images" / f"cam{cid}").mkdir(parents=True, exist_ok=True)
+            Image.new("RGB", (64, 48), (10 * k, 0, 0)).save(tmp_path / "images" / image.name)
+    (tmp_path / "sparse" / "0").mkdir(parents=True)
+    rec.write(str(tmp_path / "sparse" / "0"))
+    (tmp_path / "masks" / "cam2").mkdir(parents=True)
+    Image.new("L", (64, 48), 255).save(tmp_path / "masks" / "cam2" / "001.png")
+
+    with pytest.warns(UserWarning):
+        scene = load_scene(tmp_path, test_every=0)
+    assert [v.name for v in scene.views] == sorted(im.name for im in rec.images.values())
+    for v in scene.views:
+        f = int(v.name[-7:-4])
+        expected = (
+            rig_from_world[f] if v.name.startswith("cam1") else rigid(*s2) @ rig_from_world[f]
+        )
+        np.testing.assert_allclose(v.viewmat, expected, atol=1e-9)
+        assert v.K[0, 0] == (60.0 if v.name.startswith("cam1") else 50.0)
+        has_mask = v.name == "cam2/001.png"
+        assert (v.building_mask_path is not None) == has_mask

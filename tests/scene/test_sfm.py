@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -288,3 +289,32 @@ def test_cli_prepare_errors(small_entry: Path, tmp_path: Path, capsys, args, mes
     err = capsys.readouterr().err.strip()
     assert err.startswith("sharpsplat prepare: error:") and message in err
     assert "\n" not in err
+
+
+def test_known_poses_from_transforms_json(small_entry: Path, tmp_path: Path, capsys) -> None:
+    from sharpsplat.scene.nerfstudio import OPENGL_TO_OPENCV
+
+    data = tmp_path / "ns"
+    shutil.copytree(small_entry / "images", data / "images")
+    rec = pycolmap.Reconstruction(str(small_entry / "sparse" / "0"))
+    cam = next(iter(rec.cameras.values()))
+    fx, fy, cx, cy = cam.params
+    frames = []
+    for im in sorted(rec.images.values(), key=lambda im: im.name):
+        w2c = np.eye(4)
+        w2c[:3] = im.cam_from_world().matrix()
+        c2w_gl = np.linalg.inv(w2c) @ OPENGL_TO_OPENCV
+        frames.append({"file_path": f"images/{im.name}", "transform_matrix": c2w_gl.tolist()})
+    meta = {"fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": cam.width, "h": cam.height}
+    (data / "transforms.json").write_text(json.dumps({**meta, "frames": frames}))
+
+    out = tmp_path / "out"
+    assert cli.main(["prepare", str(data), str(out), "--known-poses", "--threads", "2"]) == 0
+    assert "10/10 images registered" in capsys.readouterr().out
+    scene = load_scene(out)
+    assert len(scene.points) > 500
+    assert np.median(observation_errors(out, scene)) < 0.5
+    src = {im.name: im for im in rec.images.values()}
+    for v in scene.views:  # poses survived OpenCV -> OpenGL -> OpenCV
+        w2c = src[v.name.removeprefix("images/")].cam_from_world().matrix()
+        np.testing.assert_allclose(v.viewmat[:3], w2c, atol=1e-9)

@@ -272,7 +272,15 @@ class Trainer:
         else:
             bg = self.background
         degree = active_sh_degree(step, model.sh_degree, cfg.sh_degree_every)
-        out = render_view(model, view, background=bg, backend=cfg.backend, sh_degree=degree)
+        try:
+            out = render_view(model, view, background=bg, backend=cfg.backend, sh_degree=degree)
+        except ValueError:
+            # The rasterizer rejects NaN inputs; name the divergence instead of its symptom.
+            bad = model.check_finite()
+            if bad is not None:
+                msg = self._diverged_message(step, f"parameter {bad} holds NaN/Inf", view)
+                raise RuntimeError(msg) from None
+            raise
         info = {
             "means2d": out.means2d,
             "radii": out.radii,

@@ -1,0 +1,198 @@
+"""The training loop end to end on a tiny synthetic scene (reference rasterizer)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+
+from sharpsplat.config import TrainConfig, load_config
+from sharpsplat.gaussians.model import GaussianModel
+from sharpsplat.train import checkpoint as ckpt
+from sharpsplat.train.loop import Trainer, TrainingInterrupted, train
+
+from .conftest import make_scene, write_colmap_text
+
+
+def small_config(out: Path, iterations: int = 40, **kw) -> TrainConfig:
+    base = dict(
+        eval_at=(),
+        backend="reference",
+        progress=False,
+        log_every=5,
+        checkpoint_every=0,
+        sh_degree_every=10,
+    )
+    cfg = TrainConfig(out=str(out), iterations=iterations, **{**base, **kw})
+    cfg.loss.lambda_edge = 0.0
+    cfg.densify.start_iter = 10
+    cfg.densify.every = 10
+    cfg.densify.stop_iter = 25
+    # Learning rates for a 40-step run (the defaults are tuned for 15000 steps).
+    cfg.optim.sh_dc_lr = 0.05
+    cfg.optim.means_lr_init, cfg.optim.means_lr_final = 1.6e-3, 1.6e-4
+    cfg.optim.opacity_lr = 0.05
+    cfg.optim.scaling_lr = 0.02
+    return cfg
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def final_params(run: Path) -> dict[str, torch.Tensor]:
+    return ckpt.load_checkpoint(ckpt.latest_checkpoint(run))["model"]["params"]
+
+
+def test_training_fits_and_writes_the_run_folder(tiny_scene, tmp_path):
+    cfg = small_config(tmp_path / "run", iterations=40, eval_at=(30,))
+    run = train(cfg, tiny_scene)
+    metrics = read_jsonl(run / "metrics.jsonl")
+    assert [m["step"] for m in metrics] == list(range(5, 41, 5))
+    keys = {"step", "loss", "l1", "ssim", "edge", "psnr", "num_gaussians", "it_per_s"}
+    assert keys <= set(metrics[0]) and metrics[0]["edge"] is None
+    assert metrics[-1]["psnr"] > metrics[0]["psnr"] + 1.0
+    assert metrics[-1]["loss"] < 0.85 * metrics[0]["loss"]
+    assert metrics[-1]["num_gaussians"] != 60  # densification acted
+    assert load_config(run / "config.json") == cfg
+    evals = read_jsonl(run / "eval.jsonl")
+    assert [e["step"] for e in evals] == [30, 40]  # eval_at plus the final step
+    assert evals[-1]["test_psnr"] > 10 and list(evals[-1]["views"]) == ["004.png"]
+    for step in (30, 40):
+        ply = run / "point_cloud" / f"iteration_{step}" / "point_cloud.ply"
+        assert ply.is_file()
+        assert ckpt.checkpoint_path(run, step).is_file()
+    model = GaussianModel.from_ply(run / "point_cloud" / "iteration_40" / "point_cloud.ply")
+    assert model.num_gaussians == metrics[-1]["num_gaussians"]
+    assert torch.equal(model.params["means"], final_params(run)["means"])
+
+
+def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path):
+    def config(out):
+        cfg = small_config(out, iterations=40, random_background=True, seed=3)
+        cfg.densify.stop_iter = 35  # refinements at 20 (the stop) and 30 (after it)
+        return cfg
+
+    full = train(config(tmp_path / "full"), tiny_scene)
+    part = train(config(tmp_path / "part"), tiny_scene, stop_after=20)
+    assert ckpt.latest_checkpoint(part).name == "step_000020.pt"
+    resumed = config(tmp_path / "ignored")
+    resumed.resume = str(part)
+    train(resumed, tiny_scene)
+    a, b = final_params(full), final_params(part)
+    assert a["means"].shape == b["means"].shape
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-6, rtol=1e-5), k
+    # The metrics log has each step once.
+    steps = [m["step"] for m in read_jsonl(part / "metrics.jsonl")]
+    assert steps == [m["step"] for m in read_jsonl(full / "metrics.jsonl")]
+
+
+def test_sigterm_saves_a_checkpoint_and_resumes(tiny_scene, tmp_path, monkeypatch):
+    real_step = Trainer.step
+
+    def step(self, i, timings=None):
+        out = real_step(self, i, timings)
+        if i == 7:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(Trainer, "step", step)
+    cfg = small_config(tmp_path / "run", iterations=12)
+    with pytest.raises(TrainingInterrupted) as info:
+        train(cfg, tiny_scene)
+    assert info.value.step == 7 and "--resume" in str(info.value)
+    assert ckpt.latest_checkpoint(tmp_path / "run").name == "step_000007.pt"
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handler restored
+    cfg.resume = str(tmp_path / "run")
+    train(cfg, tiny_scene)
+    assert read_jsonl(tmp_path / "run" / "metrics.jsonl")[-1]["step"] == 12
+
+
+def build_edge_cache(scene, out: Path) -> Path:
+    from sharpsplat.edges.cache import build_cache
+    from sharpsplat.edges.masks import NoMasks
+
+    build_cache(scene.train, NoMasks(), out, previews=False, progress=False)
+    return out
+
+
+def test_edge_loss_is_used_from_its_start_iteration(tiny_scene, tmp_path):
+    cache = build_edge_cache(tiny_scene, tmp_path / "edges")
+    cfg = small_config(tmp_path / "sharp", iterations=10, edges=str(cache))
+    cfg.loss.lambda_edge = 0.1
+    cfg.loss.edge_start_iter = 6
+    cfg.log_every = 1
+    train(cfg, tiny_scene)
+    edge = [m["edge"] for m in read_jsonl(tmp_path / "sharp" / "metrics.jsonl")]
+    assert edge[:5] == [None] * 5 and all(e is not None and e > 0 for e in edge[5:])
+    base = small_config(tmp_path / "base", iterations=10)
+    train(base, tiny_scene)
+    # Identical until step 5, different after: the term really reaches the parameters.
+    a = final_params(tmp_path / "sharp")["means"]
+    b = final_params(tmp_path / "base")["means"]
+    assert a.shape == b.shape and not torch.allclose(a, b)
+
+
+def test_edge_cache_problems_are_clear_errors(tiny_scene, tmp_path):
+    cfg = small_config(tmp_path / "r1", iterations=2)
+    cfg.loss.lambda_edge = 0.01
+    with pytest.raises(ValueError, match="no edge cache"):
+        Trainer(cfg, tiny_scene)
+    cfg.edges = str(tmp_path / "missing")
+    with pytest.raises(FileNotFoundError, match="edge cache"):
+        Trainer(cfg, tiny_scene)
+    partial = tiny_scene.__class__(**{**tiny_scene.__dict__, "train": tiny_scene.train[:2]})
+    cfg.edges = str(build_edge_cache(partial, tmp_path / "partial"))
+    with pytest.raises(ValueError, match="missing: 002.png, 003.png"):
+        Trainer(cfg, tiny_scene)
+    small = make_scene(tmp_path / "small", width=20, height=15)
+    cfg.edges = str(build_edge_cache(small, tmp_path / "small_edges"))
+    with pytest.raises(ValueError, match="another resolution"):
+        Trainer(cfg, tiny_scene)
+
+
+def test_divergence_stops_with_the_last_good_checkpoint(tiny_scene, tmp_path):
+    cfg = small_config(tmp_path / "run", iterations=20)
+    train(cfg, tiny_scene, stop_after=5)
+    cfg.resume = str(tmp_path / "run")
+    tr = Trainer(cfg, tiny_scene)
+    with torch.no_grad():
+        tr.model.params["log_scales"][3] = float("nan")
+    with pytest.raises(RuntimeError, match=r"diverged at step 6.*log_scales.*step_000005\.pt"):
+        tr.run()
+    assert ckpt.latest_checkpoint(tmp_path / "run").name == "step_000005.pt"
+    tr = Trainer(cfg, tiny_scene)  # the kept checkpoint is intact
+    tr.images[0] = tr.images[0] * float("nan")
+    tr.images = [tr.images[0]] * len(tr.images)
+    with pytest.raises(RuntimeError, match="diverged at step 6.*the loss is nan"):
+        tr.run()
+
+
+def test_refuses_to_overwrite_a_run(tiny_scene, tmp_path):
+    cfg = small_config(tmp_path / "run", iterations=2)
+    train(cfg, tiny_scene)
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(cfg, tiny_scene)
+
+
+def test_cli_train_and_resume(tmp_path, capsys):
+    from sharpsplat.cli import main
+
+    data = tmp_path / "data"
+    write_colmap_text(make_scene(data), data)
+    run = tmp_path / "run"
+    common = ["--backend", "reference", "--no-progress", "--log-every", "2"]
+    args = ["train", str(data), "--out", str(run), "--edge-weight", "0", "--iterations", "6"]
+    assert main([*args, "--eval-at", "4", *common]) == 0
+    assert "test PSNR" in capsys.readouterr().out
+    assert (run / "point_cloud" / "iteration_4" / "point_cloud.ply").is_file()
+    assert main(["train", "--resume", str(run), "--iterations", "8", *common]) == 0
+    assert read_jsonl(run / "metrics.jsonl")[-1]["step"] == 8
+    assert load_config(run / "config.json").iterations == 8
+    assert main(["train", str(data), "--out", str(tmp_path / "r2"), *common]) == 1
+    assert "needs an edge cache" in capsys.readouterr().err

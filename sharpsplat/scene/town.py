@@ -48,7 +48,7 @@ class TownParams:
     hfov_deg: float = 65.0
     points_per_view: int = 160
     point_noise_m: float = 0.03
-    keypoint_noise_px: float = 0.0
+    keypoint_noise_px: float = 0.3  # feature localisation error, like SIFT's
     shadows: bool = True
 
 
@@ -215,9 +215,6 @@ def generate_town(
     Returns:
         The dataset folder.
     """
-    import pycolmap
-
-    from sharpsplat.scene import town_layout, town_render
 
     params = TownParams(
         seed=int(seed), num_views=int(num_views), width=int(width), height=int(height),
@@ -235,6 +232,35 @@ def generate_town(
     tmp = out.with_name(out.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
+    try:
+        stats = _write_dataset(tmp, params, workers, progress)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # nothing half-written is left behind
+        raise
+    if out.exists():
+        old = out.with_name(out.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, out)
+    if progress:
+        print(
+            f"town: {stats['views']} views {params.width}x{params.height}, "
+            f"{stats['points']} points, {stats['buildings']} buildings, rendered in "
+            f"{stats['render_s']:.1f} s, total {stats['total_s']:.1f} s -> {out}"
+        )
+    return out
+
+
+def _write_dataset(tmp: Path, params: TownParams, workers: int | None, progress: bool) -> dict:
+    """Render and write the whole dataset into ``tmp``; returns a few statistics."""
+    import pycolmap
+
+    from sharpsplat.scene import town_layout, town_render
+
     (tmp / "images").mkdir(parents=True)
     (tmp / "masks").mkdir()
     (tmp / "sparse" / "0").mkdir(parents=True)
@@ -306,6 +332,9 @@ def generate_town(
     xyz, rgb, seen, obs_uv = xyz[first], rgb[first], seen[:, first], obs_uv[:, first]
     nrng = np.random.default_rng([params.seed, 4])
     noisy = xyz + nrng.normal(0, params.point_noise_m, xyz.shape)
+    obs_uv = obs_uv + nrng.normal(0, params.keypoint_noise_px, obs_uv.shape)
+    obs_uv[..., 0] = np.clip(obs_uv[..., 0], 0, params.width - 1e-3)
+    obs_uv[..., 1] = np.clip(obs_uv[..., 1], 0, params.height - 1e-3)
 
     # --- COLMAP model
     rec = pycolmap.Reconstruction()
@@ -331,6 +360,7 @@ def generate_town(
         views = np.nonzero(seen[:, p])[0]
         track = pycolmap.Track([pycolmap.TrackElement(int(j + 1), int(kp_of[j, p])) for j in views])
         rec.add_point3D(noisy[p], track, col_u8[p])
+    rec.update_point_3d_errors()  # so the model reports its reprojection error, like SfM's
     rec.write(str(tmp / "sparse" / "0"))
 
     info = {
@@ -352,18 +382,7 @@ def generate_town(
     }
     with open(tmp / "town.json", "w") as f:
         json.dump(info, f, indent=1)
-    if out.exists():
-        old = out.with_name(out.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, out)
-    if progress:
-        print(
-            f"town: {len(plan)} views {W}x{H}, {len(xyz)} points, rendered in {t_render:.1f} s, "
-            f"total {time.perf_counter() - t0:.1f} s -> {out}"
-        )
-    return out
+    return {
+        "views": len(plan), "points": len(xyz), "buildings": len(town.buildings),
+        "render_s": t_render, "total_s": time.perf_counter() - t0,
+    }  # fmt: skip

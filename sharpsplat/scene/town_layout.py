@@ -402,7 +402,9 @@ def build_town(
                 sx, sy = (1 if quad in (0, 3) else -1), (1 if quad in (0, 1) else -1)
                 b = _make_building(rng, len(buildings), kind, sx * 20.0, sy * 20.0, 0.0)
                 ex, ey = b.w / 2 + b.overhang, b.d / 2 + b.overhang
-                if kind != "house" or rng.random() < 0.6:
+                # The first house is always turned off the street grid (rotated footprint).
+                free = kind == "house" and (n == len(first) or rng.random() < 0.4)
+                if not free:
                     # Street front: aligned with a road, set back a little behind the sidewalk;
                     # big buildings always (they would block a quadrant's middle otherwise).
                     turn = bool(rng.random() < 0.5)
@@ -418,7 +420,7 @@ def build_town(
                 else:  # free placement, any rotation
                     cx = sx * rng.uniform(SIDEWALK_OUT + 4, half_size - 3)
                     cy = sy * rng.uniform(SIDEWALK_OUT + 4, half_size - 3)
-                    yaw = rng.uniform(0, np.pi)
+                    yaw = rng.choice([0, np.pi / 2]) + rng.choice([-1, 1]) * rng.uniform(0.26, 0.7)
                 b = replace(b, cx=float(cx), cy=float(cy), yaw=float(yaw),
                             door_face=_door_face(cx, cy, yaw))  # fmt: skip
                 hw, hd = b.w / 2 + b.overhang, b.d / 2 + b.overhang

@@ -201,7 +201,8 @@ def test_sfm_recovers_strecha_cameras(strecha_root: Path, tmp_path: Path) -> Non
     for p in sorted((gt_root / "images").iterdir()):
         Image.open(p).resize((384, 256), Image.Resampling.LANCZOS).save(photos / p.name)
     out = tmp_path / "out"
-    result = run_sfm(photos, out, num_threads=2, camera_model="SIMPLE_RADIAL")
+    # Sequential matching here (exhaustive is covered by the known-poses tests).
+    result = run_sfm(photos, out, num_threads=2, camera_model="SIMPLE_RADIAL", matcher="sequential")
     assert (result.num_registered, result.num_images) == (11, 11)
     assert result.mean_reprojection_error < 1.0 and result.unregistered == []
     cams = pycolmap.Reconstruction(str(out / "sparse" / "0")).cameras.values()
@@ -309,8 +310,12 @@ def test_known_poses_from_transforms_json(small_entry: Path, tmp_path: Path, cap
     (data / "transforms.json").write_text(json.dumps({**meta, "frames": frames}))
 
     out = tmp_path / "out"
-    assert cli.main(["prepare", str(data), str(out), "--known-poses", "--threads", "2"]) == 0
-    assert "10/10 images registered" in capsys.readouterr().out
+    # --matcher spatial with known poses: pairs of nearby cameras that face alike.
+    argv = ["prepare", str(data), str(out), "--known-poses", "--matcher", "spatial"]
+    assert cli.main([*argv, "--threads", "2"]) == 0
+    captured = capsys.readouterr()
+    assert "10/10 images registered" in captured.out
+    assert "pairs chosen from the known poses" in captured.err
     scene = load_scene(out)
     assert len(scene.points) > 500
     assert np.median(observation_errors(out, scene)) < 0.5
@@ -318,3 +323,42 @@ def test_known_poses_from_transforms_json(small_entry: Path, tmp_path: Path, cap
     for v in scene.views:  # poses survived OpenCV -> OpenGL -> OpenCV
         w2c = src[v.name.removeprefix("images/")].cam_from_world().matrix()
         np.testing.assert_allclose(v.viewmat[:3], w2c, atol=1e-9)
+
+
+@pytest.mark.parametrize("gps", [True, False])
+def test_auto_matcher_for_large_sets(entry: Path, tmp_path: Path, monkeypatch, gps) -> None:
+    """Beyond the exhaustive limit: spatial matching when EXIF GPS gives priors, else sequential."""
+    from sharpsplat.scene import sfm
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i, name in enumerate(["0000.jpg", "0001.jpg", "0002.jpg"]):
+        img = Image.open(entry / "images" / name).resize((192, 128))
+        exif = Image.Exif()
+        if gps:  # GPSInfo IFD: latitude, longitude, altitude
+            exif[0x8825] = {
+                1: "N",
+                2: (47.0, 22.0, 10.0 + i),
+                3: "E",
+                4: (8.0, 33.0, 1.0),
+                6: 400.0,
+            }
+        img.save(photos / name, exif=exif.tobytes())
+    db = tmp_path / "db.db"
+    groups = sfm._camera_groups(photos, sorted(p.name for p in photos.iterdir()), False)
+    assert groups == [["0000.jpg", "0001.jpg", "0002.jpg"]]  # one camera: same folder, size
+    sfm._extract(
+        db,
+        photos,
+        groups,
+        camera_model="SIMPLE_RADIAL",
+        max_image_size=3200,
+        max_features=2000,
+        num_threads=2,
+        known_cameras=False,
+    )
+    db_handle = pycolmap.Database.open(str(db))
+    assert (db_handle.num_cameras(), db_handle.num_images()) == (1, 3)
+    db_handle.close()
+    monkeypatch.setattr(sfm, "EXHAUSTIVE_MAX_IMAGES", 2)
+    assert sfm._match(db, 3, "auto", 2) == ("spatial" if gps else "sequential")

@@ -8,6 +8,7 @@ newer one that adds rigs and frames; an older model gets one trivial rig and fra
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -222,7 +223,7 @@ def undistort_to_cache(
         file=sys.stderr,
     )
     cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache.parent / f".{cache.name}.tmp"
+    tmp = cache.parent / f".{cache.name}.tmp-{os.getpid()}"  # per process: no clashes
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "distorted").mkdir(parents=True)
     recon.write(str(tmp / "distorted"))

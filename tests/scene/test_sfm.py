@@ -208,6 +208,9 @@ def test_sfm_recovers_strecha_cameras(strecha_root: Path, tmp_path: Path) -> Non
     cams = pycolmap.Reconstruction(str(out / "sparse" / "0")).cameras.values()
     assert {c.model.name for c in cams} == {"PINHOLE"}
     assert (out / "distorted" / "database.db").is_file()
+    # One camera for the folder (estimated across extraction chunks), SIMPLE_RADIAL before.
+    distorted = pycolmap.Reconstruction(str(out / "distorted" / "sparse" / "0"))
+    assert [c.model.name for c in distorted.cameras.values()] == ["SIMPLE_RADIAL"]
 
     with pytest.warns(UserWarning):
         gt = load_scene(gt_root, test_every=0)

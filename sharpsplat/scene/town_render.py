@@ -112,8 +112,11 @@ def camera_dirs(
     ).astype(np.float32)
 
 
-def pinhole_rays(viewmat: np.ndarray, K: np.ndarray, cam: np.ndarray, s: int) -> RayGrid:
-    """World rays of a pinhole view from camera-space directions ``cam`` ([Hs, Ws, 3])."""
+def pinhole_rays(
+    viewmat: np.ndarray, K: np.ndarray, cam: np.ndarray, s: int, row0: int = 0
+) -> RayGrid:
+    """World rays of a pinhole view from camera-space directions ``cam`` ([Hs, Ws, 3]), a band
+    of the full sample grid that starts at sample row ``row0``."""
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     center = -R.T @ t
     hs, ws = cam.shape[:2]
@@ -127,7 +130,7 @@ def pinhole_rays(viewmat: np.ndarray, K: np.ndarray, cam: np.ndarray, s: int) ->
             return None
         return (K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]) * s, (
             K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]
-        ) * s
+        ) * s - row0
 
     return RayGrid(center.astype(np.float32), dirs, project)
 
@@ -648,9 +651,23 @@ def render_view(
     cam: np.ndarray,
 ) -> ViewRender:
     """Render one pinhole view with ``samples x samples`` stratified rays per pixel;
-    ``cam`` = ``camera_dirs(K, width, height, samples, rng)``."""
+    ``cam`` = ``camera_dirs(K, width, height, samples, rng)``. Large views are rendered in
+    bands of rows so memory stays bounded (about 1M rays at a time)."""
     s = samples
-    rays = pinhole_rays(viewmat, K, cam, s)
+    band = max(1, BAND_RAYS // (width * s * s))
+    parts = [_render_band(town, tb, smap, viewmat, K, width, r0, min(r0 + band, height), s, cam)
+             for r0 in range(0, height, band)]  # fmt: skip
+    return ViewRender(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))
+
+
+BAND_RAYS = 1_000_000
+_FIELDS = ("image", "building_frac", "zmin", "centre_p", "centre_oid")
+
+
+def _render_band(town, tb, smap, viewmat, K, width, r0, r1, s, cam) -> ViewRender:
+    """Pixel rows [r0, r1) of a view."""
+    height = r1 - r0
+    rays = pinhole_rays(viewmat, K, cam[r0 * s : r1 * s], s, row0=r0 * s)
     t, oid, face = cast(town.solids, rays)
     flat_d = rays.dirs.reshape(-1, 3)
     rgb = shade(town, tb, smap, rays.origins, flat_d, t.ravel(), oid.ravel(), face.ravel())

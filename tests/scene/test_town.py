@@ -269,3 +269,21 @@ def test_cli_town_verb(tmp_path: Path, capsys):
     assert main(args + ["--force", "--workers", "1"]) == 0
     assert json.loads((out / "town.json").read_text())["params"]["seed"] == 0
     assert main(["town", str(tmp_path / "x"), "--views", "0"]) == 1
+
+
+def test_banded_rendering_is_identical(monkeypatch):
+    """Large views are rendered in row bands to bound memory; banding must not change a bit."""
+    from sharpsplat.scene import town_render as tr
+    from sharpsplat.scene.town import flight_plan, intrinsics
+
+    town = tl.build_town(0)
+    tb, sm = tr.Tables(town), tr.shadow_map(town)
+    vm = flight_plan(8, town.half_size, np.random.default_rng(0))[3]["viewmat"]
+    K = intrinsics(64, 48, 65.0)
+    cam = tr.camera_dirs(K, 64, 48, 2, np.random.default_rng(0))
+    whole = tr.render_view(town, tb, sm, vm, K, 64, 48, 2, cam)
+    monkeypatch.setattr(tr, "BAND_RAYS", 64 * 4 * 7)  # 7 pixel rows per band
+    banded = tr.render_view(town, tb, sm, vm, K, 64, 48, 2, cam)
+    for f in tr._FIELDS:
+        np.testing.assert_array_equal(getattr(whole, f), getattr(banded, f))
+    assert whole.building_frac.max() == 1.0 and whole.building_frac.min() == 0.0

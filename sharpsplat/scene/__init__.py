@@ -5,6 +5,7 @@ Heavy dependencies (pycolmap) are imported inside functions, so importing this i
 """
 
 from .loader import camera_extent, default_cache_dir, load_image, load_mask, load_scene, split_views
+from .sfm import random_points_in_view_volume
 from .types import Scene, View
 
 __all__ = [
@@ -15,5 +16,6 @@ __all__ = [
     "load_image",
     "load_mask",
     "load_scene",
+    "random_points_in_view_volume",
     "split_views",
 ]

@@ -186,6 +186,12 @@ def load_scene(
     posed = colmap.registered_images(recon)
     if not posed:
         raise ValueError(f"{label}: empty model (no images with a pose)")
+    if len(posed) < recon.num_images():
+        print(
+            f"sharpsplat: {label}: {recon.num_images() - len(posed)} of {recon.num_images()} "
+            "images have no pose and are left out",
+            file=sys.stderr,
+        )
     cameras_label = colmap.model_file(model_dir, "cameras") if model_dir else label
     needs_undistort = colmap.check_cameras(recon, cameras_label)
 

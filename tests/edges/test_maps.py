@@ -71,7 +71,7 @@ def test_weak_edges_are_not_stretched_below_floor() -> None:
 
 
 def test_image_edges_gradcheck() -> None:
-    img = _rand_images(1, 6, 7).double().requires_grad_(True)
+    img = _rand_images(1, 5, 6).double().requires_grad_(True)
     for mode in ("max", "percentile"):
         params = EdgeParams(normalize=mode, percentile=90.0)
         assert torch.autograd.gradcheck(lambda x, p=params: image_edges(x, p), (img,))

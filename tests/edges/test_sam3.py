@@ -103,6 +103,24 @@ def test_vision_features_shared_and_text_encoded_once(tiny_sam3: Path) -> None:
     assert len(src.prompts) == len(DEFAULT_PROMPTS)
 
 
+def test_cache_with_sam3_skips_loading_when_up_to_date(tiny_sam3: Path, make_views, tmp_path):
+    from sharpsplat.edges.cache import EdgeCache, build_cache
+
+    views = make_views(3, 32, 24)
+    out = tmp_path / "cache"
+    src = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cpu", batch_size=2)
+    r = build_cache(views, src, out, progress=False, previews=False)
+    assert len(r.computed) == 3 and src._loaded is not None
+    fresh = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cpu", batch_size=2)
+    r = build_cache(views, fresh, out, progress=False, previews=False)
+    assert len(r.up_to_date) == 3 and fresh._loaded is None  # the model was never loaded
+    # Another prompt set or threshold is another key.
+    other = Sam3Masks(str(tiny_sam3), prompts=["roof"], score_threshold=0.25, device="cpu")
+    r = build_cache(views, other, out, progress=False, previews=False)
+    assert len(r.computed) == 3
+    assert EdgeCache.open(out).mask_source["prompts"] == ["roof"]
+
+
 def test_threshold_high_gives_empty_masks_with_stats(tiny_sam3: Path) -> None:
     src = Sam3Masks(str(tiny_sam3), score_threshold=0.999, device="cpu")
     (mask,) = src.masks([torch.rand(20, 30, 3)], [_view("x.png", 30, 20)])

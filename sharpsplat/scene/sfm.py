@@ -98,7 +98,9 @@ class _Staging:
     """Builds OUT's folders in OUT/.prepare-tmp-<pid>, then moves them into OUT."""
 
     def __init__(self, out_dir: Path, overwrite: bool, keep: tuple[str, ...] = ()):
+        # keep: folders of OUT that are inputs (photos prepared in place): never replaced.
         self.out = Path(out_dir)
+        self.keep = keep
         clash = [n for n in ("images", "sparse", "distorted") if (self.out / n).exists()]
         clash = [n for n in clash if n not in keep]
         if clash and not overwrite:
@@ -114,7 +116,7 @@ class _Staging:
         # sparse goes last: its presence means the dataset is complete.
         for name in ("distorted", "images", "sparse"):
             src = self.tmp / name
-            if not src.exists():
+            if not src.exists() or name in self.keep:
                 continue
             dst = self.out / name
             if dst.exists():
@@ -563,6 +565,11 @@ def triangulate_known_poses(
         recon.cameras[im.camera_id].model.name not in colmap.PINHOLE_MODELS for im in posed
     )
     in_place = Path(out_dir).absolute() / "images" == photos.absolute()
+    if in_place and distorted:
+        raise ValueError(
+            f"{photos} would be replaced by undistorted copies; choose an OUT_DIR other than "
+            f"{out_dir}"
+        )
     stage = _Staging(Path(out_dir), overwrite, keep=("images",) if in_place else ())
     seconds: dict[str, float] = {}
     try:

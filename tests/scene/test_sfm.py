@@ -365,3 +365,14 @@ def test_auto_matcher_for_large_sets(entry: Path, tmp_path: Path, monkeypatch, g
     db_handle.close()
     monkeypatch.setattr(sfm, "EXHAUSTIVE_MAX_IMAGES", 2)
     assert sfm._match(db, 3, "auto", 2) == ("spatial" if gps else "sequential")
+
+
+def test_prepare_in_place_keeps_the_photos(small_entry: Path, tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    shutil.copytree(small_entry, data)
+    before = {p.name: p.stat().st_mtime_ns for p in (data / "images").iterdir()}
+    with pytest.raises(ValueError, match="already holds sparse; pass --overwrite"):
+        random_init(data, data / "sparse" / "0", data, num_points=100)
+    random_init(data, data / "sparse" / "0", data, num_points=100, overwrite=True)
+    assert {p.name: p.stat().st_mtime_ns for p in (data / "images").iterdir()} == before
+    assert len(load_scene(data).points) == 100

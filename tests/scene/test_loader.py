@@ -507,3 +507,17 @@ def test_multi_camera_rig_poses_are_composed(tmp_path: Path) -> None:
         assert v.K[0, 0] == (60.0 if v.name.startswith("cam1") else 50.0)
         has_mask = v.name == "cam2/001.png"
         assert (v.building_mask_path is not None) == has_mask
+
+
+def test_nerfstudio_distorted_is_undistorted(entry: Path, tmp_path: Path, capsys) -> None:
+    path = _write_transforms(entry, tmp_path / "ns", per_frame=False)
+    meta = json.loads(path.read_text())
+    meta.update(k1=-0.05, k2=0.01)
+    path.write_text(json.dumps(meta))
+    with pytest.warns(UserWarning):
+        scene = load_scene(path, cache_dir=tmp_path / "cache", downscale=2)
+    assert "distorted cameras; undistorting 10 images once" in capsys.readouterr().err
+    v = scene.views[0]
+    assert v.image_path.is_relative_to(tmp_path / "cache")
+    assert load_image(v).shape == (v.height, v.width, 3)
+    assert 0.45 < v.width / 768 < 0.55 and v.K[0, 1] == 0

@@ -376,3 +376,14 @@ def test_prepare_in_place_keeps_the_photos(small_entry: Path, tmp_path: Path) ->
     random_init(data, data / "sparse" / "0", data, num_points=100, overwrite=True)
     assert {p.name: p.stat().st_mtime_ns for p in (data / "images").iterdir()} == before
     assert len(load_scene(data).points) == 100
+
+
+def test_sfm_corrupt_photo_is_named(entry: Path, tmp_path: Path) -> None:
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("0000.jpg", "0001.jpg"):
+        shutil.copy(entry / "images" / name, photos / name)
+    (photos / "0002.jpg").write_bytes(b"\xff\xd8 broken")
+    with pytest.raises(ValueError, match="cannot read image .*0002.jpg"):
+        run_sfm(photos, tmp_path / "out")
+    assert not (tmp_path / "out" / "sparse").exists()

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 FORMAT_VERSION = 1
+MATCH_ANGLE_DEG = 50.0  # a feature is tracked only in views within this angle of its own
 
 
 @dataclass
@@ -307,6 +308,10 @@ def _write_dataset(tmp: Path, params: TownParams, workers: int | None, progress:
     zbufs = [r[0] for r in results]
     xyz = np.concatenate([r[1] for r in results]).astype(np.float64)
     rgb = np.concatenate([r[2] for r in results])
+    src = np.concatenate([np.full(len(r[1]), j) for j, r in enumerate(results)]).astype(np.int64)
+    centres = np.array([p["position"] for p in plan])
+    to_src = centres[src] - xyz
+    to_src /= np.linalg.norm(to_src, axis=1, keepdims=True)
     W, H = params.width, params.height
     obs_uv = np.zeros((len(plan), len(xyz), 2))
     seen = np.zeros((len(plan), len(xyz)), bool)
@@ -323,6 +328,11 @@ def _write_dataset(tmp: Path, params: TownParams, workers: int | None, progress:
         zb = zbufs[j][vi, ui]
         # Visible: nothing in that pixel is clearly nearer than the point (2% + 5 cm slack).
         vis = inside & (z <= zb * 1.02 + 0.05)
+        # Matching fails across large viewpoint changes: like SIFT, keep views within 50
+        # degrees of the view the feature was found in.
+        to_j = centres[j] - xyz
+        cos = (to_j * to_src).sum(1) / np.linalg.norm(to_j, axis=1)
+        vis &= (cos > np.cos(np.radians(MATCH_ANGLE_DEG))) | (src == j)
         seen[j], obs_uv[j] = vis, np.stack([u, v], 1)
     keep = seen.sum(0) >= 2  # SfM only triangulates points seen at least twice
     xyz, rgb, seen, obs_uv = xyz[keep], rgb[keep], seen[:, keep], obs_uv[:, keep]

@@ -18,8 +18,29 @@ from types import ModuleType
 
 CSRC = Path(__file__).resolve().parent / "csrc"
 SOURCES = ("rasterizer.cpp",)
-CFLAGS = ("-O3", "-fopenmp", "-std=c++17")
+BASE_CFLAGS = ("-O3", "-fopenmp", "-std=c++17")
 LDFLAGS = ("-fopenmp",)
+
+
+def cflags() -> tuple[str, ...]:
+    """Compiler flags. -march=native (AVX2/AVX-512 where present) unless
+    SHARPSPLAT_PORTABLE_BUILD=1; the build is keyed by this CPU, so a build folder shared with
+    a different CPU gets its own build instead of illegal instructions."""
+    if os.environ.get("SHARPSPLAT_PORTABLE_BUILD") == "1":
+        return BASE_CFLAGS
+    return BASE_CFLAGS + ("-march=native",)
+
+
+def _cpu_signature() -> str:
+    """Model name and ISA flags of this CPU (Linux), else the platform's description."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        keep = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags"))][:2]
+        return "\n".join(keep)
+    except OSError:
+        import platform
+
+        return platform.platform() + platform.processor()
 
 
 def find_compiler() -> str | None:
@@ -47,7 +68,9 @@ def _source_hash() -> str:
         if name.endswith((".cpp", ".h")):
             h.update(name.encode())
             h.update((CSRC / name).read_bytes())
-    h.update(" ".join(CFLAGS + LDFLAGS).encode())
+    h.update(" ".join(cflags() + LDFLAGS).encode())
+    if "-march=native" in cflags():
+        h.update(_cpu_signature().encode())
     return h.hexdigest()[:12]
 
 
@@ -68,7 +91,7 @@ def load_extension(verbose: bool = False) -> ModuleType:
         return cpp_ext.load(
             name=name,
             sources=[str(CSRC / s) for s in SOURCES],
-            extra_cflags=list(CFLAGS),
+            extra_cflags=list(cflags()),
             extra_ldflags=list(LDFLAGS),
             build_directory=str(out),
             verbose=verbose,

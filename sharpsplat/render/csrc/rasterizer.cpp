@@ -15,6 +15,10 @@
 
 #include <omp.h>
 
+#if defined(__AVX512F__) || defined(__AVX2__) || defined(__SSE4_1__)
+#include <immintrin.h>
+#endif
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -27,27 +31,6 @@ constexpr int TILE = 16;
 constexpr float ALPHA_MIN = 1.0f / 255.0f;
 constexpr float T_MIN = 1e-4f;
 constexpr float RADIUS_MAX = 1e9f;
-
-// exp on [-87, 0] (Cephes-style polynomial, ~1 ulp); plain float ops so loops vectorise
-// without -ffast-math. Inputs are clamped to that range: below it every threshold here sees
-// 0 anyway, and a positive power (rounding only) is rejected by the caller.
-static inline float fexp(float x) {
-  x = std::min(std::max(x, -87.0f), 0.0f);
-  float n = std::floor(x * 1.44269504088896341f + 0.5f);
-  float r = x - n * 0.693359375f;
-  r = r - n * -2.12194440e-4f;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  float y = p * r * r + r + 1.0f;
-  int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(float));
-  return y * scale;
-}
 
 struct Mat3 {
   float m[3][3];
@@ -547,12 +530,16 @@ static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* 
   return bins;
 }
 
-// Per-tile copy of the Gaussians' data, structure-of-arrays, so the lane loops read contiguously.
+// Per-tile copy of the Gaussians' data, structure-of-arrays, so the lane loops read
+// contiguously, plus for each Gaussian the tile rows [row0, row1) it can reach.
 struct TileData {
-  std::vector<float> x, y, a, b, c, o, r, g, bl, z, rowq, rowthr;
+  std::vector<float> x, y, a, b, c, o, r, g, bl, z;
+  std::vector<int32_t> row0, row1;
   void load(const int32_t* ids, int n, const float* m2, const float* con, const float* col, const float* op,
-            const float* dep) {
-    for (auto* v : {&x, &y, &a, &b, &c, &o, &r, &g, &bl, &z, &rowq, &rowthr}) v->resize(n);
+            const float* dep, int y0, int rows) {
+    for (auto* v : {&x, &y, &a, &b, &c, &o, &r, &g, &bl, &z}) v->resize(n);
+    row0.resize(n);
+    row1.resize(n);
     for (int k = 0; k < n; ++k) {
       const int i = ids[k];
       x[k] = m2[2 * i];
@@ -565,23 +552,95 @@ struct TileData {
       g[k] = col[3 * i + 1];
       bl[k] = col[3 * i + 2];
       z[k] = dep[i];
-      // Row cull: along a row at offset dy the largest power is -dy^2 (c - b^2/a) / 2, so the
-      // row can be skipped when o exp(that) < 1/255 for sure (margins keep this conservative).
-      rowq[k] = std::max(c[k] - b[k] * b[k] / a[k], 0.f) * (1.f - 1e-4f);
-      rowthr[k] = o[k] > ALPHA_MIN ? std::log(o[k] * 255.f) + 1e-3f : -1.f;
+      // Along a row at offset dy the largest power is -dy^2 (c - b^2/a) / 2, so rows with
+      // o exp(that) < 1/255 hold no pixel with alpha >= 1/255. The range is widened by margins
+      // (it may include a row too many, which costs time, never one too few).
+      const float q = std::max(c[k] - b[k] * b[k] / a[k], 0.f) * (1.f - 1e-4f);
+      const float thr = o[k] > ALPHA_MIN ? std::log(o[k] * 255.f) + 1e-3f : -1.f;
+      if (thr < 0.f) {
+        row0[k] = row1[k] = 0;
+        continue;
+      }
+      const float lo_y = (float)y0 + 0.5f, dymax = q > 0.f ? std::sqrt(2.f * thr / q) + 1e-3f : 1e30f;
+      const float f0 = std::ceil(y[k] - dymax - lo_y - 1e-3f), f1 = std::floor(y[k] + dymax - lo_y + 1e-3f);
+      row0[k] = (int32_t)std::min(std::max(f0, 0.f), (float)rows);
+      row1[k] = (int32_t)std::min(std::max(f1 + 1.f, 0.f), (float)rows);
     }
-  }
-  inline bool skip_row(int k, float py) const {
-    const float dy = y[k] - py;
-    return 0.5f * dy * dy * rowq[k] > rowthr[k];
   }
 };
 
-// The one formula for a Gaussian's power at a pixel, shared by forward and backward so both
-// make the same skip decisions bit for bit.
-static inline float gauss_power(float a, float b, float c, float dx, float dy) {
-  return -0.5f * (a * dx * dx + c * dy * dy) - b * dx * dy;
+// One tile row of 16 pixels as a GCC/Clang vector (AVX-512: one register; AVX2: two; SSE: four).
+typedef float vf __attribute__((vector_size(64)));
+typedef int32_t vi __attribute__((vector_size(64)));
+static_assert(sizeof(vf) == TILE * sizeof(float), "a vector is one tile row");
+
+static inline vf splat(float s) { return vf{} + s; }
+static inline vi splati(int32_t s) { return vi{} + s; }
+// Horizontal any / sum over a row, with the widest instructions the build targets.
+static inline bool any(vi m) {
+#if defined(__AVX512F__)
+  __m512i x;
+  std::memcpy(&x, &m, sizeof(x));
+  return _mm512_test_epi32_mask(x, x) != 0;
+#elif defined(__AVX2__)
+  __m256i a, b;
+  std::memcpy(&a, &m, 32);
+  std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
+  const __m256i o = _mm256_or_si256(a, b);
+  return !_mm256_testz_si256(o, o);
+#else
+  int64_t q[8];
+  std::memcpy(q, &m, sizeof(q));
+  return (q[0] | q[1] | q[2] | q[3] | q[4] | q[5] | q[6] | q[7]) != 0;
+#endif
 }
+static inline float hsum(vf v) {
+#if defined(__AVX512F__)
+  __m512 x;
+  std::memcpy(&x, &v, sizeof(x));
+  return _mm512_reduce_add_ps(x);
+#else
+  float s = 0.f;
+  for (int l = 0; l < TILE; ++l) s += v[l];
+  return s;
+#endif
+}
+
+// exp on [-87, 0] (Cephes-style polynomial, ~1 ulp) in plain vector arithmetic, so it needs
+// neither libm nor -ffast-math. Inputs are clamped to that range: below it every threshold here
+// sees 0 anyway, and a positive power (rounding only) is rejected by the caller.
+static inline vf vexp(vf x) {
+  x = x < -87.f ? splat(-87.f) : x;
+  x = x > 0.f ? splat(0.f) : x;
+  // Round to nearest with the 1.5 * 2^23 trick.
+  vf n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+  vf r = x - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  vf p = splat(1.9875691500e-4f);
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  vf y = p * r * r + r + 1.0f;
+  vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+  return y * (vf)bits;
+}
+
+// The one formula for power and alpha of Gaussian k over a row, shared by forward and backward
+// so both make the same skip decisions bit for bit. Returns G = exp(power); alpha via *al.
+static inline vf row_eval(const TileData& td, int k, vf PX, float py, vf& dx, float& dy, vf& power,
+                          vf& al) {
+  dx = td.x[k] - PX;
+  dy = td.y[k] - py;
+  const float a = td.a[k], b = td.b[k], c = td.c[k];
+  power = -0.5f * (a * dx * dx + c * dy * dy) - b * dx * dy;
+  vf G = vexp(power);
+  vf oa = td.o[k] * G;
+  return al = oa, G;
+}
+
+static inline vi row_valid(vf power, vf al) { return (power <= 0.f) & (al >= ALPHA_MIN); }
 
 }  // namespace
 
@@ -616,6 +675,8 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   float* od = depth.data_ptr<float>();
   int32_t* olast = last.data_ptr<int32_t>();
   float* oT = tfinal.data_ptr<float>();
+  vf lane;
+  for (int l = 0; l < TILE; ++l) lane[l] = (float)l + 0.5f;
 
 #pragma omp parallel
   {
@@ -624,57 +685,64 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
       const int tx = tile % tiles_x, ty = tile / tiles_x;
       const int start = bins.offsets[tile], n = bins.offsets[tile + 1] - start;
-      td.load(bins.ids.data() + start, n, m2, con, col, op, dep);
-      const int xb = tx * TILE;
-      float px[TILE];
-      for (int l = 0; l < TILE; ++l) px[l] = (float)(xb + l) + 0.5f;
-      for (int yy = ty * TILE; yy < std::min(H, (ty + 1) * TILE); ++yy) {
-        const float py = (float)yy + 0.5f;
-        float T[TILE], Cr[TILE], Cg[TILE], Cb[TILE], Cd[TILE];
-        int32_t lst[TILE];
-        int32_t alive[TILE];
-        for (int l = 0; l < TILE; ++l) {
-          T[l] = 1.f;
-          Cr[l] = Cg[l] = Cb[l] = Cd[l] = 0.f;
-          lst[l] = 0;
-          alive[l] = (xb + l < W) ? 1 : 0;
-        }
-        for (int k = 0; k < n; ++k) {
-          if (td.skip_row(k, py)) continue;
-          const float gx = td.x[k], dy = td.y[k] - py, ga = td.a[k], gb = td.b[k], gc = td.c[k], go = td.o[k];
-          const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
-          int32_t any = 0;
-#pragma omp simd reduction(| : any)
-          for (int l = 0; l < TILE; ++l) {
-            const float dx = gx - px[l];
-            const float power = gauss_power(ga, gb, gc, dx, dy);
-            const float al = std::min(amax, go * fexp(power));
-            const bool valid = alive[l] && power <= 0.f && al >= ALPHA_MIN;
-            const float testT = T[l] * (1.f - al);
-            const bool stop = valid && testT < T_MIN;
-            const bool contrib = valid && !stop;
-            const float w = contrib ? al * T[l] : 0.f;
-            Cr[l] += w * cr;
-            Cg[l] += w * cg;
-            Cb[l] += w * cbl;
-            Cd[l] += w * cz;
-            T[l] = contrib ? testT : T[l];
-            lst[l] = contrib ? k + 1 : lst[l];
-            alive[l] = stop ? 0 : alive[l];
-            any |= alive[l];
+      const int xb = tx * TILE, y0 = ty * TILE, rows = std::min(H - y0, TILE);
+      td.load(bins.ids.data() + start, n, m2, con, col, op, dep, y0, rows);
+      const vf PX = lane + (float)xb;
+      vi inside;
+      for (int l = 0; l < TILE; ++l) inside[l] = (xb + l < W) ? -1 : 0;
+      // Tile-major: each Gaussian visits the tile's rows (state for 256 pixels stays in L1).
+      vf T[TILE], Cr[TILE], Cg[TILE], Cb[TILE], Cd[TILE];
+      vi lst[TILE], alive[TILE];
+      bool row_alive[TILE];
+      int n_alive = rows;
+      for (int r = 0; r < rows; ++r) {
+        T[r] = splat(1.f);
+        Cr[r] = Cg[r] = Cb[r] = Cd[r] = splat(0.f);
+        lst[r] = splati(0);
+        alive[r] = inside;
+        row_alive[r] = true;
+      }
+      for (int k = 0; k < n && n_alive > 0; ++k) {
+        const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
+        for (int r = td.row0[k]; r < td.row1[k]; ++r) {
+          const float py = (float)(y0 + r) + 0.5f;
+          if (!row_alive[r]) continue;
+          vf dx, power, al;
+          float dy;
+          row_eval(td, k, PX, py, dx, dy, power, al);
+          al = al < amax ? al : splat(amax);
+          const vi valid = alive[r] & row_valid(power, al);
+          const vf testT = T[r] * (1.f - al);
+          const vi stop = valid & (testT < T_MIN);
+          const vi contrib = valid & ~stop;
+          const vf w = contrib ? al * T[r] : splat(0.f);
+          Cr[r] += w * cr;
+          Cg[r] += w * cg;
+          Cb[r] += w * cbl;
+          Cd[r] += w * cz;
+          T[r] = contrib ? testT : T[r];
+          lst[r] = contrib ? splati(k + 1) : lst[r];
+          if (any(stop)) {
+            alive[r] &= ~stop;
+            if (!any(alive[r])) {
+              row_alive[r] = false;
+              --n_alive;
+            }
           }
-          if (!any) break;
         }
+      }
+      for (int r = 0; r < rows; ++r) {
         for (int l = 0; l < TILE && xb + l < W; ++l) {
-          const int64_t pix = (int64_t)yy * W + xb + l;
-          oimg[3 * pix] = Cr[l] + T[l] * bg[0];
-          oimg[3 * pix + 1] = Cg[l] + T[l] * bg[1];
-          oimg[3 * pix + 2] = Cb[l] + T[l] * bg[2];
-          const float acc = 1.f - T[l];
+          const int64_t pix = (int64_t)(y0 + r) * W + xb + l;
+          const float t = T[r][l];
+          oimg[3 * pix] = Cr[r][l] + t * bg[0];
+          oimg[3 * pix + 1] = Cg[r][l] + t * bg[1];
+          oimg[3 * pix + 2] = Cb[r][l] + t * bg[2];
+          const float acc = 1.f - t;
           oa[pix] = acc;
-          od[pix] = acc > 0.f ? Cd[l] / acc : 0.f;
-          olast[pix] = lst[l];
-          oT[pix] = T[l];
+          od[pix] = acc > 0.f ? Cd[r][l] / acc : 0.f;
+          olast[pix] = lst[r][l];
+          oT[pix] = t;
         }
       }
     }
@@ -713,6 +781,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const float* gimg = v_image.data_ptr<float>();
   const float* galpha = v_alpha.data_ptr<float>();
   const float* gdepth = v_depth.data_ptr<float>();
+  vf lane;
+  for (int l = 0; l < TILE; ++l) lane[l] = (float)l + 0.5f;
 
 #pragma omp parallel num_threads(nt)
   {
@@ -723,86 +793,94 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
       const int tx = tile % tiles_x, ty = tile / tiles_x;
       const int start = offs[tile], n = offs[tile + 1] - start;
       if (n == 0) continue;
-      td.load(pid + start, n, m2, con, col, op, dep);
-      const int xb = tx * TILE;
-      float px[TILE];
-      for (int l = 0; l < TILE; ++l) px[l] = (float)(xb + l) + 0.5f;
-      for (int yy = ty * TILE; yy < std::min(H, (ty + 1) * TILE); ++yy) {
-        const float py = (float)yy + 0.5f;
-        float T[TILE], Tf[TILE], gR[TILE], gG[TILE], gB[TILE], gD[TILE], gAb[TILE];
-        float Sr[TILE], Sg[TILE], Sb[TILE], Sd[TILE];
-        int32_t lst[TILE];
-        int kmax = 0;
+      const int xb = tx * TILE, y0 = ty * TILE, rows = std::min(H - y0, TILE);
+      td.load(pid + start, n, m2, con, col, op, dep, y0, rows);
+      const vf PX = lane + (float)xb;
+      vf T[TILE], Tf[TILE], gR[TILE], gG[TILE], gB[TILE], gD[TILE], gAb[TILE];
+      vf Sr[TILE], Sg[TILE], Sb[TILE], Sd[TILE];
+      vi lst[TILE];
+      int row_kmax[TILE];
+      int kmax = 0;
+      for (int r = 0; r < rows; ++r) {
+        Sr[r] = Sg[r] = Sb[r] = Sd[r] = splat(0.f);
+        row_kmax[r] = 0;
         for (int l = 0; l < TILE; ++l) {
-          Sr[l] = Sg[l] = Sb[l] = Sd[l] = 0.f;
           if (xb + l >= W) {
-            lst[l] = 0;
-            T[l] = Tf[l] = 1.f;
-            gR[l] = gG[l] = gB[l] = gD[l] = gAb[l] = 0.f;
+            lst[r][l] = 0;
+            T[r][l] = Tf[r][l] = 1.f;
+            gR[r][l] = gG[r][l] = gB[r][l] = gD[r][l] = gAb[r][l] = 0.f;
             continue;
           }
-          const int64_t pix = (int64_t)yy * W + xb + l;
-          lst[l] = plast[pix];
-          kmax = std::max(kmax, (int)lst[l]);
-          T[l] = Tf[l] = pT[pix];
-          gR[l] = gimg[3 * pix];
-          gG[l] = gimg[3 * pix + 1];
-          gB[l] = gimg[3 * pix + 2];
-          const float acc = 1.f - Tf[l];
+          const int64_t pix = (int64_t)(y0 + r) * W + xb + l;
+          lst[r][l] = plast[pix];
+          row_kmax[r] = std::max(row_kmax[r], (int)plast[pix]);
+          T[r][l] = Tf[r][l] = pT[pix];
+          gR[r][l] = gimg[3 * pix];
+          gG[r][l] = gimg[3 * pix + 1];
+          gB[r][l] = gimg[3 * pix + 2];
+          const float acc = 1.f - pT[pix];
           // depth = D / A: dL/dD = g / A and an extra -g depth / A on dL/dA.
-          gD[l] = acc > 0.f ? gdepth[pix] / acc : 0.f;
-          float gA = galpha[pix] - (acc > 0.f ? gdepth[pix] * pdo[pix] / acc : 0.f);
+          gD[r][l] = acc > 0.f ? gdepth[pix] / acc : 0.f;
+          const float gA = galpha[pix] - (acc > 0.f ? gdepth[pix] * pdo[pix] / acc : 0.f);
           // The background enters as T_final * bg: fold it into the alpha-output term.
-          gAb[l] = gA - (gR[l] * bg[0] + gG[l] * bg[1] + gB[l] * bg[2]);
+          gAb[r][l] = gA - (gimg[3 * pix] * bg[0] + gimg[3 * pix + 1] * bg[1] + gimg[3 * pix + 2] * bg[2]);
         }
-        for (int k = kmax - 1; k >= 0; --k) {
-          if (td.skip_row(k, py)) continue;
-          const float gx = td.x[k], dy = td.y[k] - py, ga = td.a[k], gb = td.b[k], gc = td.c[k], go = td.o[k];
-          const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
-          float s_mx = 0, s_my = 0, s_a = 0, s_b = 0, s_c = 0, s_r = 0, s_g = 0, s_bl = 0, s_o = 0, s_z = 0;
-#pragma omp simd reduction(+ : s_mx, s_my, s_a, s_b, s_c, s_r, s_g, s_bl, s_o, s_z)
-          for (int l = 0; l < TILE; ++l) {
-            const float dx = gx - px[l];
-            const float power = gauss_power(ga, gb, gc, dx, dy);
-            const float G = fexp(power);
-            const float al = std::min(amax, go * G);
-            const bool valid = k < lst[l] && power <= 0.f && al >= ALPHA_MIN;
-            const float om = 1.f - al;
-            const float Tb = T[l] / om;  // transmittance in front of this Gaussian
-            const float w = valid ? al * Tb : 0.f;
-            s_r += w * gR[l];
-            s_g += w * gG[l];
-            s_bl += w * gB[l];
-            s_z += w * gD[l];
-            float dLda = Tb * (gR[l] * (cr - Sr[l]) + gG[l] * (cg - Sg[l]) + gB[l] * (cbl - Sb[l]) +
-                               gD[l] * (cz - Sd[l])) +
-                         gAb[l] * Tf[l] / om;
-            dLda = (valid && go * G <= amax) ? dLda : 0.f;  // alpha clamped at alpha_max: no grad
-            Sr[l] = valid ? al * cr + om * Sr[l] : Sr[l];
-            Sg[l] = valid ? al * cg + om * Sg[l] : Sg[l];
-            Sb[l] = valid ? al * cbl + om * Sb[l] : Sb[l];
-            Sd[l] = valid ? al * cz + om * Sd[l] : Sd[l];
-            T[l] = valid ? Tb : T[l];
-            const float vpow = go * G * dLda;
-            s_o += G * dLda;
-            s_mx += -vpow * (ga * dx + gb * dy);
-            s_my += -vpow * (gc * dy + gb * dx);
-            s_a += -0.5f * vpow * dx * dx;
-            s_b += -vpow * dx * dy;
-            s_c += -0.5f * vpow * dy * dy;
-          }
-          float* dst = mybuf + (size_t)pid[start + k] * NG;
-          dst[0] += s_mx;
-          dst[1] += s_my;
-          dst[2] += s_a;
-          dst[3] += s_b;
-          dst[4] += s_c;
-          dst[5] += s_r;
-          dst[6] += s_g;
-          dst[7] += s_bl;
-          dst[8] += s_o;
-          dst[9] += s_z;
+        kmax = std::max(kmax, row_kmax[r]);
+      }
+      // Back to front: transmittance in front of Gaussian k is recovered as T / (1 - alpha_k),
+      // and S* hold the normalised colour/depth composited behind it.
+      for (int k = kmax - 1; k >= 0; --k) {
+        const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
+        const float ga = td.a[k], gb = td.b[k], gc = td.c[k], go = td.o[k];
+        vf a_mx{}, a_my{}, a_a{}, a_b{}, a_c{}, a_r{}, a_g{}, a_bl{}, a_o{}, a_z{};
+        bool touched = false;
+        for (int r = td.row0[k]; r < td.row1[k]; ++r) {
+          const float py = (float)(y0 + r) + 0.5f;
+          if (k >= row_kmax[r]) continue;
+          vf dx, power, oa;
+          float dy;
+          const vf G = row_eval(td, k, PX, py, dx, dy, power, oa);
+          const vf al = oa < amax ? oa : splat(amax);
+          const vi valid = (splati(k) < lst[r]) & row_valid(power, al);
+          if (!any(valid)) continue;
+          touched = true;
+          const vf om = 1.f - al;
+          const vf Tb = T[r] / om;
+          const vf w = valid ? al * Tb : splat(0.f);
+          a_r += w * gR[r];
+          a_g += w * gG[r];
+          a_bl += w * gB[r];
+          a_z += w * gD[r];
+          vf dLda = Tb * (gR[r] * (cr - Sr[r]) + gG[r] * (cg - Sg[r]) + gB[r] * (cbl - Sb[r]) +
+                          gD[r] * (cz - Sd[r])) +
+                    gAb[r] * Tf[r] / om;
+          // alpha clamped at alpha_max passes no gradient (as autograd through min()).
+          dLda = (valid & (oa <= amax)) ? dLda : splat(0.f);
+          Sr[r] = valid ? al * cr + om * Sr[r] : Sr[r];
+          Sg[r] = valid ? al * cg + om * Sg[r] : Sg[r];
+          Sb[r] = valid ? al * cbl + om * Sb[r] : Sb[r];
+          Sd[r] = valid ? al * cz + om * Sd[r] : Sd[r];
+          T[r] = valid ? Tb : T[r];
+          const vf vpow = go * G * dLda;
+          a_o += G * dLda;
+          a_mx -= vpow * (ga * dx + gb * dy);
+          a_my -= vpow * (gc * dy + gb * dx);
+          a_a -= 0.5f * vpow * dx * dx;
+          a_b -= vpow * dx * dy;
+          a_c -= 0.5f * vpow * dy * dy;
         }
+        if (!touched) continue;
+        float* dst = mybuf + (size_t)pid[start + k] * NG;
+        dst[0] += hsum(a_mx);
+        dst[1] += hsum(a_my);
+        dst[2] += hsum(a_a);
+        dst[3] += hsum(a_b);
+        dst[4] += hsum(a_c);
+        dst[5] += hsum(a_r);
+        dst[6] += hsum(a_g);
+        dst[7] += hsum(a_bl);
+        dst[8] += hsum(a_o);
+        dst[9] += hsum(a_z);
       }
     }
   }

@@ -139,6 +139,13 @@ def _pick_points(vr, rng: np.random.Generator, count: int, max_dist: float) -> n
     return rng.choice(len(w), size=k, replace=False, p=w / w.sum())
 
 
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
 _JOB: dict | None = None  # the render job, inherited by forked workers
 
 
@@ -227,24 +234,28 @@ def generate_town(
         raise ValueError(f"town: image size {params.width}x{params.height} is too small (min 8x8)")
     if params.samples < 1:
         raise ValueError("town: samples must be >= 1")
+    if params.num_views < 1:
+        raise ValueError("town: num_views must be >= 1")
+    if min(params.num_buildings, params.num_trees, params.num_cars) < 0:
+        raise ValueError("town: object counts must be >= 0")
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise ValueError(f"{out} already exists (use overwrite=True / --force to replace it)")
     tmp = out.with_name(out.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    _remove(tmp)
     try:
         stats = _write_dataset(tmp, params, workers, progress)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # nothing half-written is left behind
         raise
     if out.exists():
+        # Swap in the new folder, then delete the old one: a crash between the two renames
+        # leaves OUT.old and the complete OUT.tmp, never a half-written OUT.
         old = out.with_name(out.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
+        _remove(old)
         os.replace(out, old)
         os.replace(tmp, out)
-        shutil.rmtree(old)
+        _remove(old)
     else:
         os.replace(tmp, out)
     if progress:

@@ -287,3 +287,37 @@ def test_banded_rendering_is_identical(monkeypatch):
     for f in tr._FIELDS:
         np.testing.assert_array_equal(getattr(whole, f), getattr(banded, f))
     assert whole.building_frac.max() == 1.0 and whole.building_frac.min() == 0.0
+
+
+def test_flight_plan_is_an_oblique_survey():
+    from sharpsplat.scene.town import flight_plan
+
+    plan = flight_plan(48, 34.0, np.random.default_rng(0))
+    legs = [p["leg"] for p in plan]
+    assert len(plan) == 48 and legs.count("grid") == 16
+    assert legs.count("orbit0") == legs.count("orbit1") == 16
+    for p in plan:
+        R = p["viewmat"][:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(R) > 0
+        forward, down = R[2], R[1]  # camera z and y axes in world coordinates
+        pitch = np.degrees(np.arcsin(-forward[2]))
+        assert 20 < pitch < 70, pitch  # oblique: neither horizontal nor nadir
+        assert down[2] < 0  # image "down" points towards the ground: no rolled cameras
+        assert 25 < p["position"][2] < 60
+    # Orbits circle the town: camera azimuths cover all directions.
+    az = np.degrees(
+        np.arctan2(*np.array([p["position"][:2] for p in plan if p["leg"] == "orbit0"]).T[::-1])
+    )
+    assert np.ptp(np.sort(az)) > 300
+    assert len(flight_plan(1, 34.0, np.random.default_rng(0))) == 1
+
+
+def test_bad_arguments_raise_one_line_errors(tmp_path: Path):
+    with pytest.raises(ValueError, match="too small"):
+        generate_town(tmp_path / "a", width=4, height=4, num_views=1)
+    with pytest.raises(ValueError, match="num_views"):
+        generate_town(tmp_path / "b", num_views=0)
+    with pytest.raises(ValueError, match="samples"):
+        generate_town(tmp_path / "c", samples=0)
+    assert not any(tmp_path.iterdir())

@@ -23,6 +23,14 @@ VERBS: dict[str, tuple[str, str]] = {
         "sharpsplat.scene.cli_prepare",
         "photos -> COLMAP dataset: SfM, or triangulation from known poses",
     ),
+    "compare": (
+        "sharpsplat.evaluate.cli_compare",
+        "train 3DGS and SharpSplat alike, evaluate both, write a report",
+    ),
+    "demo": (
+        "sharpsplat.evaluate.cli_demo",
+        "the whole method on the built-in town, with its report",
+    ),
 }
 
 

@@ -85,7 +85,7 @@ class Report:
         rows: evaluated models; several datasets, methods and iterations may be mixed.
         ground_truth: dataset -> {test image name -> photo path} (for the figures).
         masks: dataset -> {test image name -> building mask path}; optional.
-        edge_maps: dataset -> {test image name -> edge map path (PNG/NPY, [H, W])}: where the
+        edge_maps: dataset -> {test image name -> edge map [H, W] (array, or PNG/NPY path)}: where the
             crops zoom in; without one, the Sobel magnitude of the photo (inside the mask).
         curves: run label -> metrics.jsonl path (training curves).
         settings: shown as JSON (iterations, resolution, seeds, ...).
@@ -96,7 +96,7 @@ class Report:
     rows: list[ReportRow]
     ground_truth: dict[str, dict[str, Path]] = field(default_factory=dict)
     masks: dict[str, dict[str, Path]] = field(default_factory=dict)
-    edge_maps: dict[str, dict[str, Path]] = field(default_factory=dict)
+    edge_maps: dict[str, dict[str, Any]] = field(default_factory=dict)
     curves: dict[str, Path] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
@@ -271,11 +271,13 @@ def _load_rgb(path: Path) -> np.ndarray:
         return np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
 
 
-def _load_gray(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    """[H, W] float32: an edge map or mask from PNG or NPY, resized to ``shape`` if needed."""
+def _load_gray(path: Path | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """[H, W] float32: an edge map or mask (array, PNG or NPY), resized to ``shape`` if needed."""
     from PIL import Image
 
-    if path.suffix == ".npy":
+    if isinstance(path, np.ndarray):
+        a = path.astype(np.float32).squeeze()
+    elif path.suffix == ".npy":
         a = np.load(path).astype(np.float32).squeeze()
     else:
         with Image.open(path) as im:
@@ -424,7 +426,7 @@ def make_figures(
             mask_path = report.masks.get(dataset, {}).get(name)
             mask = _load_gray(mask_path, (h, w)) if mask_path else None
             edge_path = report.edge_maps.get(dataset, {}).get(name)
-            if edge_path is not None and edge_path.is_file():
+            if isinstance(edge_path, np.ndarray) or (edge_path is not None and edge_path.is_file()):
                 strength = _load_gray(edge_path, (h, w))
             else:
                 strength = edge_strength(gt, mask)

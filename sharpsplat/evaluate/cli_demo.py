@@ -1,0 +1,135 @@
+"""`sharpsplat demo`: the whole method on the built-in town, in one command.
+
+Generates the procedural UAV town (a COLMAP dataset with ground-truth building masks), builds
+its edge maps from those masks (mask source "scene"), runs ``compare`` (3DGS vs SharpSplat,
+same seeds and settings) with a CPU-sized budget, prints the table and the report's path.
+Re-running reuses what is already there (town, edge cache, finished runs, evaluations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class DemoBudget:
+    """Town size and training budget of one demo variant."""
+
+    num_views: int
+    width: int
+    height: int
+    samples: int  # town supersampling (rays per pixel side)
+    iterations: int
+    eval_at: tuple[int, ...]
+    edge_weights: tuple[float, ...]
+    max_gaussians: int  # densification cap, keeps CPU time bounded
+    sh_degree: int
+    test_every: int
+
+
+# Full demo: sized to finish within 15 minutes on a 2-core CPU from a fresh set-up.
+FULL = DemoBudget(
+    num_views=32,
+    width=240,
+    height=180,
+    samples=2,
+    iterations=2000,
+    eval_at=(1000, 2000),
+    edge_weights=(0.01,),
+    max_gaussians=60000,
+    sh_degree=1,
+    test_every=8,
+)
+# --quick: the CI end-to-end test (well under a minute).
+QUICK = DemoBudget(
+    num_views=9,
+    width=96,
+    height=72,
+    samples=1,
+    iterations=40,
+    eval_at=(20, 40),
+    edge_weights=(0.01,),
+    max_gaussians=5000,
+    sh_degree=0,
+    test_every=8,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    parser.add_argument("--quick", action="store_true", help="tiny town and budget (CI, <1 min)")
+    parser.add_argument("--iterations", type=int, help="override the training iterations")
+    parser.add_argument("--edge-weight", help="override λ_edge, comma-separated for a sweep")
+    parser.add_argument("--backend", default="auto", choices=["auto", "cpu", "cuda", "reference"])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
+
+
+def ensure_town(out: Path, b: DemoBudget, seed: int, progress: bool) -> Path:
+    """The town dataset in ``out`` (generated once; regenerated when its settings differ)."""
+    from sharpsplat.scene.town import generate_town
+
+    want = {k: getattr(b, k) for k in ("num_views", "width", "height", "samples")}
+    want["seed"] = seed
+    stamp = out / "demo_town.json"
+    if out.is_dir() and stamp.is_file() and json.loads(stamp.read_text()) == want:
+        return out
+    path = generate_town(out, overwrite=True, progress=progress, **want)
+    from sharpsplat.evaluate.report import atomic_write_text
+
+    atomic_write_text(stamp, json.dumps(want) + "\n")
+    return Path(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from sharpsplat.evaluate.cli_compare import parse_floats
+    from sharpsplat.evaluate.compare import CompareConfig, compare
+
+    t0 = time.perf_counter()
+    b = QUICK if args.quick else FULL
+    iterations = args.iterations or b.iterations
+    eval_at = tuple(s for s in b.eval_at if s < iterations) + (iterations,)
+    weights = (
+        parse_floats(args.edge_weight, "--edge-weight") if args.edge_weight else b.edge_weights
+    )
+    out = Path(args.out)
+    progress = not args.quick
+    print(f"[demo] town: {b.num_views} views at {b.width}x{b.height} -> {out / 'town'}")
+    data = ensure_town(out / "town", b, args.seed, progress)
+    cc = CompareConfig(
+        iterations=iterations,
+        eval_at=eval_at,
+        edge_weights=weights,
+        seed=args.seed,
+        downscale=1,
+        test_every=b.test_every,
+        backend=args.backend,
+        overrides={"densify.max_gaussians": b.max_gaussians, "sh_degree": b.sh_degree},
+        mask_source="scene",
+        lpips=not args.no_lpips,
+        progress=progress,
+    )
+    settings_note = (
+        f"demo budget: {b.num_views} town views at {b.width}x{b.height}, {iterations} iterations, "
+        f"evaluated at {', '.join(map(str, eval_at))}, λ_edge {', '.join(f'{w:g}' for w in weights)}, "
+        f"at most {b.max_gaussians} Gaussians, SH degree {b.sh_degree} (a CPU-sized budget, far "
+        "below the paper's 15K iterations: absolute numbers are low, the comparison is the point)"
+    )
+    res = compare(
+        [data],
+        out,
+        config=cc,
+        labels=["town"],
+        title="SharpSplat demo: the procedural town",
+        notes=[settings_note],
+    )
+    print()
+    print(res.table)
+    print(f"report: {res.report}")
+    print(f"[demo] done in {time.perf_counter() - t0:.0f} s ({asdict(b)})")
+    return 0

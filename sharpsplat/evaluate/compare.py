@@ -1,0 +1,323 @@
+"""The paper's experiment: plain 3DGS (λ_edge = 0) vs SharpSplat (λ_edge > 0), same everything else.
+
+For each dataset: load the scene once, make (or take) its edge cache, train the baseline and one
+SharpSplat run per λ with identical seeds and settings through ``sharpsplat.train.loop.train``,
+evaluate every run at every ``eval_at`` iteration (and the last), and write one report.
+
+Layout of ``out``::
+
+    out/<dataset>/runs/3dgs/                 run folders (config.json, metrics.jsonl, PLYs, eval/)
+    out/<dataset>/runs/sharpsplat_l0.01/
+    out/<dataset>/edges/                     edge cache built here when none was given
+    out/report/report.html, report.md, results.csv, results.json, curves.png, figures/
+
+Re-running with the same settings reuses finished runs and evaluations (a new λ only trains
+that λ); an interrupted run is resumed from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sharpsplat.evaluate.report import Report, ReportRow, markdown_table, write_report
+
+
+@dataclass
+class CompareConfig:
+    """Settings shared by every run of a comparison.
+
+    Attributes:
+        iterations: training iterations per run.
+        eval_at: iterations evaluated (the last is always added).
+        edge_weights: λ_edge of the SharpSplat runs (the baseline, λ = 0, always runs).
+        seed, downscale, test_every, backend, device: passed to every run unchanged.
+        overrides: extra TrainConfig fields for every run, dotted keys allowed
+            (e.g. {"densify.max_gaussians": 100000, "sh_degree": 1}).
+        mask_source: where the edge cache's building masks come from when no cache is given:
+            "scene" (the dataset's masks/), "folder" (``mask_dir``), "sam3", or "none".
+        mask_dir: folder of masks for ``mask_source="folder"``.
+        lpips: compute LPIPS in the evaluations.
+        progress: progress bars.
+    """
+
+    iterations: int = 15000
+    eval_at: tuple[int, ...] = (7000, 15000)
+    edge_weights: tuple[float, ...] = (0.01,)
+    seed: int = 0
+    downscale: float = 1
+    test_every: int = 8
+    backend: str = "auto"
+    device: str = "auto"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    mask_source: str = "scene"
+    mask_dir: str | None = None
+    lpips: bool = True
+    progress: bool = True
+
+    def eval_steps(self) -> list[int]:
+        return sorted({s for s in self.eval_at if 0 < s <= self.iterations} | {self.iterations})
+
+
+def method_label(lambda_edge: float) -> str:
+    """ "3DGS" for the baseline, "SharpSplat λ=<λ>" otherwise."""
+    return "3DGS" if lambda_edge == 0 else f"SharpSplat λ={lambda_edge:g}"
+
+
+def run_name(lambda_edge: float) -> str:
+    """Folder name of a run: ``3dgs`` or ``sharpsplat_l<λ>``."""
+    return "3dgs" if lambda_edge == 0 else f"sharpsplat_l{lambda_edge:g}"
+
+
+def _set_dotted(cfg: Any, key: str, value: Any) -> None:
+    obj = cfg
+    parts = key.split(".")
+    for p in parts[:-1]:
+        obj = getattr(obj, p)
+    if not hasattr(obj, parts[-1]):
+        raise ValueError(f"unknown training setting {key!r}")
+    current = getattr(obj, parts[-1])
+    if isinstance(current, tuple) and isinstance(value, list):
+        value = tuple(value)
+    setattr(obj, parts[-1], value)
+
+
+def train_config(
+    data: Path, out: Path, lambda_edge: float, edges: Path | None, cc: CompareConfig
+) -> Any:
+    """The TrainConfig of one run: everything from ``cc``, only λ_edge and the cache differ."""
+    from sharpsplat.config import TrainConfig
+
+    cfg = TrainConfig()
+    cfg.data = str(data)
+    cfg.out = str(out)
+    cfg.edges = str(edges) if (edges is not None and lambda_edge > 0) else None
+    cfg.iterations = int(cc.iterations)
+    cfg.eval_at = tuple(cc.eval_steps())
+    cfg.seed = int(cc.seed)
+    cfg.downscale = cc.downscale
+    cfg.test_every = int(cc.test_every)
+    cfg.backend = cc.backend
+    cfg.device = cc.device
+    cfg.progress = cc.progress
+    for k, v in cc.overrides.items():
+        _set_dotted(cfg, k, v)
+    cfg.loss.lambda_edge = float(lambda_edge)
+    return cfg
+
+
+def _comparable(d: dict[str, Any]) -> dict[str, Any]:
+    """A config dict without the fields that may differ between a run and its resumption."""
+    d = json.loads(json.dumps(d))
+    for k in ("resume", "progress", "tensorboard"):
+        d.pop(k, None)
+    return d
+
+
+def ensure_run(cfg: Any, scene: Any) -> Path:
+    """Trains ``cfg`` unless its run folder already holds it finished; resumes a cut-off one.
+
+    Raises ValueError when the folder holds a run with other settings (never overwritten).
+    """
+    from sharpsplat.config import load_config
+    from sharpsplat.evaluate.evaluate import list_iterations
+    from sharpsplat.train.loop import train
+
+    run = Path(cfg.out)
+    if (run / "config.json").is_file():
+        old = load_config(run / "config.json")
+        if _comparable(old.to_dict()) != _comparable(cfg.to_dict()):
+            raise ValueError(
+                f"{run} holds a run with other settings; choose another --out or remove it"
+            )
+        its = list_iterations(run)
+        if all(s in its for s in cfg.eval_at):
+            return run
+        from sharpsplat.train.checkpoint import list_checkpoints
+
+        if list_checkpoints(run):
+            cfg = dataclasses.replace(cfg, resume=str(run))
+            return Path(train(cfg, scene=scene))
+        raise ValueError(f"{run} holds an unfinished run without checkpoints; remove it")
+    return Path(train(cfg, scene=scene))
+
+
+def ensure_eval(run: Path, iteration: int, scene: Any, cc: CompareConfig) -> Any:
+    """Evaluates ``run`` at ``iteration`` unless ``eval/iteration_<N>/metrics.json`` is newer."""
+    from sharpsplat.evaluate.evaluate import EvalResult, evaluate_run, list_iterations
+
+    out = run / "eval" / f"iteration_{iteration}"
+    ply = list_iterations(run).get(iteration)
+    if ply is None:
+        raise FileNotFoundError(f"{run} has no PLY for iteration {iteration}")
+    done = out / "metrics.json"
+    if done.is_file() and done.stat().st_mtime >= ply.stat().st_mtime:
+        res = EvalResult.read(done)
+        if (not cc.lpips) or res.mean.get("lpips") == res.mean.get("lpips"):  # not nan
+            return res
+    return evaluate_run(
+        run,
+        iteration=iteration,
+        scene=scene,
+        out=out,
+        backend=cc.backend,
+        device=cc.device,
+        lpips=cc.lpips,
+        progress=cc.progress,
+    )
+
+
+def ensure_edges(scene: Any, out: Path, cc: CompareConfig) -> Path:
+    """The edge cache of ``scene`` built into ``out`` from ``cc.mask_source`` (reused if fresh).
+
+    Covers the test views too: training reads only its own views' maps, and the report zooms
+    into the test views where their edge maps are strongest.
+    """
+    from sharpsplat.edges.cache import build_cache
+    from sharpsplat.edges.masks import make_mask_source
+
+    source = make_mask_source(cc.mask_source, mask_dir=cc.mask_dir, device=cc.device)
+    build_cache(scene.views, source, out, previews=False, progress=cc.progress)
+    return out
+
+
+def test_edge_maps(cache: Path | None, views: Sequence[Any]) -> dict[str, Any]:
+    """{test image name -> [H, W] edge map} from ``cache`` for the views it holds."""
+    if cache is None:
+        return {}
+    from sharpsplat.edges.cache import EdgeCache
+
+    try:
+        c = EdgeCache.open(cache)
+    except (FileNotFoundError, ValueError):
+        return {}
+    names = set(c.names)
+    out = {}
+    for v in views:
+        if v.name in names and tuple(c.size(v.name)) == (v.width, v.height):
+            out[v.name] = c.load(v.name).numpy()
+    return out
+
+
+@dataclass
+class CompareResult:
+    """What ``compare`` produced."""
+
+    report: Path  # report.html
+    rows: list[ReportRow]
+    table: str  # the Markdown table
+    runs: dict[str, dict[float, Path]]  # dataset -> λ -> run folder
+
+
+def compare(
+    datasets: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    *,
+    config: CompareConfig | None = None,
+    edges: Sequence[str | os.PathLike | None] | None = None,
+    labels: Sequence[str] | None = None,
+    title: str = "SharpSplat vs 3DGS",
+    notes: Sequence[str] = (),
+    log: Any = print,
+) -> CompareResult:
+    """Runs the comparison on each dataset and writes one report into ``out/report``.
+
+    Args:
+        datasets: dataset folders (COLMAP layout).
+        out: output folder (runs, edge caches, report).
+        config: shared settings (default :class:`CompareConfig`).
+        edges: one edge cache per dataset (None entries: build from ``config.mask_source``).
+        labels: dataset labels in the tables (default the folder names).
+        log: where progress lines go (``print``, or a no-op).
+    """
+    from sharpsplat.scene import load_scene
+
+    cc = config or CompareConfig()
+    out = Path(out)
+    datasets = [Path(d) for d in datasets]
+    if not datasets:
+        raise ValueError("compare needs at least one dataset")
+    edges = list(edges) if edges is not None else [None] * len(datasets)
+    if len(edges) != len(datasets):
+        raise ValueError(f"{len(edges)} edge caches for {len(datasets)} datasets")
+    labels = list(labels) if labels is not None else [_label(d) for d in datasets]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"dataset labels must differ, got {labels}")
+    lambdas = [0.0] + sorted({float(w) for w in cc.edge_weights if float(w) > 0})
+    if any(float(w) < 0 for w in cc.edge_weights):
+        raise ValueError(f"edge weights must be >= 0, got {list(cc.edge_weights)}")
+
+    rows: list[ReportRow] = []
+    runs: dict[str, dict[float, Path]] = {}
+    gts: dict[str, dict[str, Path]] = {}
+    masks: dict[str, dict[str, Path]] = {}
+    edge_maps: dict[str, dict[str, Any]] = {}
+    curves: dict[str, Path] = {}
+    for data, cache, label in zip(datasets, edges, labels, strict=True):
+        if not data.exists():
+            raise FileNotFoundError(f"dataset {data} does not exist")
+        scene = load_scene(data, downscale=cc.downscale, test_every=cc.test_every)
+        if not scene.test:
+            raise ValueError(f"{data}: no test views (test_every={cc.test_every})")
+        base = out / _slug(label)
+        if len(lambdas) > 1 and cache is None:
+            log(f"[{label}] edge maps ({cc.mask_source} masks)")
+            cache = ensure_edges(scene, base / "edges", cc)
+        runs[label] = {}
+        for lam in lambdas:
+            cfg = train_config(data, base / "runs" / run_name(lam), lam, cache, cc)
+            log(f"[{label}] training {method_label(lam)}: {cc.iterations} iterations")
+            run = ensure_run(cfg, scene)
+            runs[label][lam] = run
+            if (run / "metrics.jsonl").is_file():
+                key = method_label(lam) if len(datasets) == 1 else f"{label}: {method_label(lam)}"
+                curves[key] = run / "metrics.jsonl"
+            for it in cc.eval_steps():
+                log(f"[{label}] evaluating {method_label(lam)} @ {it}")
+                res = ensure_eval(run, it, scene, cc)
+                rows.append(
+                    ReportRow(
+                        dataset=label,
+                        method=method_label(lam),
+                        lambda_edge=lam,
+                        iteration=it,
+                        metrics=dict(res.mean),
+                        renders=run / "eval" / f"iteration_{it}" / "renders",
+                        per_image=res.per_image,
+                        run=run,
+                    )
+                )
+        edge_maps[label] = test_edge_maps(Path(cache) if cache else None, scene.test)
+        gts[label] = {v.name: Path(v.image_path) for v in scene.test}
+        masks[label] = {
+            v.name: Path(v.building_mask_path) for v in scene.test if v.building_mask_path
+        }
+
+    settings = dataclasses.asdict(cc)
+    settings["datasets"] = {lab: str(d) for lab, d in zip(labels, datasets, strict=True)}
+    report = Report(
+        title=title,
+        rows=rows,
+        ground_truth=gts,
+        masks=masks,
+        edge_maps=edge_maps,
+        curves=curves,
+        settings=settings,
+        notes=list(notes),
+    )
+    html_path = write_report(report, out / "report")
+    return CompareResult(html_path, rows, markdown_table(rows), runs)
+
+
+def _label(path: Path) -> str:
+    p = path.resolve()
+    return p.name if p.name not in ("", "sparse", "0") else p.parent.name
+
+
+def _slug(s: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in s)

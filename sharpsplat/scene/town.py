@@ -198,6 +198,7 @@ def generate_town(
     num_trees: int = 26,
     num_cars: int = 10,
     samples: int = 3,
+    hfov_deg: float = 65.0,
     overwrite: bool = False,
     progress: bool = False,
     workers: int | None = None,
@@ -215,6 +216,7 @@ def generate_town(
         width, height: image size in pixels.
         num_buildings, num_trees, num_cars: object counts.
         samples: supersampling, ``samples x samples`` rays per pixel (>= 1).
+        hfov_deg: horizontal field of view of the (PINHOLE) camera in degrees.
         overwrite: replace an existing ``out_dir``.
         progress: show a tqdm progress bar and a summary line.
         workers: processes rendering views in parallel (None: one per CPU core, at most 8;
@@ -227,13 +229,15 @@ def generate_town(
     params = TownParams(
         seed=int(seed), num_views=int(num_views), width=int(width), height=int(height),
         num_buildings=int(num_buildings), num_trees=int(num_trees), num_cars=int(num_cars),
-        samples=int(samples),
+        samples=int(samples), hfov_deg=float(hfov_deg),
     )  # fmt: skip
     # (workers is not a parameter of the town: it never changes the output.)
     if params.width < 8 or params.height < 8:
         raise ValueError(f"town: image size {params.width}x{params.height} is too small (min 8x8)")
     if params.samples < 1:
         raise ValueError("town: samples must be >= 1")
+    if not 10.0 <= params.hfov_deg <= 150.0:
+        raise ValueError(f"town: field of view {params.hfov_deg} deg is outside [10, 150]")
     if params.num_views < 1:
         raise ValueError("town: num_views must be >= 1")
     if min(params.num_buildings, params.num_trees, params.num_cars) < 0:
@@ -392,6 +396,10 @@ def _write_dataset(tmp: Path, params: TownParams, workers: int | None, progress:
             "building = strictly more than half of a pixel's samples x samples rays hit a "
             "building part (walls, roofs, chimneys, rooftop units); trees, cars, roads, "
             "ground and sky are never building"
+        ),
+        "conventions": (
+            "world in metres, z up, ground z = 0, town centred on the origin; poses in "
+            "sparse/0 are world-to-camera, COLMAP/OpenCV axes (x right, y down, z forward)"
         ),
         "camera": {"model": "PINHOLE", "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
         "num_points3D": len(xyz),

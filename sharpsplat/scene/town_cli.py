@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--samples", type=int, default=3, help="anti-aliasing: N x N rays per pixel (3)"
     )
     parser.add_argument(
+        "--fov", type=float, default=65.0, help="horizontal field of view, degrees (65)"
+    )
+    parser.add_argument(
         "--workers", type=int, default=None, help="render processes (default: one per core)"
     )
     parser.add_argument("--force", action="store_true", help="replace OUT_DIR if it exists")
@@ -40,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
         num_trees=args.trees,
         num_cars=args.cars,
         samples=args.samples,
+        hfov_deg=args.fov,
         overwrite=args.force,
         progress=not args.quiet,
         workers=args.workers,

@@ -260,7 +260,9 @@ def test_cli_town_verb(tmp_path: Path, capsys):
 
     out = tmp_path / "cli_town"
     args = ["town", str(out), "--views", "3", "--width", "40", "--height", "30", "--quiet"]
-    assert main(args + ["--seed", "4", "--workers", "1"]) == 0
+    assert main(args + ["--seed", "4", "--workers", "1", "--fov", "80"]) == 0
+    cam = json.loads((out / "town.json").read_text())["camera"]
+    assert abs(cam["fx"] - 20 / np.tan(np.radians(40))) < 1e-6
     assert len(list((out / "images").iterdir())) == 3
     assert json.loads((out / "town.json").read_text())["params"]["seed"] == 4
     assert main(args) == 1

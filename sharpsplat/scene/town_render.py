@@ -326,104 +326,134 @@ def _lerp(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- materials
 def _facade(tb: Tables, bi: np.ndarray, face: np.ndarray, lx, ly, z, seed: int) -> np.ndarray:
-    """Facade colour [M, 3] of building ``bi`` on wall ``face`` (0..3) at local (lx, ly, z)."""
-    B = tb.b
-    w, d = B["w"][bi], B["d"][bi]
-    # u runs along the wall (metres from its left corner seen from outside), v = height.
-    u = np.select(
-        [face == 0, face == 1, face == 2], [ly + d / 2, d / 2 - ly, w / 2 - lx], lx + w / 2
-    )
-    L = np.where(face < 2, d, w)
-    v = z
-    style = B["style"][bi]
-    sp = B["win_spacing"][bi]
-    ww, wh, sill = B["win_w"][bi], B["win_h"][bi], B["sill"][bi]
-    fh, floors, height = B["floor_h"][bi], B["floors"][bi], B["height"][bi]
-    wall, band, frame = B["wall_rgb"][bi], B["band_rgb"][bi], B["frame_rgb"][bi]
-    glass = B["glass_rgb"][bi]
+    """Facade colour [M, 3] of building ``bi`` on wall ``face`` (0..3) at local (lx, ly, z);
+    each facade style is evaluated only on its own samples."""
+    out = np.empty((len(bi), 3), np.float32)
+    style = tb.b["style"][bi]
+    for k, fn in (
+        (tl.STYLE_PUNCHED, _punched),
+        (tl.STYLE_CURTAIN, _curtain),
+        (tl.STYLE_RIBBON, _ribbon),
+    ):
+        m = style == k
+        if m.any():
+            out[m] = fn(_FacadeCoords(tb, bi[m], face[m], lx[m], ly[m], z[m], seed))
+    return out
 
-    ncol = np.maximum(np.floor((L - 0.8) / sp), 1)
-    uu = u - (L - ncol * sp) / 2
-    col = np.floor(uu / sp)
-    fu = uu - (col + 0.5) * sp
-    fl = np.floor(v / fh)
-    fv = v - fl * fh
-    in_grid = (col >= 0) & (col < ncol) & (fl < floors) & (v < height - 0.25)
-    rnd = _hash(seed + 101, bi, face, col, fl)
-    fw = 0.09
-    out = wall * (0.93 + 0.07 * value_noise2(u * 0.7, v * 0.7, seed + 3))[:, None]
 
-    # --- punched windows (houses, blocks)
-    pun = style == tl.STYLE_PUNCHED
-    door_cell = (face == B["door_face"][bi]) & (fl == 0) & (col == np.floor(ncol / 2))
-    win = pun & in_grid & ~door_cell & (np.abs(fu) < ww / 2) & (fv > sill) & (fv < sill + wh)
-    frm = (
-        pun & in_grid & ~door_cell & (np.abs(fu) < ww / 2 + fw) & (fv > sill - fw)
-        & (fv < sill + wh + fw)
-    )  # fmt: skip
-    ledge = (
-        pun
-        & in_grid
-        & ~door_cell
-        & (np.abs(fu) < ww / 2 + 0.16)
-        & (fv > sill - 0.2)
-        & (fv <= sill - fw)
-    )
-    mull = win & ((np.abs(fu) < 0.035) | (np.abs(fv - sill - 0.64 * wh) < 0.035))
-    g = glass * (0.75 + 0.5 * rnd)[:, None]
-    curtain = win & (rnd > 0.78) & (fv > sill + 0.45 * wh)
-    g = np.where(curtain[:, None], np.array([0.78, 0.74, 0.64], np.float32) * 0.8, g)
-    door = pun & door_cell & (np.abs(fu) < 0.6) & (v < 2.25)
-    door_frm = pun & door_cell & (np.abs(fu) < 0.6 + fw) & (v < 2.25 + fw) & ~door
-    bands = pun & (((np.abs(v - np.round(v / fh) * fh) < 0.12) & (v > 1) & (v < height - 0.4))
-                   | (v > height - 0.35))  # fmt: skip
-    plinth = v < 0.45
-    out = np.where(bands[:, None], band, out)
-    out = np.where(plinth[:, None], wall * 0.62, out)
-    out = np.where(ledge[:, None], band * 0.95, out)
-    out = np.where(frm[:, None], frame, out)
-    out = np.where((win & ~mull)[:, None], g, out)
-    out = np.where((win & mull)[:, None], frame, out)
-    out = np.where(door_frm[:, None], frame * 0.9, out)
-    wood = (
-        np.array([0.36, 0.22, 0.12], np.float32)
-        * (0.9 + 0.2 * value_noise2(u * 8, v, seed))[:, None]
-    )
-    out = np.where(door[:, None], wood, out)
+class _FacadeCoords:
+    """Per-sample facade coordinates and the building's parameters, gathered once.
 
-    # --- curtain wall (towers): glass panels, mullions, spandrel bands, a lobby entrance
-    cur = style == tl.STYLE_CURTAIN
-    fu2 = np.mod(u, sp) - sp / 2
-    panel = cur & (fl < floors) & (v < height - 0.5)
+    u runs along the wall (metres from its left corner seen from outside), v = height (m);
+    (col, fl) index the window grid cell, (fu, fv) the offset inside it."""
+
+    def __init__(self, tb: Tables, bi, face, lx, ly, z, seed: int):
+        B = tb.b
+        w, d = B["w"][bi], B["d"][bi]
+        self.u = np.select(
+            [face == 0, face == 1, face == 2], [ly + d / 2, d / 2 - ly, w / 2 - lx], lx + w / 2
+        )
+        self.L = np.where(face < 2, d, w)
+        self.v = z
+        self.bi, self.face, self.seed = bi, face, seed
+        self.door = face == B["door_face"][bi]
+        for k in ("win_spacing", "win_w", "win_h", "sill", "floor_h", "floors", "height"):
+            setattr(self, k, B[k][bi])
+        for k in ("wall_rgb", "band_rgb", "frame_rgb", "glass_rgb"):
+            setattr(self, k[:-4], B[k][bi])
+        sp = self.win_spacing
+        self.ncol = np.maximum(np.floor((self.L - 0.8) / sp), 1)
+        uu = self.u - (self.L - self.ncol * sp) / 2
+        self.col = np.floor(uu / sp)
+        self.fu = uu - (self.col + 0.5) * sp
+        self.fl = np.floor(self.v / self.floor_h)
+        self.fv = self.v - self.fl * self.floor_h
+        self.rnd = _hash(seed + 101, bi, face, self.col, self.fl)
+        noise = value_noise2(self.u * 0.7, self.v * 0.7, seed + 3)
+        self.base = self.wall * (0.93 + 0.07 * noise)[:, None]
+        self.base[self.v < 0.45] = self.wall[self.v < 0.45] * 0.62  # plinth
+
+
+_FRAME_W = 0.09  # window frame width, metres
+
+
+def _punched(c: _FacadeCoords) -> np.ndarray:
+    """Plaster/brick wall with framed windows (mullion + transom, sill ledge), floor bands, a
+    cornice, a plinth and a door in the middle bay of the street side."""
+    fw, fu, fv, v = _FRAME_W, c.fu, c.fv, c.v
+    ww, wh, sill = c.win_w, c.win_h, c.sill
+    in_grid = (c.col >= 0) & (c.col < c.ncol) & (c.fl < c.floors) & (v < c.height - 0.25)
+    door_cell = c.door & (c.fl == 0) & (c.col == np.floor(c.ncol / 2))
+    cell = in_grid & ~door_cell
+    afu = np.abs(fu)
+    win = cell & (afu < ww / 2) & (fv > sill) & (fv < sill + wh)
+    frm = cell & (afu < ww / 2 + fw) & (fv > sill - fw) & (fv < sill + wh + fw)
+    ledge = cell & (afu < ww / 2 + 0.16) & (fv > sill - 0.2) & (fv <= sill - fw)
+    mull = win & ((afu < 0.035) | (np.abs(fv - sill - 0.64 * wh) < 0.035))
+    g = c.glass * (0.75 + 0.5 * c.rnd)[:, None]
+    curtain = win & (c.rnd > 0.78) & (fv > sill + 0.45 * wh)
+    g[curtain] = np.array([0.78, 0.74, 0.64], np.float32) * 0.8
+    door = door_cell & (afu < 0.6) & (v < 2.25)
+    door_frm = door_cell & (afu < 0.6 + fw) & (v < 2.25 + fw) & ~door
+    fh = c.floor_h
+    bands = ((np.abs(v - np.round(v / fh) * fh) < 0.12) & (v > 1) & (v < c.height - 0.4)) | (
+        v > c.height - 0.35
+    )
+    out = c.base
+    out[bands] = c.band[bands]
+    out[ledge] = c.band[ledge] * 0.95
+    out[frm] = c.frame[frm]
+    pane = win & ~mull
+    out[pane] = g[pane]
+    out[win & mull] = c.frame[win & mull]
+    out[door_frm] = c.frame[door_frm] * 0.9
+    if door.any():
+        grain = 0.9 + 0.2 * value_noise2(c.u[door] * 8, v[door], c.seed)
+        out[door] = np.array([0.36, 0.22, 0.12], np.float32) * grain[:, None]
+    return out
+
+
+def _curtain(c: _FacadeCoords) -> np.ndarray:
+    """Glass curtain wall (towers): panels, mullions, spandrel bands, a lobby entrance."""
+    sp, v, fv = c.win_spacing, c.v, c.fv
+    fu2 = np.mod(c.u, sp) - sp / 2
+    panel = (c.fl < c.floors) & (v < c.height - 0.5)
     spandrel = panel & (fv < 0.75)
     mullion = panel & ((np.abs(fu2) > sp / 2 - 0.07) | (np.abs(fv - 0.75) < 0.06))
-    cg = glass * (0.85 + 0.3 * _hash(seed + 7, bi, face, np.floor(u / sp), fl))[:, None]
-    lobby = cur & (face == B["door_face"][bi]) & (np.abs(u - L / 2) < 2.2) & (v < 2.8)
-    out = np.where(panel[:, None], cg, out)
-    out = np.where(spandrel[:, None], wall * 0.8, out)
-    out = np.where(mullion[:, None], frame, out)
-    out = np.where(lobby[:, None], np.array([0.10, 0.12, 0.14], np.float32), out)
-    out = np.where((lobby & (np.abs(fu2) > sp / 2 - 0.08))[:, None], frame, out)
-    out = np.where((cur & (v > height - 0.5))[:, None], wall, out)
+    tint = 0.85 + 0.3 * _hash(c.seed + 7, c.bi, c.face, np.floor(c.u / sp), c.fl)
+    lobby = c.door & (np.abs(c.u - c.L / 2) < 2.2) & (v < 2.8)
+    out = c.base
+    out[panel] = (c.glass * tint[:, None])[panel]
+    out[spandrel] = c.wall[spandrel] * 0.8
+    out[mullion] = c.frame[mullion]
+    out[lobby] = (0.10, 0.12, 0.14)
+    lf = lobby & (np.abs(fu2) > sp / 2 - 0.08)
+    out[lf] = c.frame[lf]
+    top = v > c.height - 0.5
+    out[top] = c.wall[top]
+    return out
 
-    # --- ribbon windows (halls) over cladding with vertical grooves, a roller door
-    rib = style == tl.STYLE_RIBBON
-    clad = rib & (np.mod(u, 0.5) < 0.06)
-    out = np.where(clad[:, None], out * 0.88, out)
-    ribbon = rib & (fl < floors) & (fv > sill) & (fv < sill + wh) & (u > 0.8) & (u < L - 0.8)
-    rframe = (
-        rib & (fl < floors) & (fv > sill - fw) & (fv < sill + wh + fw) & (u > 0.7) & (u < L - 0.7)
-    )
+
+def _ribbon(c: _FacadeCoords) -> np.ndarray:
+    """Commercial hall: ribbon windows per floor over cladding with vertical grooves, a roller
+    door on the street side."""
+    fw, sp, u, v, fv, L = _FRAME_W, c.win_spacing, c.u, c.v, c.fv, c.L
+    wh, sill = c.win_h, c.sill
+    out = c.base
+    out[np.mod(u, 0.5) < 0.06] *= 0.88  # cladding grooves
+    storey = c.fl < c.floors
+    ribbon = storey & (fv > sill) & (fv < sill + wh) & (u > 0.8) & (u < L - 0.8)
+    rframe = storey & (fv > sill - fw) & (fv < sill + wh + fw) & (u > 0.7) & (u < L - 0.7)
     rmull = ribbon & (np.abs(np.mod(u, sp) - sp / 2) < 0.05)
-    roller = rib & (face == B["door_face"][bi]) & (np.abs(u - L / 2) < 2.2) & (v < 3.6)
-    out = np.where(rframe[:, None], frame, out)
-    out = np.where((ribbon & ~rmull)[:, None], glass * (0.8 + 0.4 * rnd)[:, None], out)
-    out = np.where(rmull[:, None], frame, out)
-    slats = 0.86 + 0.14 * (np.mod(v, 0.18) > 0.03)
-    out = np.where(
-        roller[:, None], (np.array([0.64, 0.65, 0.66], np.float32) * slats[:, None]), out
-    )
-    out = np.where((rib & (v > height - 0.4))[:, None], band, out)
+    roller = c.door & (np.abs(u - L / 2) < 2.2) & (v < 3.6)
+    out[rframe] = c.frame[rframe]
+    pane = ribbon & ~rmull
+    out[pane] = (c.glass * (0.8 + 0.4 * c.rnd)[:, None])[pane]
+    out[rmull] = c.frame[rmull]
+    slats = 0.86 + 0.14 * (np.mod(v[roller], 0.18) > 0.03)
+    out[roller] = np.array([0.64, 0.65, 0.66], np.float32) * slats[:, None]
+    top = v > c.height - 0.4
+    out[top] = c.band[top]
     return out
 
 

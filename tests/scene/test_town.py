@@ -46,15 +46,23 @@ def _project(rec, image_id: int, xyz: np.ndarray) -> np.ndarray:
     return np.stack([uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2], pc[:, 2]], 1)
 
 
-def _building_distance(town: tl.Town, xyz: np.ndarray) -> np.ndarray:
-    """[M] max plane distance to the nearest building solid (<= 0 inside; a lower bound of
-    the true distance outside)."""
+def _distance(town: tl.Town, xyz: np.ndarray, kinds) -> np.ndarray:
+    """[M] approximate distance of points to the nearest solid of the given kinds: max plane
+    distance for convex solids (<= 0 inside; a lower bound outside), scaled radial distance
+    for ellipsoids."""
     best = np.full(len(xyz), np.inf)
     for s in town.solids:
-        if s.kind in tl.BUILDING_KINDS:
-            d = (xyz @ s.planes[:, :3].T - s.planes[:, 3]).max(1)
+        if s.kind in kinds:
+            if s.planes is not None:
+                d = (xyz @ s.planes[:, :3].T - s.planes[:, 3]).max(1)
+            else:
+                d = (np.linalg.norm((xyz - s.center) / s.radii, axis=1) - 1) * s.radii.min()
             best = np.minimum(best, d)
     return best
+
+
+def _building_distance(town: tl.Town, xyz: np.ndarray) -> np.ndarray:
+    return _distance(town, xyz, tl.BUILDING_KINDS)
 
 
 # ----------------------------------------------------------------------------- layout
@@ -188,25 +196,32 @@ def test_roof_points_project_onto_the_building_mask(town_dir: Path):
 
 def test_sparse_points_agree_with_masks_and_exclude_trees_cars_roads(town_dir: Path):
     """Reproject every saved 3D point into the views of its track: points on building solids
-    land on the mask, points elsewhere (ground, roads, trees, cars) land off it."""
+    land on the mask; points on trees, cars, roads and other ground land off it."""
     rec = _model(town_dir)
     town = tl.build_town(0)
     ids = list(rec.points3D.keys())
     xyz = np.array([rec.points3D[i].xyz for i in ids])
-    dist = _building_distance(town, xyz)
-    on_b, off_b = dist < 0.12, dist > 0.5
-    assert on_b.sum() > 100 and off_b.sum() > 100
+    far_b = _building_distance(town, xyz) > 0.5
+    ground = np.abs(xyz[:, 2]) < 0.1
+    classes = {
+        "building": _building_distance(town, xyz) < 0.12,
+        "tree": far_b & (np.abs(_distance(town, xyz, (tl.CROWN, tl.TRUNK))) < 0.15),
+        "car": far_b & (np.abs(_distance(town, xyz, (tl.CAR_BODY, tl.CAR_CABIN))) < 0.12),
+        "road": far_b & ground & (np.abs(xyz[:, :2]).min(1) < tl.ROAD_HALF),
+        "other ground": far_b & ground & (np.abs(xyz[:, :2]).min(1) > tl.SIDEWALK_OUT + 0.5),
+    }
     masks = {iid: _mask(town_dir, im.name) > 0 for iid, im in rec.images.items()}
-    hits = {True: [], False: []}
-    for k, pid in enumerate(ids):
-        if not (on_b[k] or off_b[k]):
-            continue
-        for el in rec.points3D[pid].track.elements:
-            u, v, _ = _project(rec, el.image_id, xyz[k : k + 1])[0]
-            ui, vi = int(np.clip(u, 0, 95)), int(np.clip(v, 0, 71))
-            hits[bool(on_b[k])].append(masks[el.image_id][vi, ui])
-    assert np.mean(hits[True]) > 0.9
-    assert np.mean(hits[False]) < 0.05
+    for name, sel in classes.items():
+        hits = []
+        for k in np.nonzero(sel)[0]:
+            for el in rec.points3D[ids[k]].track.elements:
+                u, v, _ = _project(rec, el.image_id, xyz[k : k + 1])[0]
+                hits.append(masks[el.image_id][int(np.clip(v, 0, 71)), int(np.clip(u, 0, 95))])
+        assert len(hits) >= 40, (name, len(hits))
+        if name == "building":
+            assert np.mean(hits) > 0.9, name
+        else:
+            assert np.mean(hits) < 0.05, (name, np.mean(hits))
 
 
 def test_town_without_buildings_has_empty_masks_but_edges(tmp_path: Path):

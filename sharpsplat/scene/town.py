@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -262,6 +263,12 @@ def generate_town(
         _remove(old)
     else:
         os.replace(tmp, out)
+    if stats["buildings"] < params.num_buildings:
+        print(
+            f"town: placed {stats['buildings']} of {params.num_buildings} buildings "
+            "(the four blocks have no room for more)",
+            file=sys.stderr,
+        )
     if progress:
         print(
             f"town: {stats['views']} views {params.width}x{params.height}, "

@@ -202,22 +202,28 @@ def build_cache(
     pending = [p for p in plan if p[4] != "skip"]
     # Edges-only items first (fast, no mask source), then the items that need masks.
     pending.sort(key=lambda p: p[4] != "edges")
-    ctx = _Ctx(root, params, source, source_key, previews)
+    from sharpsplat.edges.preview import sheet_sample
+
+    sheet_names = {views[i].name for i in sheet_sample(len(views))} if previews else set()
+    ctx = _Ctx(root, params, source, source_key, previews, sheet_names)
+    thumbs: dict[str, Any] = {}  # made by the workers, so the sheet costs no decoding
     heavy = bool(getattr(source, "heavy", False))
     n_workers = max(1, int(workers if workers is not None else min(2, os.cpu_count() or 1)))
     # Cheap sources: each worker handles whole images with one intra-op thread (torch's
     # thread pool oversubscribes a shared 2-core machine badly; images in parallel scale better).
     # A heavy source (SAM 3) keeps torch's threads for its forward pass in this thread and hands
     # finished masks to one writer thread.
-    old_threads = torch_threads(1) if not heavy and n_workers > 1 else None
+    old_threads = torch_threads(1) if not heavy else None
     bar = tqdm(
         total=len(plan), desc=f"edges ({source.name} masks)", unit="img", disable=not progress
     )
     bar.update(len(report.up_to_date))
 
     def collect(fut: Future) -> None:
-        view, todo, row = fut.result()
+        view, todo, row, thumb = fut.result()
         index[view.name] = row
+        if thumb is not None:
+            thumbs[view.name] = thumb
         (report.computed if todo == "full" else report.edges_only).append(view.name)
         if row["empty"]:
             report.empty.append(view.name)
@@ -275,7 +281,7 @@ def build_cache(
         for view in views:
             row = index[view.name]
             label = f"{view.name}  mask {100 * row['mask_fraction']:.0f}%"
-            items.append((label, _entry_paths(root, view.name)["preview"]))
+            items.append((label, thumbs.get(view.name, _entry_paths(root, view.name)["preview"])))
         contact_sheet(
             items,
             root / "contact_sheet.png",
@@ -326,6 +332,7 @@ class _Ctx:
     source: MaskSource
     source_key: dict[str, Any]
     previews: bool
+    sheet_names: set[str] = field(default_factory=set)  # thumbnails wanted for the sheet
 
 
 def torch_threads(n: int) -> int:
@@ -358,8 +365,9 @@ def _process(
     item: tuple[View, str, str, str, str],
     image: np.ndarray | None,
     mask: np.ndarray | None,
-) -> tuple[View, str, dict[str, Any]]:
-    """Make one entry's files, manifest last. Runs in a worker thread."""
+) -> tuple[View, str, dict[str, Any], Any]:
+    """Make one entry's files, manifest last; returns (view, todo, index row, thumbnail or
+    None). Runs in a worker thread."""
     view, image_sha, mask_key, edge_key, todo = item
     paths = _entry_paths(ctx.root, view.name)
     if image is None:
@@ -373,10 +381,13 @@ def _process(
     if todo == "full":
         write_mask_png(paths["mask"], mask)
     write_png16(paths["edges"], edges)
+    thumb = None
     if ctx.previews:
         from sharpsplat.edges.preview import write_preview
 
-        write_preview(paths["preview"], image, mask, edges)
+        thumb = write_preview(
+            paths["preview"], image, mask, edges, thumb=view.name in ctx.sheet_names
+        )
     if todo == "full":
         info = ctx.source.info(view)
     else:  # keep the diagnostics of the run that made the mask
@@ -398,7 +409,7 @@ def _process(
     }
     # Written last: its presence means the files above are complete.
     atomic_write_text(paths["manifest"], json.dumps(manifest, indent=1, sort_keys=True))
-    return view, todo, _index_row(manifest)
+    return view, todo, _index_row(manifest), thumb
 
 
 class EdgeCache:

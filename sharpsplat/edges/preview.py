@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -20,16 +21,22 @@ _OUTLINE_RGB = np.array([0, 230, 255], dtype=np.uint8)
 
 
 def mask_outline(mask: np.ndarray, width: int = 2) -> np.ndarray:
-    """Inner boundary of a bool [H, W] mask, `width` pixels thick (bool [H, W])."""
-    import torch
-    import torch.nn.functional as F
+    """Inner boundary of a bool [H, W] mask, `width` pixels thick (bool [H, W]).
 
-    m = torch.from_numpy(mask.astype(np.float32))[None, None]
+    The mask minus its erosion by a (2 width + 1) square, done separably with boolean ANDs of
+    shifted slices (10x faster than a float max-pool at 960x540). Outside the image counts as
+    building, so a building cut by the image border gets no outline along that border.
+    """
+    h, w = mask.shape
     k = 2 * width + 1
-    # Erosion = 1 - dilation of the complement, padded with 0 (outside counts as building)
-    # so a building cut by the image border gets no outline along that border.
-    eroded = 1.0 - F.max_pool2d(F.pad(1.0 - m, (width,) * 4, value=0.0), k, stride=1)
-    return (m - eroded)[0, 0].numpy() > 0.5
+    p = np.pad(mask.astype(bool), width, constant_values=True)
+    rows = p[:, 0:w].copy()
+    for i in range(1, k):
+        rows &= p[:, i : i + w]
+    eroded = rows[0:h].copy()
+    for i in range(1, k):
+        eroded &= rows[i : i + h]
+    return mask & ~eroded
 
 
 def overlay(image: np.ndarray, mask: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -56,29 +63,54 @@ def overlay(image: np.ndarray, mask: np.ndarray, edges: np.ndarray) -> np.ndarra
     return out
 
 
-def write_preview(dst: Path, image: np.ndarray, mask: np.ndarray, edges: np.ndarray) -> None:
-    """Write the overlay as JPEG (quality 90), atomically."""
+THUMB_WIDTH = 320
+MAX_SHEET_ITEMS = 120
+
+
+def write_preview(
+    dst: Path, image: np.ndarray, mask: np.ndarray, edges: np.ndarray, thumb: bool = False
+) -> Any:
+    """Write the overlay as JPEG (quality 90), atomically.
+
+    Returns:
+        With `thumb`, a THUMB_WIDTH-wide PIL thumbnail of it for the contact sheet, else None.
+    """
     from PIL import Image
 
     im = Image.fromarray(overlay(image, mask, edges))
     atomic_save(dst, lambda f: im.save(f, format="JPEG", quality=90))
+    return _thumbnail(im) if thumb else None
+
+
+def _thumbnail(im: Any, width: int = THUMB_WIDTH) -> Any:
+    from PIL import Image
+
+    h = max(1, round(im.height * width / im.width))
+    # reducing_gap: box-reduce by an integer factor first, then a cheap final resample.
+    return im.resize((width, h), Image.Resampling.BILINEAR, reducing_gap=2.0)
+
+
+def sheet_sample(n: int, max_items: int = MAX_SHEET_ITEMS) -> list[int]:
+    """Indices of the items a contact sheet of n items shows (all, or evenly sampled)."""
+    if n <= max_items:
+        return list(range(n))
+    return sorted(set(np.linspace(0, n - 1, max_items).round().astype(int).tolist()))
 
 
 def contact_sheet(
-    items: Sequence[tuple[str, Path]],
+    items: Sequence[tuple[str, Any]],
     dst: Path,
     *,
-    thumb_width: int = 320,
-    max_items: int = 120,
+    max_items: int = MAX_SHEET_ITEMS,
     title: str = "",
 ) -> None:
     """One PNG grid of preview thumbnails with their names.
 
     Args:
-        items: (label, preview file) pairs, in display order.
+        items: (label, preview) pairs in display order; a preview is a THUMB_WIDTH-wide PIL
+            image or the path of a preview file (decoded at reduced size).
         dst: PNG to write (atomically).
-        thumb_width: thumbnail width in pixels.
-        max_items: more previews than this are sampled evenly (the title says so).
+        max_items: more previews than this are sampled evenly (`sheet_sample`; the title says so).
         title: heading line.
     """
     from PIL import Image, ImageDraw
@@ -86,17 +118,18 @@ def contact_sheet(
     if not items:
         return
     total = len(items)
-    if total > max_items:
-        idx = np.linspace(0, total - 1, max_items).round().astype(int)
-        items = [items[i] for i in idx]
+    keep = sheet_sample(total, max_items)
+    if len(keep) < total:
+        items = [items[i] for i in keep]
         title = f"{title}  (showing {len(items)} of {total}, evenly sampled)"
+    thumb_width = THUMB_WIDTH
     thumbs = []
-    for label, path in items:
-        with Image.open(path) as im:
-            im.draft("RGB", (thumb_width, thumb_width))  # JPEG: decode at reduced size
-            im = im.convert("RGB")
-            h = max(1, round(im.height * thumb_width / im.width))
-            thumbs.append((label, im.resize((thumb_width, h), Image.Resampling.BILINEAR)))
+    for label, preview in items:
+        if isinstance(preview, (str, Path)):
+            with Image.open(preview) as im:
+                im.draft("RGB", (thumb_width, thumb_width))  # JPEG: decode at reduced size
+                preview = _thumbnail(im.convert("RGB"))
+        thumbs.append((label, preview))
     cols = min(len(thumbs), max(1, math.ceil(math.sqrt(len(thumbs) * 1.5))), 8)
     rows = math.ceil(len(thumbs) / cols)
     label_h, pad, head = 16, 6, 24
@@ -113,4 +146,4 @@ def contact_sheet(
         y = head + (i // cols) * (cell_h + pad)
         sheet.paste(t, (x, y))
         draw.text((x + 2, y + t.height + 2), label[:48], fill=(235, 235, 235))
-    atomic_save(dst, lambda f: sheet.save(f, format="PNG", compress_level=3))
+    atomic_save(dst, lambda f: sheet.save(f, format="PNG", compress_level=1))

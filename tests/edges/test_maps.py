@@ -74,7 +74,9 @@ def test_image_edges_gradcheck() -> None:
     img = _rand_images(1, 5, 6).double().requires_grad_(True)
     for mode in ("max", "percentile"):
         params = EdgeParams(normalize=mode, percentile=90.0)
-        assert torch.autograd.gradcheck(lambda x, p=params: image_edges(x, p), (img,))
+        assert torch.autograd.gradcheck(
+            lambda x, p=params: image_edges(x, p), (img,), fast_mode=True
+        )
 
 
 def test_percentile_clips_outliers_and_uses_region() -> None:

@@ -78,9 +78,11 @@ def available_backends() -> list[str]:
     return out
 
 
-def _resolve_backend(backend: str, device: torch.device) -> str:
+def _resolve_backend(backend: str, device: torch.device | None) -> str:
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if device is None:  # not a tensor: validation reports it
+        return "reference" if backend == "auto" else backend
     if backend != "auto":
         if backend == "cpu" and device.type != "cpu":
             raise ValueError(f"backend 'cpu' needs CPU tensors, got tensors on {device}")
@@ -98,7 +100,7 @@ def _resolve_backend(backend: str, device: torch.device) -> str:
 
 
 def _check_tensor(name: str, x: object, shape: tuple[int | None, ...], dtype: torch.dtype) -> None:
-    """Shape/dtype/finiteness check; ``None`` in ``shape`` matches any size."""
+    """Shape/dtype check; ``None`` in ``shape`` matches any size."""
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
@@ -108,8 +110,32 @@ def _check_tensor(name: str, x: object, shape: tuple[int | None, ...], dtype: to
         raise ValueError(f"{name} must have shape {want}, got {list(x.shape)}")
     if x.dtype != dtype:
         raise ValueError(f"{name} must be {dtype}, got {x.dtype}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains NaN or infinite values")
+
+
+_VALUE_NAMES = ("means", "quats", "scales", "opacities", "colors", "viewmat", "K", "background")
+_BAD_SCALE, _BAD_OPACITY, _ZERO_QUAT = 1 << 8, 1 << 9, 1 << 10
+
+
+def _value_flags(tensors: list[torch.Tensor], fast: bool) -> int:
+    """Bit i: tensors[i] holds NaN/inf; plus the _BAD_* bits. ``fast``: one C++ pass over
+    float32 CPU tensors instead of ~15 torch reductions (each a thread-pool round trip)."""
+    if fast:
+        from sharpsplat.render import _build
+
+        return int(_build.load_extension().check_values(tensors))
+    flags = 0
+    for i, t in enumerate(tensors):
+        if not bool(torch.isfinite(t).all()):
+            flags |= 1 << i
+    means, quats, scales, opacities = tensors[:4]
+    if means.shape[0]:
+        if bool((scales < 0).any()):
+            flags |= _BAD_SCALE
+        if bool(((opacities < 0) | (opacities > 1)).any()):
+            flags |= _BAD_OPACITY
+        if bool((quats.detach().norm(dim=-1) == 0).any()):
+            flags |= _ZERO_QUAT
+    return flags
 
 
 def validate_inputs(
@@ -129,8 +155,11 @@ def validate_inputs(
     far_plane: float,
     eps2d: float,
     dtype: torch.dtype,
+    fast: bool = False,
 ) -> None:
-    """Raise ValueError with a one-line message naming the offending input."""
+    """Raise ValueError with a one-line message naming the offending input.
+
+    ``fast`` (float32 contiguous CPU tensors only) checks the values in one C++ pass."""
     if not isinstance(means, torch.Tensor):
         raise ValueError(f"means must be a torch.Tensor, got {type(means).__name__}")
     n = means.shape[0] if means.dim() == 2 else None
@@ -162,17 +191,19 @@ def validate_inputs(
     devices = {t.device for t in tensors}
     if len(devices) > 1:
         raise ValueError(f"all tensors must be on one device, got {sorted(map(str, devices))}")
-    if n:
-        if bool((scales < 0).any()):
-            raise ValueError(
-                "scales must be linear and >= 0; got negative values (pass exp(log_scales))"
-            )
-        if bool(((opacities < 0) | (opacities > 1)).any()):
-            raise ValueError(
-                "opacities must lie in [0, 1]; got values outside (pass sigmoid(logits))"
-            )
-        if bool((quats.detach().norm(dim=-1) == 0).any()):
-            raise ValueError("quats contains a zero quaternion (it has no rotation)")
+    vals = [means, quats, scales, opacities, colors, viewmat, K]
+    flags = _value_flags([*vals, background if background is not None else K], fast)
+    for i, name in enumerate(_VALUE_NAMES):
+        if flags & (1 << i):
+            raise ValueError(f"{name} contains NaN or infinite values")
+    if flags & _BAD_SCALE:
+        raise ValueError(
+            "scales must be linear and >= 0; got negative values (pass exp(log_scales))"
+        )
+    if flags & _BAD_OPACITY:
+        raise ValueError("opacities must lie in [0, 1]; got values outside (pass sigmoid(logits))")
+    if flags & _ZERO_QUAT:
+        raise ValueError("quats contains a zero quaternion (it has no rotation)")
     fx, fy = float(K[0, 0]), float(K[1, 1])
     if fx <= 0 or fy <= 0:
         raise ValueError(f"K must have positive focal lengths, got fx={fx}, fy={fy}")
@@ -233,12 +264,20 @@ def rasterize(
         >>> out.image.shape
         torch.Size([48, 64, 3])
     """
-    dtype = torch.float64 if backend == "reference" and means.dtype == torch.float64 else None
+    f64 = isinstance(means, torch.Tensor) and means.dtype == torch.float64
+    dtype = torch.float64 if backend == "reference" and f64 else torch.float32
+    name = _resolve_backend(backend, means.device if isinstance(means, torch.Tensor) else None)
+    if name == "cpu":  # the C++ reads raw memory: make every tensor contiguous once, here
+        means, quats, scales, opacities, colors, viewmat, K = (
+            t.contiguous() if isinstance(t, torch.Tensor) else t
+            for t in (means, quats, scales, opacities, colors, viewmat, K)
+        )
+        if isinstance(background, torch.Tensor):
+            background = background.contiguous()
     validate_inputs(
         means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree,
-        background, alpha_max, near_plane, far_plane, eps2d, dtype or torch.float32,
+        background, alpha_max, near_plane, far_plane, eps2d, dtype, fast=name == "cpu",
     )  # fmt: skip
-    name = _resolve_backend(backend, means.device)
     if background is None:
         background = torch.zeros(3, dtype=means.dtype, device=means.device)
     args = (means, quats, scales, opacities, colors, viewmat, K, int(width), int(height))

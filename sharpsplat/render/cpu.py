@@ -8,12 +8,10 @@ dL/d(means2d) as 3DGS densification expects.
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from sharpsplat.render import _build
-from sharpsplat.render.api import TILE_SIZE, RenderOutput
+from sharpsplat.render.api import RenderOutput
 
 
 def _ext():
@@ -25,20 +23,20 @@ def _ext():
 class _Project(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, viewmat, K, width, height, eps2d, near, far):
-        means2d, conics, depths, radii, rects = _ext().project_forward(
+        means2d, conics, depths, radii, rects, visible = _ext().project_forward(
             means, quats, scales, viewmat, K, width, height, eps2d, near, far
         )
         ctx.save_for_backward(means, quats, scales, viewmat, K)
         ctx.cfg = (width, height, eps2d, near, far)
-        ctx.mark_non_differentiable(radii, rects)
-        return means2d, conics, depths, radii, rects
+        ctx.mark_non_differentiable(radii, rects, visible)
+        return means2d, conics, depths, radii, rects, visible
 
     @staticmethod
-    def backward(ctx, v_means2d, v_conics, v_depths, _v_radii, _v_rects):
+    def backward(ctx, v_means2d, v_conics, v_depths, _v_radii, _v_rects, _v_visible):
         means, quats, scales, viewmat, K = ctx.saved_tensors
         v_means, v_quats, v_scales = _ext().project_backward(
             means, quats, scales, viewmat, K, *ctx.cfg,
-            _dense(v_means2d, means, 2), _dense(v_conics, means, 3), _dense(v_depths, means, None),
+            _dense(v_means2d), _dense(v_conics), _dense(v_depths),
         )  # fmt: skip
         return v_means, v_quats, v_scales, None, None, None, None, None, None, None
 
@@ -80,21 +78,18 @@ class _Rasterize(torch.autograd.Function):
         width, height, amax = ctx.cfg
         v_m2, v_con, v_col, v_op, v_dep = _ext().rasterize_backward(
             m2, con, col, op, dep, width, height, bg, amax, offsets, ids, last, tfinal, depth,
-            _dense(v_image, depth, (height, width, 3)),
-            _dense(v_alpha, depth, (height, width, 1)),
-            _dense(v_depth, depth, (height, width, 1)),
+            _dense(v_image), _dense(v_alpha), _dense(v_depth),
         )  # fmt: skip
         return v_m2, v_con, v_col, v_op, v_dep, None, None, None, None, None, None
 
 
-def _dense(g: torch.Tensor | None, like: torch.Tensor, shape) -> torch.Tensor:
-    """A contiguous float32 gradient; zeros when autograd passes None for an unused output."""
-    if g is not None:
-        return g.contiguous()
-    if isinstance(shape, tuple):
-        return torch.zeros(shape, dtype=like.dtype)
-    n = like.shape[0]
-    return torch.zeros((n,) if shape is None else (n, shape), dtype=like.dtype)
+_EMPTY = torch.empty(0)
+
+
+def _dense(g: torch.Tensor | None) -> torch.Tensor:
+    """A contiguous gradient; autograd's None (output unused) goes to C++ as an empty tensor,
+    which it reads as zeros (no zero-filled images allocated per backward)."""
+    return _EMPTY if g is None else g.contiguous()
 
 
 def rasterize_cpu(
@@ -116,10 +111,9 @@ def rasterize_cpu(
     eps2d: float,
 ) -> RenderOutput:
     """Validated float32 CPU inputs -> RenderOutput (contract: `sharpsplat.render.rasterize`)."""
-    means, quats, scales = means.contiguous(), quats.contiguous(), scales.contiguous()
-    opacities, colors = opacities.contiguous(), colors.contiguous()
-    vm, Kd = viewmat.detach().contiguous(), K.detach().contiguous()
-    means2d, conics, depths, radii, rects = _Project.apply(
+    # Inputs arrive contiguous (api.rasterize makes them so before validating them).
+    vm, Kd = viewmat.detach(), K.detach()
+    means2d, conics, depths, radii, rects, visible = _Project.apply(
         means, quats, scales, vm, Kd, width, height, eps2d, near_plane, far_plane
     )
     if means2d.requires_grad:
@@ -133,13 +127,12 @@ def rasterize_cpu(
         means2d, conics, rgb, opacities, depths, radii, rects, width, height,
         background.detach().contiguous(), alpha_max,
     )  # fmt: skip
-    assert math.ceil(width / TILE_SIZE) > 0
     return RenderOutput(
         image=image,
         alpha=alpha,
         depth=depth,
         radii=radii,
-        visible=radii > 0,
+        visible=visible,
         means2d=means2d,
         depths=depths,
         n_intersections=int(ids.numel()),

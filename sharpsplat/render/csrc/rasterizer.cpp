@@ -119,6 +119,8 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
   auto depths = torch::zeros({N}, f32);
   auto radii = torch::zeros({N}, torch::TensorOptions().dtype(torch::kInt32));
   auto rects = torch::zeros({N, 4}, torch::TensorOptions().dtype(torch::kInt32));
+  auto visible = torch::zeros({N}, torch::TensorOptions().dtype(torch::kBool));
+  bool* ovis = visible.data_ptr<bool>();
   const Camera cam = make_camera(viewmat, K, (int)width, (int)height);
   const float* pm = means.data_ptr<float>();
   const float* pq = quats.data_ptr<float>();
@@ -172,12 +174,13 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     oc[3 * i + 2] = ca / det;
     if (!(x1 > x0 && y1 > y0)) continue;
     orad[i] = (int32_t)rad;
+    ovis[i] = true;
     orect[4 * i] = (int32_t)x0;
     orect[4 * i + 1] = (int32_t)x1;
     orect[4 * i + 2] = (int32_t)y0;
     orect[4 * i + 3] = (int32_t)y1;
   }
-  return {means2d, conics, depths, radii, rects};
+  return {means2d, conics, depths, radii, rects, visible};
 }
 
 // Gradients of means, quats, scales from those of means2d [N,2], conics [N,3], depths [N].
@@ -193,9 +196,12 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   const float* pm = means.data_ptr<float>();
   const float* pq = quats.data_ptr<float>();
   const float* ps = scales.data_ptr<float>();
-  const float* g2 = v_means2d.data_ptr<float>();
-  const float* gc = v_conics.data_ptr<float>();
-  const float* gd = v_depths.data_ptr<float>();
+  // An empty gradient tensor stands for zeros (autograd passed None for an unused output).
+  std::vector<float> zeros;
+  if (v_means2d.numel() == 0 || v_conics.numel() == 0 || v_depths.numel() == 0) zeros.assign((size_t)3 * N, 0.f);
+  const float* g2 = v_means2d.numel() ? v_means2d.data_ptr<float>() : zeros.data();
+  const float* gc = v_conics.numel() ? v_conics.data_ptr<float>() : zeros.data();
+  const float* gd = v_depths.numel() ? v_depths.data_ptr<float>() : zeros.data();
   float* om = v_means.data_ptr<float>();
   float* oq = v_quats.data_ptr<float>();
   float* os = v_scales.data_ptr<float>();
@@ -778,9 +784,12 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const int32_t* plast = last.data_ptr<int32_t>();
   const float* pT = tfinal.data_ptr<float>();
   const float* pdo = depth_out.data_ptr<float>();
-  const float* gimg = v_image.data_ptr<float>();
-  const float* galpha = v_alpha.data_ptr<float>();
-  const float* gdepth = v_depth.data_ptr<float>();
+  // An empty gradient tensor stands for zeros (autograd passed None for an unused output).
+  std::vector<float> zeros;
+  if (v_image.numel() == 0 || v_alpha.numel() == 0 || v_depth.numel() == 0) zeros.assign((size_t)3 * W * H, 0.f);
+  const float* gimg = v_image.numel() ? v_image.data_ptr<float>() : zeros.data();
+  const float* galpha = v_alpha.numel() ? v_alpha.data_ptr<float>() : zeros.data();
+  const float* gdepth = v_depth.numel() ? v_depth.data_ptr<float>() : zeros.data();
   vf lane;
   for (int l = 0; l < TILE; ++l) lane[l] = (float)l + 0.5f;
 
@@ -913,7 +922,45 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   return {v_means2d, v_conics, v_colors, v_opac, v_depths};
 }
 
+// ---------------------------------------------------------------------------------------------
+// Input values, in one pass: bit i = tensors[i] has NaN/inf, 1<<8 negative scale, 1<<9 opacity
+// outside [0, 1], 1<<10 zero quaternion. Tensors: means, quats, scales, opacities, colours,
+// viewmat, K, background (float32, contiguous; validated shapes).
+// ---------------------------------------------------------------------------------------------
+
+int64_t check_values(std::vector<torch::Tensor> ts) {
+  TORCH_CHECK(ts.size() == 8, "check_values expects 8 tensors");
+  const int64_t N = ts[0].size(0);
+  const float* p[8];
+  int64_t per[8];
+  for (int t = 0; t < 8; ++t) {
+    p[t] = ts[t].data_ptr<float>();
+    per[t] = t < 5 ? (N ? ts[t].numel() / N : 0) : 0;
+  }
+  int64_t flags = 0;
+#pragma omp parallel for schedule(static) reduction(| : flags) if (N > 20000)
+  for (int64_t i = 0; i < N; ++i) {
+    for (int t = 0; t < 5; ++t) {
+      const float* x = p[t] + i * per[t];
+      bool bad = false;
+      for (int64_t k = 0; k < per[t]; ++k) bad |= !std::isfinite(x[k]);
+      if (bad) flags |= int64_t(1) << t;
+    }
+    const float* s = p[2] + 3 * i;
+    if (s[0] < 0.f || s[1] < 0.f || s[2] < 0.f) flags |= 1 << 8;
+    const float o = p[3][i];
+    if (o < 0.f || o > 1.f) flags |= 1 << 9;
+    const float* q = p[1] + 4 * i;
+    if (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] == 0.f) flags |= 1 << 10;  // as norm()
+  }
+  for (int t = 5; t < 8; ++t)
+    for (int64_t k = 0; k < ts[t].numel(); ++k)
+      if (!std::isfinite(p[t][k])) flags |= int64_t(1) << t;
+  return flags;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("check_values", &check_values);
   m.def("project_forward", &project_forward);
   m.def("project_backward", &project_backward);
   m.def("sh_forward", &sh_forward);

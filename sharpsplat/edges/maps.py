@@ -220,13 +220,26 @@ def building_edges(
         raise ValueError(
             f"mask size {tuple(masks.shape[-2:])} differs from image size {tuple(images.shape[-2:])}"
         )
-    k = params.bilateral_kernel
-    sigma_space = (params.sigma_space, params.sigma_space)
-    if params.bilateral_on == "rgb":
-        smooth = kornia.filters.bilateral_blur(images, k, params.sigma_color, sigma_space)
-        gray = to_gray(smooth)
-    else:
-        gray = kornia.filters.bilateral_blur(to_gray(images), k, params.sigma_color, sigma_space)
     region = dilate_mask(masks, params.dilate_kernel)
-    mag = edge_magnitude(gray) * region
+    h, w = images.shape[-2:]
+    mag = torch.zeros_like(region)
+    # Only pixels inside the dilated mask survive the product, so filter only the bounding box
+    # of the region (over the batch) plus a margin of the filters' reach (bilateral radius + 1
+    # for Sobel): values inside the box are exactly those of the whole-image computation,
+    # because the margin holds real pixels and at the image border the padding is the same.
+    rows = torch.nonzero(region.amax(dim=(0, 1, 3)) > 0).flatten()
+    cols = torch.nonzero(region.amax(dim=(0, 1, 2)) > 0).flatten()
+    if rows.numel():
+        margin = params.bilateral_kernel // 2 + 1
+        y0, y1 = max(0, int(rows[0]) - margin), min(h, int(rows[-1]) + 1 + margin)
+        x0, x1 = max(0, int(cols[0]) - margin), min(w, int(cols[-1]) + 1 + margin)
+        crop = images[:, :, y0:y1, x0:x1]
+        k = params.bilateral_kernel
+        sigma_space = (params.sigma_space, params.sigma_space)
+        if params.bilateral_on == "rgb":
+            smooth = kornia.filters.bilateral_blur(crop, k, params.sigma_color, sigma_space)
+            gray = to_gray(smooth)
+        else:
+            gray = kornia.filters.bilateral_blur(to_gray(crop), k, params.sigma_color, sigma_space)
+        mag[:, :, y0:y1, x0:x1] = edge_magnitude(gray) * region[:, :, y0:y1, x0:x1]
     return normalize_edges(mag, params, region=region)

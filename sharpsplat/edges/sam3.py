@@ -140,12 +140,18 @@ class Preprocess:
     @classmethod
     def from_folder(cls, folder: Path, default_size: int) -> Preprocess:
         cfg: dict[str, Any] = {}
-        path = folder / "preprocessor_config.json"
-        if path.is_file():
-            try:
-                cfg = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                raise ValueError(f"cannot read {path}: {exc}") from None
+        # preprocessor_config.json (image processor alone) or processor_config.json (a whole
+        # processor, the image processor's settings nested under "image_processor").
+        for name in ("preprocessor_config.json", "processor_config.json"):
+            path = folder / name
+            if path.is_file():
+                try:
+                    cfg = json.loads(path.read_text())
+                except (OSError, json.JSONDecodeError) as exc:
+                    raise ValueError(f"cannot read {path}: {exc}") from None
+                if isinstance(cfg.get("image_processor"), dict):
+                    cfg = cfg["image_processor"]
+                break
         size = cfg.get("size") or {}
         if isinstance(size, int):
             h = w = size
@@ -154,6 +160,8 @@ class Preprocess:
             w = int(size.get("width", size.get("shortest_edge", default_size)))
         mean = tuple(float(v) for v in cfg.get("image_mean", (0.5, 0.5, 0.5)))
         std = tuple(float(v) for v in cfg.get("image_std", (0.5, 0.5, 0.5)))
+        if cfg.get("do_normalize", True) is False:
+            mean, std = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
         rescale = (
             float(cfg.get("rescale_factor", 1.0 / 255.0)) if cfg.get("do_rescale", True) else 1.0
         )

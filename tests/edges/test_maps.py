@@ -144,3 +144,29 @@ def test_bad_shapes_and_params() -> None:
     assert EdgeParams.from_dict(p.to_dict()) == p
     with pytest.raises(ValueError, match="unknown"):
         EdgeParams.from_dict({"nope": 1})
+
+
+@pytest.mark.parametrize("on", ["gray", "rgb"])
+def test_building_edges_crop_to_mask_box_is_exact(on: str) -> None:
+    import kornia
+
+    imgs = _rand_images(2, 40, 50, seed=4)
+    masks = torch.zeros(2, 1, 40, 50)
+    masks[0, 0, 10:20, 12:30] = 1
+    masks[1, 0, 25:38, 30:45] = 1
+    params = EdgeParams(bilateral_on=on)
+    got = building_edges(imgs, masks, params)
+    # Reference: the formula on the whole image, no cropping.
+    if on == "rgb":
+        gray = to_gray(kornia.filters.bilateral_blur(imgs, 5, 0.1, (1.5, 1.5)))
+    else:
+        gray = kornia.filters.bilateral_blur(to_gray(imgs), 5, 0.1, (1.5, 1.5))
+    region = dilate_mask(masks, 5)
+    ref = normalize_edges(edge_magnitude(gray) * region, params, region)
+    assert torch.allclose(got, ref, atol=1e-6)
+    # A mask touching the image border (crop clipped there) is exact too.
+    masks[0, 0, :5, :8] = 1
+    got = building_edges(imgs, masks, params)
+    region = dilate_mask(masks, 5)
+    ref = normalize_edges(edge_magnitude(gray) * region, params, region)
+    assert torch.allclose(got, ref, atol=1e-6)

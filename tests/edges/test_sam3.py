@@ -147,6 +147,14 @@ def test_preprocess_reads_config_and_normalises(tmp_path: Path) -> None:
     expected = [(0.6 - 0.1) / 0.5, (0.6 - 0.2) / 0.25, (0.6 - 0.3) / 0.125]
     for c in range(3):
         assert torch.allclose(x[0, c], torch.tensor(expected[c]), atol=1e-5)
+    # A whole-processor file with the image settings nested.
+    nested = tmp_path / "nested"
+    nested.mkdir()
+    (nested / "processor_config.json").write_text(
+        json.dumps({"image_processor": {"size": {"height": 16, "width": 16}, "resample": 3}})
+    )
+    pre = Preprocess.from_folder(nested, default_size=1008)
+    assert (pre.height, pre.width, pre.mode) == (16, 16, "bicubic")
     # No preprocessor file: the model's image size and SAM 3's mean/std of 0.5.
     bare = Preprocess.from_folder(tmp_path / "none", default_size=112)
     assert (bare.height, bare.width, bare.mean, bare.std) == (112, 112, (0.5,) * 3, (0.5,) * 3)

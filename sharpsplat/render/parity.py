@@ -9,22 +9,30 @@ from sharpsplat.render import rasterize
 NAMES = ("means", "quats", "scales", "opacities", "colors", "means2d")
 
 
-def render_with_grads(backend, means, quats, scales, opacities, colors, viewmat, K, w, h, **kw):
-    """Render, back-propagate a random weighting of image, alpha and depth.
+def render_with_grads(
+    backend, means, quats, scales, opacities, colors, viewmat, K, w, h, device="cpu", **kw
+):
+    """Render on ``device``, back-propagate a fixed random weighting of image, alpha and depth.
 
-    Returns (RenderOutput, dict name -> gradient) for the five inputs and means2d.
+    Returns (RenderOutput, dict name -> gradient on the CPU) for the five inputs and means2d.
     """
     params = [
-        t.detach().clone().requires_grad_(True) for t in (means, quats, scales, opacities, colors)
+        t.detach().clone().to(device).requires_grad_(True)
+        for t in (means, quats, scales, opacities, colors)
     ]
-    out = rasterize(*params, viewmat, K, w, h, backend=backend, **kw)
+    kw = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in kw.items()}
+    out = rasterize(*params, viewmat.to(device), K.to(device), w, h, backend=backend, **kw)
     g = torch.Generator().manual_seed(123)
-    loss = (out.image * torch.rand(out.image.shape, generator=g)).sum()
-    loss = loss + (out.alpha * torch.rand(out.alpha.shape, generator=g)).sum()
-    loss = loss + 0.1 * (out.depth * torch.rand(out.depth.shape, generator=g)).sum()
+
+    def weights(x: torch.Tensor) -> torch.Tensor:
+        return torch.rand(x.shape, generator=g).to(device)
+
+    loss = (out.image * weights(out.image)).sum() + (out.alpha * weights(out.alpha)).sum()
+    loss = loss + 0.1 * (out.depth * weights(out.depth)).sum()
     if loss.requires_grad:
         loss.backward()
     grads = [p.grad for p in params] + [out.means2d.grad if out.means2d.requires_grad else None]
+    grads = [None if t is None else t.cpu() for t in grads]
     return out, dict(zip(NAMES, grads, strict=True))
 
 
@@ -41,18 +49,38 @@ def rel_err(a: torch.Tensor | None, b: torch.Tensor | None) -> float:
     return diff / scale
 
 
-def compare(scene_args, kw, *, img_tol=1e-5, grad_tol=1e-4, backend="cpu"):
-    """Assert forward and gradient parity of ``backend`` against the reference."""
-    a, ga = render_with_grads(backend, *scene_args, **kw)
-    b, gb = render_with_grads("reference", *scene_args, **kw)
-    assert (a.image - b.image).abs().max().item() <= img_tol
-    assert (a.alpha - b.alpha).abs().max().item() <= img_tol
-    # Depth is in scene units (~2-6 here): compare relative to the depth scale.
-    dscale = max(1.0, b.depth.abs().max().item())
-    assert (a.depth - b.depth).abs().max().item() <= img_tol * dscale
-    assert torch.equal(a.radii, b.radii)
-    assert a.n_intersections == b.n_intersections
+def measure(scene_args, kw, *, backend="cpu", device="cpu"):
+    """Render ``backend`` and the reference on ``device`` with the same loss.
+
+    Returns (out, ref_out, grads, ref_grads, errors): errors maps "image", "alpha", "depth"
+    (max abs difference; depth relative to its scale) and "grad <name>" (`rel_err`).
+    """
+    a, ga = render_with_grads(backend, *scene_args, device=device, **kw)
+    b, gb = render_with_grads("reference", *scene_args, device=device, **kw)
+    err = {
+        "image": (a.image - b.image).abs().max().item(),
+        "alpha": (a.alpha - b.alpha).abs().max().item(),
+        # Depth is in scene units (~2-6 here): compare relative to the depth scale.
+        "depth": (a.depth - b.depth).abs().max().item() / max(1.0, b.depth.abs().max().item()),
+    }
     for name in NAMES:
-        err = rel_err(ga[name], gb[name])
-        assert err <= grad_tol, f"{name}: relative gradient error {err:.2e}"
+        err[f"grad {name}"] = rel_err(ga[name], gb[name])
+    return a, b, ga, gb, err
+
+
+def compare(
+    scene_args, kw, *, img_tol=1e-5, grad_tol=1e-4, backend="cpu", device="cpu", exact_bins=True
+):
+    """Assert forward and gradient parity of ``backend`` against the reference.
+
+    ``exact_bins``: also require identical radii and intersection counts (not for gsplat,
+    whose radii are defined differently). Returns (out, ref_out, grads, ref_grads).
+    """
+    a, b, ga, gb, err = measure(scene_args, kw, backend=backend, device=device)
+    for name, e in err.items():
+        tol = grad_tol if name.startswith("grad") else img_tol
+        assert e <= tol, f"{name}: error {e:.2e} > {tol:.0e}"
+    if exact_bins:
+        assert torch.equal(a.radii, b.radii)
+        assert a.n_intersections == b.n_intersections
     return a, b, ga, gb

@@ -163,7 +163,8 @@ def _best_in_group(group: list[ReportRow], key: str) -> float | None:
 def markdown_table(rows: list[ReportRow]) -> str:
     """The paper-shaped table: Dataset | Method | Iter | PSNR | SSIM | LPIPS | edge metrics.
 
-    The best value of each (dataset, iteration) group is bold.
+    The best value of each (dataset, iteration) group is bold, and every value tied with it
+    (within the verdicts' tie tolerance), so a difference the table cannot show is not bold.
     """
     header = ["Dataset", "Method", "Iter"] + [h for _, h in COLUMNS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -174,7 +175,7 @@ def markdown_table(rows: list[ReportRow]) -> str:
             for k, _ in COLUMNS:
                 v = r.metrics.get(k, math.nan)
                 s = _fmt(k, v)
-                if best[k] is not None and not math.isnan(v) and v == best[k]:
+                if best[k] is not None and not math.isnan(v) and not _better(k, best[k], v):
                     s = f"**{s}**"
                 cells.append(s)
             lines.append("| " + " | ".join(cells) + " |")
@@ -559,7 +560,7 @@ def _html_table(rows: list[ReportRow]) -> str:
             for k, _ in COLUMNS:
                 v = r.metrics.get(k, math.nan)
                 s = html.escape(_fmt(k, v))
-                if best[k] is not None and not math.isnan(v) and v == best[k]:
+                if best[k] is not None and not math.isnan(v) and not _better(k, best[k], v):
                     s = f"<b>{s}</b>"
                 cells.append(s)
             body.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")

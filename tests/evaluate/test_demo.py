@@ -1,0 +1,59 @@
+"""End to end: `sharpsplat demo --quick` (town -> edges -> compare -> report), the CI variant."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+
+from sharpsplat import cli
+
+
+def test_demo_quick_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--quick", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| Dataset | Method | Iter | PSNR↑ | SSIM↑ | LPIPS↓" in printed
+    assert f"report: {out / 'report' / 'report.html'}" in printed
+
+    data = json.loads((out / "report" / "results.json").read_text())
+    got = {(r["method"], r["iteration"]) for r in data["results"]}
+    assert got == {(m, i) for m in ("3DGS", "SharpSplat λ=0.01") for i in (20, 40)}
+    for r in data["results"]:
+        assert 5 < r["psnr"] < 60 and 0 < r["lpips"] < 1 and 0 <= r["edge_f1"] <= 1
+    assert data["verdicts"] and all("vs 3DGS" in v for v in data["verdicts"])
+
+    # Both runs were trained from the same settings but λ_edge (and the edge cache).
+    cfgs = [
+        json.loads((out / "town" / "runs" / n / "config.json").read_text())
+        for n in ("3dgs", "sharpsplat_l0.01")
+    ]
+    assert cfgs[0]["seed"] == cfgs[1]["seed"] and cfgs[0]["iterations"] == 40
+    assert cfgs[0]["loss"]["lambda_edge"] == 0 and cfgs[1]["loss"]["lambda_edge"] == 0.01
+    assert cfgs[0]["edges"] is None and cfgs[1]["edges"]
+
+    html = (out / "report" / "report.html").read_text()
+    assert not re.findall(r'src="(?!data:image/png;base64,)', html)  # self-contained
+    assert len(re.findall(r'src="data:image/png', html)) >= 3  # curves + a figure per view
+    assert (out / "town" / "runs" / "3dgs" / "eval" / "iteration_40" / "metrics.csv").is_file()
+
+    # A second run reuses everything: no training, same numbers.
+    assert cli.main(["demo", "--quick", "--out", str(out)]) == 0
+    again = capsys.readouterr().out
+    assert "test PSNR" not in again  # the trainer's per-eval line: nothing was retrained
+    assert json.loads((out / "report" / "results.json").read_text())["results"] == data["results"]
+
+    # `sharpsplat eval RUN` on the demo's baseline, and the camera check.
+    run = out / "town" / "runs" / "3dgs"
+    capsys.readouterr()
+    assert cli.main(["eval", str(run), "--iteration", "20", "--out", str(tmp_path / "e")]) == 0
+    assert "mean over" in capsys.readouterr().out
+    assert (tmp_path / "e" / "metrics.json").is_file()
+    # Same data at half resolution: a one-line camera error, exit code 1.
+    assert cli.main(["eval", str(run), "--downscale", "2"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("sharpsplat eval: error: image 0000.png is 48x36")
+    assert "cameras do not match" in err
+    with pytest.raises(SystemExit):
+        cli.main(["eval", str(run), "--backend", "nope"])

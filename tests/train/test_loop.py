@@ -1,4 +1,4 @@
-"""The training loop end to end on a tiny synthetic scene (reference rasterizer)."""
+"""The training loop end to end on a tiny synthetic scene (rendered with the C++ backend)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from .conftest import make_scene, write_colmap_text
 def small_config(out: Path, iterations: int = 40, **kw) -> TrainConfig:
     base = dict(
         eval_at=(),
-        backend="reference",
+        backend="auto",
         progress=False,
         log_every=5,
         checkpoint_every=0,
@@ -73,13 +73,17 @@ def test_training_fits_and_writes_the_run_folder(tiny_scene, tmp_path):
 
 def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path):
     def config(out):
-        cfg = small_config(out, iterations=40, random_background=True, seed=3)
-        cfg.densify.stop_iter = 35  # refinements at 20 (the stop) and 30 (after it)
+        # The reference rasterizer: the C++ backend's parallel backward is not bitwise
+        # reproducible run to run, and this test is about the loop's saved state.
+        cfg = small_config(out, iterations=30, random_background=True, seed=3)
+        cfg.backend = "reference"
+        cfg.densify.start_iter = 5
+        cfg.densify.stop_iter = 25  # refinements at 10 (before the stop) and 20 (after it)
         return cfg
 
     full = train(config(tmp_path / "full"), tiny_scene)
-    part = train(config(tmp_path / "part"), tiny_scene, stop_after=20)
-    assert ckpt.latest_checkpoint(part).name == "step_000020.pt"
+    part = train(config(tmp_path / "part"), tiny_scene, stop_after=15)
+    assert ckpt.latest_checkpoint(part).name == "step_000015.pt"
     resumed = config(tmp_path / "ignored")
     resumed.resume = str(part)
     train(resumed, tiny_scene)
@@ -186,7 +190,7 @@ def test_cli_train_and_resume(tmp_path, capsys):
     data = tmp_path / "data"
     write_colmap_text(make_scene(data), data)
     run = tmp_path / "run"
-    common = ["--backend", "reference", "--no-progress", "--log-every", "2"]
+    common = ["--backend", "auto", "--no-progress", "--log-every", "2"]
     args = ["train", str(data), "--out", str(run), "--edge-weight", "0", "--iterations", "6"]
     assert main([*args, "--eval-at", "4", *common]) == 0
     assert "test PSNR" in capsys.readouterr().out

@@ -1,0 +1,183 @@
+"""Training speed and memory: baseline 3DGS vs SharpSplat (edge term) on the built-in town.
+
+Prints, per mode, the median time per step broken down into render, loss, backward,
+optimizer step and densification, the average it/s over the whole run, the final Gaussian
+count, the training PSNR at the end of the run (mean of the last 10 logged steps) and the test
+PSNR, the peak memory (CPU: peak RSS of a fresh subprocess per mode; CUDA: peak allocated),
+then the SharpSplat / baseline ratios.
+
+    .venv/bin/python benchmarks/bench_train.py                 # 3000 steps, 320x240 town
+    .venv/bin/python benchmarks/bench_train.py --steps 300     # quick look
+    .venv/bin/python benchmarks/bench_train.py --backend cuda  # the same runs through gsplat
+
+The town is generated once into build/bench/ (or pass --data).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+PHASES = ("render", "loss", "backward", "optimizer", "densify")
+
+
+def ensure_town(width: int, height: int) -> Path:
+    from sharpsplat.scene.town import generate_town
+
+    out = REPO / "build" / "bench" / f"town_{width}x{height}"  # build/ is git-ignored
+    if not (out / "sparse").is_dir():
+        print(f"generating the town into {out} ...", file=sys.stderr)
+        generate_town(out, width=width, height=height, overwrite=True)
+    return out
+
+
+def ensure_edges(data: Path, scene) -> Path:
+    """Edge cache from the town's ground-truth building masks (no SAM 3 needed)."""
+    from sharpsplat.edges.cache import build_cache
+    from sharpsplat.edges.masks import SceneMasks
+
+    out = data.parent / f"{data.name}_edges"
+    build_cache(scene.train, SceneMasks(), out, previews=False, progress=False)
+    return out
+
+
+def run_mode(args: argparse.Namespace) -> dict:
+    """One training run in this process; returns its measurements."""
+    import torch
+
+    from sharpsplat.config import TrainConfig
+    from sharpsplat.scene import load_scene
+    from sharpsplat.train.loop import Trainer
+
+    torch.set_num_threads(args.threads) if args.threads else None
+    data = Path(args.data)
+    scene = load_scene(data)
+    edges = ensure_edges(data, scene) if args.mode == "sharpsplat" else None
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = TrainConfig(
+            data=str(data),
+            edges=str(edges) if edges else None,
+            out=str(Path(tmp) / "run"),
+            iterations=args.steps,
+            eval_at=(),
+            backend=args.backend,
+            progress=False,
+            checkpoint_every=0,
+            seed=args.seed,
+        )
+        cfg.loss.lambda_edge = args.edge_weight if args.mode == "sharpsplat" else 0.0
+        tr = Trainer(cfg, scene)
+        cuda = tr.device.type == "cuda"
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
+        per_step = {p: [] for p in PHASES}
+        psnrs = []
+        from sharpsplat.train.losses import psnr
+
+        t0 = time.perf_counter()
+        for step in range(1, args.steps + 1):
+            tm: dict[str, float] = {}
+            res = tr.step(step, tm)
+            for p in PHASES:
+                per_step[p].append(tm.get(p, 0.0))
+            if step % 10 == 0:
+                psnrs.append(psnr(res["img"].clamp(0, 1), res["gt"], res["mask"]))
+        wall = time.perf_counter() - t0
+        ev = tr.evaluate(args.steps)
+        peak = (
+            torch.cuda.max_memory_allocated() / 2**20
+            if cuda
+            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        )
+        totals = [sum(per_step[p][i] for p in PHASES) for i in range(args.steps)]
+        return {
+            "mode": args.mode,
+            "device": str(tr.device),
+            "backend": args.backend,
+            "steps": args.steps,
+            "median_ms": {p: 1e3 * statistics.median(per_step[p]) for p in PHASES},
+            "median_step_ms": 1e3 * statistics.median(totals),
+            "it_per_s": args.steps / wall,
+            "num_gaussians": tr.model.num_gaussians,
+            "train_psnr_final": statistics.fmean(psnrs[-10:]),
+            "train_psnr_curve": psnrs[:: max(1, len(psnrs) // 10)],
+            "test_psnr": ev["test_psnr"],
+            "peak_mem_mb": peak,
+        }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", help="dataset (default: the built-in town, generated once)")
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--backend", default="auto")
+    ap.add_argument("--edge-weight", type=float, default=0.01)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    ap.add_argument("--modes", default="baseline,sharpsplat")
+    ap.add_argument("--mode", help=argparse.SUPPRESS)  # internal: run one mode, print JSON
+    ap.add_argument("--json", help="also write the results to this file")
+    args = ap.parse_args()
+
+    if args.mode:
+        print("RESULT " + json.dumps(run_mode(args)))
+        return 0
+
+    data = Path(args.data) if args.data else ensure_town(args.width, args.height)
+    results = []
+    for mode in args.modes.split(","):
+        # A fresh process per mode: its peak RSS is that mode's alone.
+        cmd = [sys.executable, __file__, "--mode", mode, "--data", str(data)]
+        for k in ("steps", "backend", "edge_weight", "seed", "threads"):
+            cmd += [f"--{k.replace('_', '-')}", str(getattr(args, k))]
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+        if proc.returncode != 0:
+            print(proc.stderr, file=sys.stderr)
+            return proc.returncode
+        line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+        results.append(json.loads(line[len("RESULT ") :]))
+
+    print(f"\ntraining benchmark: {data.name}, {args.steps} steps, backend {args.backend}, "
+          f"device {results[0]['device']}, {os.cpu_count()} CPUs")  # fmt: skip
+    head = f"{'mode':<11}" + "".join(f"{p:>10}" for p in PHASES)
+    head += f"{'step':>9}{'it/s':>8}{'#Gauss':>9}{'trainPSNR':>10}{'testPSNR':>9}{'peakMB':>8}"
+    print(head + "\n" + "-" * len(head))
+    for r in results:
+        row = f"{r['mode']:<11}" + "".join(f"{r['median_ms'][p]:>8.2f}ms" for p in PHASES)
+        tp = "-" if r["test_psnr"] is None else f"{r['test_psnr']:.2f}"
+        row += (
+            f"{r['median_step_ms']:>7.1f}ms{r['it_per_s']:>8.2f}{r['num_gaussians']:>9}"
+            f"{r['train_psnr_final']:>10.2f}{tp:>9}{r['peak_mem_mb']:>8.0f}"
+        )
+        print(row)
+    by = {r["mode"]: r for r in results}
+    if "baseline" in by and "sharpsplat" in by:
+        b, s = by["baseline"], by["sharpsplat"]
+        print(
+            f"\nsharpsplat / baseline: median step time x{s['median_step_ms'] / b['median_step_ms']:.3f}"
+            f" (loss phase +{s['median_ms']['loss'] - b['median_ms']['loss']:.2f} ms), "
+            f"it/s x{s['it_per_s'] / b['it_per_s']:.3f}, peak memory x{s['peak_mem_mb'] / b['peak_mem_mb']:.3f}"
+        )
+    for r in results:
+        curve = ", ".join(f"{v:.1f}" for v in r["train_psnr_curve"])
+        print(f"{r['mode']} training PSNR curve (every {args.steps // 10} steps): {curve}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -18,9 +18,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("data", metavar="DATA", help="dataset folder (images/ + sparse/0/)")
     p.add_argument(
         "--masks",
-        choices=("auto", "sam3", "folder", "scene", "none"),
+        choices=("auto", "sam3", "clipseg", "folder", "scene", "none"),
         default="auto",
-        help="mask source: sam3 (text prompts), folder (your PNGs, --mask-dir), scene (DATA/masks/), "
+        help="mask source: sam3 (text prompts), clipseg (lighter, ungated, coarser), folder (your PNGs, --mask-dir), scene (DATA/masks/), "
         "none (whole image); auto = scene when every image has one, else sam3 (default: auto)",
     )
     p.add_argument(
@@ -65,6 +65,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N (default: auto)")
     g.add_argument("--sam3-dtype", default="float32", choices=("float32", "bfloat16", "float16"))
     g.add_argument("--batch-size", type=int, default=1, help="images per SAM 3 vision batch (1)")
+    c = p.add_argument_group("CLIPSeg (--masks clipseg; --prompt, --device, --batch-size as above)")
+    c.add_argument(
+        "--clipseg-model",
+        metavar="PATH_OR_HUB_ID",
+        default="CIDAS/clipseg-rd64-refined",
+        help="local folder or Hub id (default: CIDAS/clipseg-rd64-refined)",
+    )
+    c.add_argument("--clipseg-threshold", type=float, default=0.4, help="relevance threshold (0.4)")
     e = p.add_argument_group("edge maps (docs/edges.md)")
     e.add_argument("--bilateral-kernel", type=int, default=5, help="bilateral window side, px (5)")
     e.add_argument(
@@ -144,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         dtype=args.sam3_dtype,
         batch_size=args.batch_size,
+        clipseg_model=args.clipseg_model,
+        clipseg_threshold=args.clipseg_threshold,
     )
     out = Path(args.out) if args.out else default_out(data)
     with warnings.catch_warnings(record=True) as caught:

@@ -29,7 +29,7 @@ from sharpsplat.edges.io import (
 )
 from sharpsplat.scene.types import View
 
-MASK_SOURCES = ("sam3", "folder", "scene", "none")
+MASK_SOURCES = ("sam3", "clipseg", "folder", "scene", "none")
 MASK_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
@@ -217,11 +217,13 @@ def make_mask_source(
     device: str = "auto",
     dtype: str = "float32",
     batch_size: int = 1,
+    clipseg_model: str = "CIDAS/clipseg-rd64-refined",
+    clipseg_threshold: float = 0.4,
 ) -> MaskSource:
-    """Build a mask source by name ("sam3", "folder", "scene", "none").
+    """Build a mask source by name ("sam3", "clipseg", "folder", "scene", "none").
 
-    SAM 3 is loaded lazily, on the first image that needs a mask, so an up-to-date cache never
-    loads the model.
+    Models are loaded lazily, on the first image that needs a mask, so an up-to-date cache never
+    loads them.
     """
     if kind == "none":
         return NoMasks()
@@ -241,6 +243,17 @@ def make_mask_source(
             mask_threshold=mask_threshold,
             device=device,
             dtype=dtype,
+            batch_size=batch_size,
+        )
+    if kind == "clipseg":
+        from sharpsplat.edges.clipseg import ClipSegMasks
+        from sharpsplat.edges.sam3 import DEFAULT_PROMPTS
+
+        return ClipSegMasks(
+            clipseg_model,
+            prompts=DEFAULT_PROMPTS if prompts is None else prompts,
+            threshold=clipseg_threshold,
+            device=device,
             batch_size=batch_size,
         )
     raise ValueError(f"unknown mask source {kind!r}; choose one of {', '.join(MASK_SOURCES)}")

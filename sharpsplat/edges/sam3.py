@@ -45,10 +45,11 @@ _RESAMPLE = {0: "nearest", 2: "bilinear", 3: "bicubic"}
 
 def _access_help(model: str) -> str:
     return (
-        f"{model} is a gated model: request access at https://huggingface.co/{model}, then run "
-        "`huggingface-cli login` (or set HF_TOKEN); or copy the model folder (config.json, "
-        "model.safetensors, tokenizer files, preprocessor_config.json) from a machine that has "
-        "it and pass --sam3-model /path/to/folder"
+        f"if {model} is gated (facebook/sam3 is), request access at "
+        f"https://huggingface.co/{model}, then run `huggingface-cli login` (or set HF_TOKEN); "
+        "or copy the model folder (config.json, model.safetensors, tokenizer files, "
+        "preprocessor_config.json) from a machine that has it and pass --sam3-model "
+        "/path/to/folder"
     )
 
 
@@ -66,18 +67,18 @@ def _first_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
-def resolve_model_folder(model: str) -> Path:
-    """A local folder holding the SAM 3 files: `model` itself or a Hub download/cache hit.
+def resolve_model_folder(model: str, what: str = "SAM 3", advice: str | None = None) -> Path:
+    """A local folder holding a model's files: `model` itself or a Hub download/cache hit.
 
     Raises:
         FileNotFoundError: a path that does not exist.
         RuntimeError: the Hub id cannot be fetched (gated, offline, unknown); the message says
-            how to get access or how to point at a local copy.
+            how to get access or how to point at a local copy (`advice`).
     """
     if _looks_like_path(model):
         folder = Path(model).expanduser()
         if not folder.is_dir():
-            raise FileNotFoundError(f"SAM 3 model folder not found: {folder}")
+            raise FileNotFoundError(f"{what} model folder not found: {folder}")
         return folder
     from huggingface_hub import snapshot_download
 
@@ -88,13 +89,13 @@ def resolve_model_folder(model: str) -> Path:
         )
     except Exception as exc:  # gated, offline, unknown repo: all end in the same advice
         raise RuntimeError(
-            f"cannot load SAM 3 weights {model!r} ({type(exc).__name__}: {_first_line(exc)}). "
-            + _access_help(model)
+            f"cannot load {what} weights {model!r} ({type(exc).__name__}: {_first_line(exc)}). "
+            + (advice if advice is not None else _access_help(model))
         ) from None
     return Path(local)
 
 
-def _check_folder(folder: Path) -> None:
+def _check_folder(folder: Path, what: str = "SAM 3", model_class: str = "Sam3Model") -> None:
     missing = []
     if not (folder / "config.json").is_file():
         missing.append("config.json")
@@ -104,8 +105,8 @@ def _check_folder(folder: Path) -> None:
         missing.append("tokenizer.json (or vocab.json + merges.txt)")
     if missing:
         raise FileNotFoundError(
-            f"SAM 3 model folder {folder} lacks {list_names(missing)}; "
-            "it must hold a transformers Sam3Model checkpoint and its tokenizer"
+            f"{what} model folder {folder} lacks {list_names(missing)}; "
+            f"it must hold a transformers {model_class} checkpoint and its tokenizer"
         )
 
 
@@ -138,7 +139,13 @@ class Preprocess:
     mode: str
 
     @classmethod
-    def from_folder(cls, folder: Path, default_size: int) -> Preprocess:
+    def from_folder(
+        cls,
+        folder: Path,
+        default_size: int,
+        default_mean: tuple[float, float, float] = (0.5, 0.5, 0.5),
+        default_std: tuple[float, float, float] = (0.5, 0.5, 0.5),
+    ) -> Preprocess:
         cfg: dict[str, Any] = {}
         # preprocessor_config.json (image processor alone) or processor_config.json (a whole
         # processor, the image processor's settings nested under "image_processor").
@@ -158,8 +165,8 @@ class Preprocess:
         else:
             h = int(size.get("height", size.get("shortest_edge", default_size)))
             w = int(size.get("width", size.get("shortest_edge", default_size)))
-        mean = tuple(float(v) for v in cfg.get("image_mean", (0.5, 0.5, 0.5)))
-        std = tuple(float(v) for v in cfg.get("image_std", (0.5, 0.5, 0.5)))
+        mean = tuple(float(v) for v in cfg.get("image_mean", default_mean))
+        std = tuple(float(v) for v in cfg.get("image_std", default_std))
         if cfg.get("do_normalize", True) is False:
             mean, std = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
         rescale = (

@@ -146,3 +146,46 @@ def write_tiny_sam3(folder: Path, image_size: int = 112) -> Path:
 @pytest.fixture(scope="session")
 def tiny_sam3(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_tiny_sam3(tmp_path_factory.mktemp("tiny_sam3") / "model")
+
+
+def write_tiny_clipseg(folder: Path, image_size: int = 64) -> Path:
+    """A randomly initialised CLIPSegForImageSegmentation (tiny) + tokenizer + preprocessor."""
+    import torch
+    from transformers import CLIPSegConfig, CLIPSegForImageSegmentation, CLIPTokenizer
+
+    torch.manual_seed(0)
+    cfg = CLIPSegConfig(
+        text_config=dict(
+            vocab_size=64, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+            num_attention_heads=2, max_position_embeddings=32, bos_token_id=0, eos_token_id=1,
+            pad_token_id=1,
+        ),
+        vision_config=dict(
+            hidden_size=32, intermediate_size=64, num_hidden_layers=3, num_attention_heads=2,
+            image_size=image_size, patch_size=16,
+        ),
+        projection_dim=16, extract_layers=[1, 2], reduce_dim=16, decoder_num_attention_heads=2,
+        decoder_intermediate_size=32,
+    )  # fmt: skip
+    model = CLIPSegForImageSegmentation(cfg).eval()
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(folder)
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for c in "abcdefghijklmnopqrstuvwxyz":
+        vocab[c] = len(vocab)
+        vocab[c + "</w>"] = len(vocab)
+    CLIPTokenizer(vocab=vocab, merges=[]).save_pretrained(folder)
+    pre = {
+        "size": image_size,
+        "image_mean": [0.485, 0.456, 0.406],
+        "image_std": [0.229, 0.224, 0.225],
+        "rescale_factor": 1 / 255,
+        "resample": 2,
+    }
+    (folder / "preprocessor_config.json").write_text(json.dumps(pre))
+    return folder
+
+
+@pytest.fixture(scope="session")
+def tiny_clipseg(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_tiny_clipseg(tmp_path_factory.mktemp("tiny_clipseg") / "model")

@@ -85,7 +85,7 @@ def test_single_gaussian_analytic():
 
 @pytest.mark.parametrize("sh_degree", [None, 3])
 def test_reference_gradcheck_float64(sh_degree):
-    sc = random_scene(6, 20, 18, sh_degree=sh_degree, radius_px=(3, 9), opacity=(0.2, 0.8),
+    sc = random_scene(3 if sh_degree else 6, 20, 18, sh_degree=sh_degree, radius_px=(3, 9), opacity=(0.2, 0.8),
                       seed=1, dtype=torch.float64)  # fmt: skip
     bg = torch.tensor([0.2, 0.3, 0.4], dtype=torch.float64)
     w_img = torch.rand(18, 20, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))

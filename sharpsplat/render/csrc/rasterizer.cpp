@@ -414,8 +414,8 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, tor
                                        torch::Tensor campos, torch::Tensor v_colors) {
   const int64_t N = coeffs.size(0), KC = coeffs.size(1);
   const int nb = (int)((degree + 1) * (degree + 1));
-  auto v_coeffs = torch::zeros_like(coeffs);
-  auto v_means = torch::zeros_like(means);
+  auto v_coeffs = torch::empty_like(coeffs);  // every entry is written below
+  auto v_means = torch::empty_like(means);
   const float* pc = coeffs.data_ptr<float>();
   const float* pm = means.data_ptr<float>();
   const float* cp = campos.data_ptr<float>();
@@ -443,6 +443,9 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, tor
       }
       for (int a = 0; a < 3; ++a) vd[a] += s * db[k][a];
     }
+    for (int64_t k = nb; k < KC; ++k)
+      for (int ch = 0; ch < 3; ++ch) oc[i * KC * 3 + 3 * k + ch] = 0.f;  // unused coefficients
+    for (int a = 0; a < 3; ++a) om[3 * i + a] = 0.f;
     if (degree > 0) {
       float dot = d[0] * vd[0] + d[1] * vd[1] + d[2] * vd[2];
       bool guarded = n <= 1e-12f;  // the reference clamps the norm there: plain division
@@ -536,39 +539,66 @@ static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* 
   return bins;
 }
 
+// Everything the tile loops read about one Gaussian, packed into 48 bytes so a tile's gather
+// touches one cache line per Gaussian. dymax bounds the rows it can reach: along a row at
+// offset dy the largest power is -dy^2 (c - b^2/a) / 2, so rows with |dy| > dymax have no
+// pixel with alpha >= 1/255. Margins make the bound conservative (a row too many costs time,
+// never one too few); dymax < 0 means no row at all (opacity below 1/255).
+struct Packed {
+  float x, y, a, b, c, o, r, g, bl, z, dymax, pad;
+};
+
+static void pack(std::vector<Packed>& P, int64_t N, const float* m2, const float* con, const float* col,
+                 const float* op, const float* dep, const int32_t* radii /* null: all with a > 0 */) {
+  P.resize(N);
+#pragma omp parallel for schedule(static) if (N > 20000)
+  for (int64_t i = 0; i < N; ++i) {
+    if (radii ? radii[i] <= 0 : !(con[3 * i] > 0.f)) continue;  // never in a tile list
+    Packed& p = P[i];
+    p.x = m2[2 * i];
+    p.y = m2[2 * i + 1];
+    p.a = con[3 * i];
+    p.b = con[3 * i + 1];
+    p.c = con[3 * i + 2];
+    p.o = op[i];
+    p.r = col[3 * i];
+    p.g = col[3 * i + 1];
+    p.bl = col[3 * i + 2];
+    p.z = dep[i];
+    const float q = std::max(p.c - p.b * p.b / p.a, 0.f) * (1.f - 1e-4f);
+    const float thr = p.o > ALPHA_MIN ? std::log(p.o * 255.f) + 1e-3f : -1.f;
+    p.dymax = thr < 0.f ? -1.f : (q > 0.f ? std::sqrt(2.f * thr / q) + 1e-3f : 1e30f);
+    p.pad = 0.f;
+  }
+}
+
 // Per-tile copy of the Gaussians' data, structure-of-arrays, so the lane loops read
 // contiguously, plus for each Gaussian the tile rows [row0, row1) it can reach.
 struct TileData {
   std::vector<float> x, y, a, b, c, o, r, g, bl, z;
   std::vector<int32_t> row0, row1;
-  void load(const int32_t* ids, int n, const float* m2, const float* con, const float* col, const float* op,
-            const float* dep, int y0, int rows) {
+  void load(const int32_t* ids, int n, const Packed* P, int y0, int rows) {
     for (auto* v : {&x, &y, &a, &b, &c, &o, &r, &g, &bl, &z}) v->resize(n);
     row0.resize(n);
     row1.resize(n);
+    const float lo_y = (float)y0 + 0.5f;
     for (int k = 0; k < n; ++k) {
-      const int i = ids[k];
-      x[k] = m2[2 * i];
-      y[k] = m2[2 * i + 1];
-      a[k] = con[3 * i];
-      b[k] = con[3 * i + 1];
-      c[k] = con[3 * i + 2];
-      o[k] = op[i];
-      r[k] = col[3 * i];
-      g[k] = col[3 * i + 1];
-      bl[k] = col[3 * i + 2];
-      z[k] = dep[i];
-      // Along a row at offset dy the largest power is -dy^2 (c - b^2/a) / 2, so rows with
-      // o exp(that) < 1/255 hold no pixel with alpha >= 1/255. The range is widened by margins
-      // (it may include a row too many, which costs time, never one too few).
-      const float q = std::max(c[k] - b[k] * b[k] / a[k], 0.f) * (1.f - 1e-4f);
-      const float thr = o[k] > ALPHA_MIN ? std::log(o[k] * 255.f) + 1e-3f : -1.f;
-      if (thr < 0.f) {
+      const Packed& p = P[ids[k]];
+      x[k] = p.x;
+      y[k] = p.y;
+      a[k] = p.a;
+      b[k] = p.b;
+      c[k] = p.c;
+      o[k] = p.o;
+      r[k] = p.r;
+      g[k] = p.g;
+      bl[k] = p.bl;
+      z[k] = p.z;
+      if (p.dymax < 0.f) {
         row0[k] = row1[k] = 0;
         continue;
       }
-      const float lo_y = (float)y0 + 0.5f, dymax = q > 0.f ? std::sqrt(2.f * thr / q) + 1e-3f : 1e30f;
-      const float f0 = std::ceil(y[k] - dymax - lo_y - 1e-3f), f1 = std::floor(y[k] + dymax - lo_y + 1e-3f);
+      const float f0 = std::ceil(p.y - p.dymax - lo_y - 1e-3f), f1 = std::floor(p.y + p.dymax - lo_y + 1e-3f);
       row0[k] = (int32_t)std::min(std::max(f0, 0.f), (float)rows);
       row1[k] = (int32_t)std::min(std::max(f1 + 1.f, 0.f), (float)rows);
     }
@@ -683,6 +713,11 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   float* oT = tfinal.data_ptr<float>();
   vf lane;
   for (int l = 0; l < TILE; ++l) lane[l] = (float)l + 0.5f;
+  // Reused across calls (no fresh pages to fault in). thread_local belongs to the calling
+  // thread: the parallel regions below must use these pointers, never the names.
+  static thread_local std::vector<Packed> P_store;
+  pack(P_store, N, m2, con, col, op, dep, radii.data_ptr<int32_t>());
+  const Packed* P = P_store.data();
 
 #pragma omp parallel
   {
@@ -692,7 +727,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       const int tx = tile % tiles_x, ty = tile / tiles_x;
       const int start = bins.offsets[tile], n = bins.offsets[tile + 1] - start;
       const int xb = tx * TILE, y0 = ty * TILE, rows = std::min(H - y0, TILE);
-      td.load(bins.ids.data() + start, n, m2, con, col, op, dep, y0, rows);
+      td.load(bins.ids.data() + start, n, P, y0, rows);
       const vf PX = lane + (float)xb;
       vi inside;
       for (int l = 0; l < TILE; ++l) inside[l] = (xb + l < W) ? -1 : 0;
@@ -770,7 +805,11 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
   constexpr int NG = 10;  // per-Gaussian gradient slots: mx my a b c r g b o z
   const int nt = omp_get_max_threads();
-  std::vector<float> buf((size_t)nt * N * NG, 0.f);
+  // Per-thread gradient accumulators, reused across calls (fresh pages cost more than zeroing).
+  // (thread_local belongs to the calling thread: parallel regions use the pointer `bufp`.)
+  static thread_local std::vector<float> buf;
+  buf.resize((size_t)nt * N * NG);
+  float* bufp = buf.data();
   const float* m2 = means2d.data_ptr<float>();
   const float* con = conics.data_ptr<float>();
   const float* col = colors.data_ptr<float>();
@@ -793,17 +832,23 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   vf lane;
   for (int l = 0; l < TILE; ++l) lane[l] = (float)l + 0.5f;
 
+  static thread_local std::vector<Packed> P_store;
+  pack(P_store, N, m2, con, col, op, dep, nullptr);
+  const Packed* P = P_store.data();
+
 #pragma omp parallel num_threads(nt)
   {
     TileData td;
-    float* mybuf = buf.data() + (size_t)omp_get_thread_num() * N * NG;
+    float* mybuf = bufp + (size_t)omp_get_thread_num() * N * NG;
+    std::fill(mybuf, mybuf + (size_t)N * NG, 0.f);
+#pragma omp barrier
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
       const int tx = tile % tiles_x, ty = tile / tiles_x;
       const int start = offs[tile], n = offs[tile + 1] - start;
       if (n == 0) continue;
       const int xb = tx * TILE, y0 = ty * TILE, rows = std::min(H - y0, TILE);
-      td.load(pid + start, n, m2, con, col, op, dep, y0, rows);
+      td.load(pid + start, n, P, y0, rows);
       const vf PX = lane + (float)xb;
       vf T[TILE], Tf[TILE], gR[TILE], gG[TILE], gB[TILE], gD[TILE], gAb[TILE];
       vf Sr[TILE], Sg[TILE], Sb[TILE], Sd[TILE];
@@ -905,7 +950,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   for (int64_t i = 0; i < N; ++i) {
     float s[NG] = {0};
     for (int t = 0; t < nt; ++t) {
-      const float* b = buf.data() + ((size_t)t * N + i) * NG;
+      const float* b = bufp + ((size_t)t * N + i) * NG;
       for (int k = 0; k < NG; ++k) s[k] += b[k];
     }
     o2[2 * i] = s[0];

@@ -28,6 +28,21 @@ class DemoBudget:
     max_gaussians: int  # densification cap, keeps CPU time bounded
     sh_degree: int
     test_every: int
+    densify_start: int  # densification from this iteration ...
+    densify_stop: int  # ... to this one (the 3DGS defaults, 500-15000, assume 30K steps)
+    densify_every: int = 100
+
+    def overrides(self) -> dict[str, object]:
+        """TrainConfig fields this budget sets (the rest are the trainer's defaults)."""
+        return {
+            "densify.max_gaussians": self.max_gaussians,
+            "densify.start_iter": self.densify_start,
+            "densify.stop_iter": self.densify_stop,
+            "densify.every": self.densify_every,
+            "sh_degree": self.sh_degree,
+            # One SH band per quarter of the run, instead of every 1000 steps.
+            "sh_degree_every": max(1, self.iterations // 4),
+        }
 
 
 # Full demo: sized to finish within 15 minutes on a 2-core CPU from a fresh set-up.
@@ -36,12 +51,14 @@ FULL = DemoBudget(
     width=240,
     height=180,
     samples=2,
-    iterations=2000,
-    eval_at=(1000, 2000),
+    iterations=1500,
+    eval_at=(750, 1500),
     edge_weights=(0.01,),
-    max_gaussians=60000,
+    max_gaussians=40000,
     sh_degree=1,
     test_every=8,
+    densify_start=200,
+    densify_stop=900,
 )
 # --quick: the CI end-to-end test (well under a minute).
 QUICK = DemoBudget(
@@ -55,6 +72,9 @@ QUICK = DemoBudget(
     max_gaussians=5000,
     sh_degree=0,
     test_every=8,
+    densify_start=10,
+    densify_stop=30,
+    densify_every=10,
 )
 
 
@@ -109,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         downscale=1,
         test_every=b.test_every,
         backend=args.backend,
-        overrides={"densify.max_gaussians": b.max_gaussians, "sh_degree": b.sh_degree},
+        overrides=b.overrides(),
         mask_source="scene",
         lpips=not args.no_lpips,
         progress=progress,

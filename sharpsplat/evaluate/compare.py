@@ -258,6 +258,7 @@ def compare(
     masks: dict[str, dict[str, Path]] = {}
     edge_maps: dict[str, dict[str, Any]] = {}
     curves: dict[str, Path] = {}
+    notes = list(notes)
     for data, cache, label in zip(datasets, edges, labels, strict=True):
         if not data.exists():
             raise FileNotFoundError(f"dataset {data} does not exist")
@@ -265,6 +266,12 @@ def compare(
         if not scene.test:
             raise ValueError(f"{data}: no test views (test_every={cc.test_every})")
         base = out / _slug(label)
+        v0 = scene.test[0]
+        notes.append(
+            f"{label}: {len(scene.train)} training and {len(scene.test)} test views "
+            f"({', '.join(v.name for v in scene.test[:6])}) at {v0.width}x{v0.height}; every "
+            "number is a mean over the test views, so small differences may be noise"
+        )
         if len(lambdas) > 1 and cache is None:
             log(f"[{label}] edge maps ({cc.mask_source} masks)")
             cache = ensure_edges(scene, base / "edges", cc)
@@ -308,7 +315,7 @@ def compare(
         edge_maps=edge_maps,
         curves=curves,
         settings=settings,
-        notes=list(notes),
+        notes=notes,
     )
     html_path = write_report(report, out / "report")
     return CompareResult(html_path, rows, markdown_table(rows), runs)

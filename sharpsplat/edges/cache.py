@@ -25,7 +25,7 @@ import json
 import os
 import time
 import warnings
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -145,7 +145,7 @@ def build_cache(
     views = list(views)
     if not views:
         raise ValueError("no training images to compute edge maps for")
-    dupes = sorted({v.name for v in views if sum(w.name == v.name for w in views) > 1})
+    dupes = sorted(name for name, n in Counter(v.name for v in views).items() if n > 1)
     if dupes:
         raise ValueError(f"duplicate image names: {list_names(dupes)}")
     source.validate(views)

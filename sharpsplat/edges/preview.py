@@ -59,7 +59,8 @@ def overlay(image: np.ndarray, mask: np.ndarray, edges: np.ndarray) -> np.ndarra
     base = img * dim
     out = torch.lerp(base, torch.from_numpy(_EDGE_RGB), a).round_().clamp_(0, 255)
     out = out.to(torch.uint8).numpy()
-    out[mask_outline(mask)] = _OUTLINE_RGB
+    # About 2 px at 960 wide, 1 px on small images, thicker on large ones (visible in thumbnails).
+    out[mask_outline(mask, max(1, round(mask.shape[1] / 480)))] = _OUTLINE_RGB
     return out
 
 

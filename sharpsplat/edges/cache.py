@@ -14,8 +14,8 @@ bytes, its size, the mask source's settings and its per-image input (e.g. the ma
 hash); its `edge_key` hashes the mask key and every EdgeParams field. A re-run skips entries
 whose edge key matches, recomputes only the edge map when just the mask key matches (changing
 edge parameters does not re-run SAM 3), and everything else. Every file is written to a temp
-file and renamed; a manifest exists only after its files do, and `cache.json` is removed when
-a run starts and rewritten when it ends, so an interrupted run is never taken for a finished
+file and renamed; a manifest exists only after its files do, and `cache.json` is removed before
+a run writes its first file, and rewritten when it ends, so an interrupted run is never taken for a finished
 one — `EdgeCache.open` refuses it, and the next run resumes where it stopped.
 """
 
@@ -155,9 +155,7 @@ def build_cache(
         raise RuntimeError(
             f"cannot create edge cache folder {root}: {exc.strerror}; pass --out DIR"
         ) from None
-    # From here on the cache is "in progress" until the index is rewritten at the end.
     old_index = _read_json(root / INDEX) or {}
-    (root / INDEX).unlink(missing_ok=True)
 
     source_key = source.key()
     params_dict = params.to_dict()
@@ -237,8 +235,15 @@ def build_cache(
 
     pool = ThreadPoolExecutor(max_workers=1 if heavy else n_workers)
     inflight: deque[Future] = deque()
+    index_removed: list[bool] = []
 
     def submit(*args: Any) -> None:
+        if not index_removed:
+            # From the first write on, the cache is "in progress" until the index is rewritten
+            # at the end. (Not earlier: a run that fails before writing anything, e.g. SAM 3
+            # weights not accessible, leaves a finished cache as it was.)
+            (root / INDEX).unlink(missing_ok=True)
+            index_removed.append(True)
         inflight.append(pool.submit(_process, ctx, *args))
         while len(inflight) > 2 * n_workers:  # bounded memory
             collect(inflight.popleft())

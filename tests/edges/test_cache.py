@@ -223,3 +223,22 @@ def test_preview_shows_outline_and_edges(make_views, tmp_path: Path) -> None:
     assert sheet.width > 2 * 320 and sheet.height > 30
     index = json.loads((out / "cache.json").read_text())
     assert list(index["entries"]) == [v.name for v in views]
+
+
+def test_run_failing_before_any_write_keeps_the_finished_cache(make_views, tmp_path) -> None:
+    class Unloadable(CountingMasks):
+        heavy = True  # masks are made before any write, like SAM 3
+
+        def key(self):
+            return {"source": "unloadable"}
+
+        def masks(self, images, views):
+            raise RuntimeError("cannot load SAM 3 weights (test)")
+
+    views = make_views(2, 40, 30)
+    out = tmp_path / "cache"
+    build_cache(views, CountingMasks(), out, progress=False)
+    with pytest.raises(RuntimeError, match="cannot load"):
+        build_cache(views, Unloadable(), out, progress=False)
+    cache = EdgeCache.open(out)  # still the finished cache of the first run
+    assert cache.mask_source == {"source": "counting"} and len(cache.names) == 2

@@ -93,6 +93,13 @@ def run_mode(args: argparse.Namespace) -> dict:
                 per_step[p].append(tm.get(p, 0.0))
             if step % 10 == 0:
                 psnrs.append(psnr(res["img"].clamp(0, 1), res["gt"], res["mask"]))
+            if step % args.report_every == 0:
+                print(
+                    f"{args.mode} step {step}: {tr.model.num_gaussians} Gaussians, "
+                    f"{step / (time.perf_counter() - t0):.2f} it/s, PSNR {psnrs[-1]:.2f}",
+                    file=sys.stderr,
+                    flush=True,
+                )
         wall = time.perf_counter() - t0
         ev = tr.evaluate(args.steps)
         peak = (
@@ -130,6 +137,7 @@ def main() -> int:
     ap.add_argument("--modes", default="baseline,sharpsplat")
     ap.add_argument("--mode", help=argparse.SUPPRESS)  # internal: run one mode, print JSON
     ap.add_argument("--json", help="also write the results to this file")
+    ap.add_argument("--report-every", type=int, default=250, help="progress line interval")
     args = ap.parse_args()
 
     if args.mode:
@@ -141,12 +149,13 @@ def main() -> int:
     for mode in args.modes.split(","):
         # A fresh process per mode: its peak RSS is that mode's alone.
         cmd = [sys.executable, __file__, "--mode", mode, "--data", str(data)]
-        for k in ("steps", "backend", "edge_weight", "seed", "threads"):
+        for k in ("steps", "backend", "edge_weight", "seed", "threads", "report_every"):
             cmd += [f"--{k.replace('_', '-')}", str(getattr(args, k))]
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+        # stderr (progress lines) passes through; stdout carries the result.
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=os.environ.copy())
         if proc.returncode != 0:
-            print(proc.stderr, file=sys.stderr)
-            return proc.returncode
+            print(f"{mode} run failed with exit status {proc.returncode}", file=sys.stderr)
+            return 1
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
         results.append(json.loads(line[len("RESULT ") :]))
 

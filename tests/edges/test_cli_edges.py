@@ -92,3 +92,36 @@ def test_sam3_tiny_model_end_to_end(data: Path, tiny_sam3: Path, tmp_path: Path)
     assert set(info["source_info"]["kept_per_prompt"]) == {"building", "roof"}
     index = json.loads((out / "cache.json").read_text())
     assert len(index["entries"]) == 8
+
+
+def test_auto_picks_scene_masks_and_all_views(tmp_path: Path, capsys) -> None:
+    root = tmp_path / "data"
+    (root / "images").mkdir(parents=True)
+    (root / "masks").mkdir()
+    (root / "sparse" / "0").mkdir(parents=True)
+    cams, imgs, names = ["# cameras"], ["# images"], []
+    for i in range(9):
+        name = f"{i:04d}.png"
+        names.append(name)
+        rng = np.random.default_rng(i)
+        Image.fromarray(rng.integers(0, 255, (32, 48, 3), dtype=np.uint8)).save(
+            root / "images" / name
+        )
+        m = np.zeros((32, 48), np.uint8)
+        m[8:, 10:40] = 255
+        Image.fromarray(m).save(root / "masks" / f"{i:04d}.png")
+        cams.append(f"{i + 1} PINHOLE 48 32 40 40 24 16")
+        imgs.append(f"{i + 1} 1 0 0 0 {0.1 * i} 0 0 {i + 1} {name}")
+        imgs.append("")
+    (root / "sparse" / "0" / "cameras.txt").write_text("\n".join(cams) + "\n")
+    (root / "sparse" / "0" / "images.txt").write_text("\n".join(imgs) + "\n")
+    (root / "sparse" / "0" / "points3D.txt").write_text("# none\n")
+    out = tmp_path / "edges"
+    assert main(["edges", str(root), "--out", str(out), "--quiet", "--no-previews"]) == 0
+    assert "masks: scene (auto)" in capsys.readouterr().err
+    cache = EdgeCache.open(out)
+    assert cache.mask_source == {"source": "scene"}
+    assert cache.names == names[1:8]  # 0000 and 0008 are held out (every 8th)
+    assert cache.load_mask(names[1])[8:, 10:40].all()
+    assert main(["edges", str(root), "--out", str(out), "--quiet", "--all-views"]) == 0
+    assert EdgeCache.open(out).names == names

@@ -49,7 +49,7 @@ def _access_help(model: str) -> str:
         f"https://huggingface.co/{model}, then run `huggingface-cli login` (or set HF_TOKEN); "
         "or copy the model folder (config.json, model.safetensors, tokenizer files, "
         "preprocessor_config.json) from a machine that has it and pass --sam3-model "
-        "/path/to/folder"
+        "/path/to/folder; without SAM 3: --masks clipseg, folder, scene or none"
     )
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -397,8 +396,3 @@ class Sam3Masks(MaskSource):
 
     def info(self, view: View) -> dict[str, Any]:
         return self.stats.get(view.name, {})
-
-
-def _env_model() -> str | None:
-    """SHARPSPLAT_SAM3_MODEL: where tests and benchmarks find real weights, when set."""
-    return os.environ.get("SHARPSPLAT_SAM3_MODEL") or None

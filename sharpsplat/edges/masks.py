@@ -164,7 +164,8 @@ class FolderMasks(_FileMasks):
     """`folder`: PNGs a user made with any tool, matched by image name.
 
     For image "sub/0001.jpg" the first file found among DIR/sub/0001.<ext> and DIR/0001.<ext>
-    (ext in .png, .jpg, ...; .png first) is its mask.
+    (ext in .png, .jpg, ...; .png first), then COLMAP's DIR/sub/0001.jpg.png and
+    DIR/0001.jpg.png, is its mask.
     """
 
     name = "folder"
@@ -188,6 +189,11 @@ class FolderMasks(_FileMasks):
                 candidate = self.mask_dir / base.parent / (base.name + ext)
                 if candidate.is_file():
                     return candidate
+        # COLMAP's convention: the mask of "0001.jpg" is "0001.jpg.png".
+        for name in dict.fromkeys([view.name, Path(view.name).name]):
+            candidate = self.mask_dir / (name + ".png")
+            if candidate.is_file():
+                return candidate
         return None
 
 

@@ -17,7 +17,7 @@ def _save(path: Path, arr: np.ndarray) -> None:
 
 
 def test_folder_masks_matched_by_stem_in_any_encoding(make_views, tmp_path: Path) -> None:
-    views = make_views(3, 40, 30)
+    views = make_views(4, 40, 30)
     d = tmp_path / "mymasks"
     target = np.zeros((30, 40), dtype=bool)
     target[10:, 5:25] = True
@@ -25,10 +25,11 @@ def test_folder_masks_matched_by_stem_in_any_encoding(make_views, tmp_path: Path
     _save(d / "0001.png", target.astype(np.uint8))  # 0/1 straight from numpy
     rgb = np.repeat((target.astype(np.uint8) * 255)[..., None], 3, axis=2)
     _save(d / "0002.jpg", rgb)  # lossy JPEG: thresholded at 128
+    _save(d / "0003.png.png", target.astype(np.uint8) * 255)  # COLMAP's "<image name>.png"
     src = FolderMasks(d)
     src.validate(views)
-    got = src.masks([None] * 3, views)
-    for m in got[:2]:
+    got = src.masks([None] * 4, views)
+    for m in (got[0], got[1], got[3]):
         np.testing.assert_array_equal(m, target)
     assert (got[2] != target).mean() < 0.01
     # Editing a mask file changes its key (the cache then recomputes that image).

@@ -103,6 +103,7 @@ def main() -> int:
     ap.add_argument("--ref-max-n", type=int, default=100_000,
                     help="skip the reference above this many Gaussians")  # fmt: skip
     ap.add_argument("--threads", type=int, default=0, help="OMP_NUM_THREADS for the workers")
+    ap.add_argument("--cpu-only", action="store_true", help="skip the reference")
     ap.add_argument("--quick", action="store_true", help="10k configuration only, 3 reps")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -117,7 +118,10 @@ def main() -> int:
 
     if args.threads:
         os.environ["OMP_NUM_THREADS"] = str(args.threads)  # inherited by the workers
-    print(f"torch {torch.__version__}, {os.environ.get('OMP_NUM_THREADS', torch.get_num_threads())} threads, {os.cpu_count()} CPUs; "
+    # What `import sharpsplat.render` defaults to; the workers import torch first, so set it here.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    print(f"torch {torch.__version__}, {os.environ.get('OMP_NUM_THREADS', torch.get_num_threads())} threads "
+          f"(OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}), {os.cpu_count()} CPUs; "
           f"SH degree 3, footprints 1-20 px; times are medians")  # fmt: skip
     head = (f"{'config':>16} {'backend':>9} {'reps':>4} {'fwd ms':>9} {'fwd+bwd ms':>11} "
             f"{'CPU ms':>8} {'isect':>9} {'peak RSS MB':>11} {'+RSS MB':>8}")  # fmt: skip
@@ -128,7 +132,7 @@ def main() -> int:
         cpu = run_one(n, w, h, "cpu", reps, 2)
         rows = [("cpu", cpu)]
         ref = None
-        if n <= args.ref_max_n:
+        if n <= args.ref_max_n and not args.cpu_only:
             ref = run_one(n, w, h, "reference", args.ref_reps, 0)
             rows.append(("reference", ref))
         for backend, r in rows:
@@ -138,7 +142,7 @@ def main() -> int:
         if ref is not None:
             print(f"{name:>16} {'ratio':>9} {'':>4} {ref['fwd_ms'] / cpu['fwd_ms']:>8.1f}x "
                   f"{ref['fwdbwd_ms'] / cpu['fwdbwd_ms']:>10.1f}x   (reference / cpu)")  # fmt: skip
-        else:
+        elif not args.cpu_only:
             print(f"{name:>16} {'reference':>9} skipped: above --ref-max-n={args.ref_max_n} "
                   "(too slow and memory-hungry; pass --ref-max-n to run it)")  # fmt: skip
     return 0

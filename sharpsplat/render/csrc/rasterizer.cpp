@@ -133,7 +133,7 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
   const int tiles_x = (int)((width + TILE - 1) / TILE), tiles_y = (int)((height + TILE - 1) / TILE);
   const float fnear = (float)near_plane, ffar = (float)far_plane, feps = (float)eps2d;
 
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
     const float* m = pm + 3 * i;
     float p[3];
@@ -207,7 +207,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   float* os = v_scales.data_ptr<float>();
   const float fnear = (float)near_plane, ffar = (float)far_plane, feps = (float)eps2d;
 
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
     const float* m = pm + 3 * i;
     float p[3];
@@ -394,7 +394,7 @@ torch::Tensor sh_forward(int64_t degree, torch::Tensor coeffs, torch::Tensor mea
   const float* pm = means.data_ptr<float>();
   const float* cp = campos.data_ptr<float>();
   float* po = out.data_ptr<float>();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
     float d[3], b[16];
     unit_dir(pm + 3 * i, cp, d);
@@ -422,7 +422,7 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, tor
   const float* gv = v_colors.data_ptr<float>();
   float* oc = v_coeffs.data_ptr<float>();
   float* om = v_means.data_ptr<float>();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
     float d[3], b[16], db[16][3];
     float n = unit_dir(pm + 3 * i, cp, d);
@@ -946,7 +946,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   auto v_depths = torch::empty({N}, f32);
   float *o2 = v_means2d.data_ptr<float>(), *oc = v_conics.data_ptr<float>(), *ocl = v_colors.data_ptr<float>();
   float *oo = v_opac.data_ptr<float>(), *oz = v_depths.data_ptr<float>();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
     float s[NG] = {0};
     for (int t = 0; t < nt; ++t) {

@@ -243,10 +243,7 @@ class GaussianModel:
             "sh_dc": optim.sh_dc_lr,
             "sh_rest": optim.sh_rest_lr,
         }
-        self.optimizers = {
-            k: torch.optim.Adam([self.params[k]], lr=lr, eps=optim.adam_eps)
-            for k, lr in lrs.items()
-        }
+        self.optimizers = {k: _adam(self.params[k], lr, optim.adam_eps) for k, lr in lrs.items()}
 
     def set_means_lr(self, lr: float) -> None:
         for group in self.optimizers["means"].param_groups:
@@ -291,3 +288,12 @@ class GaussianModel:
             if not bool(torch.isfinite(v).all()):
                 return k
         return None
+
+
+def _adam(param: torch.nn.Parameter, lr: float, eps: float) -> torch.optim.Adam:
+    """Adam with the fused kernel where this torch build has one for the device (several
+    times faster on the CPU than the per-tensor loop), else the default implementation."""
+    try:
+        return torch.optim.Adam([param], lr=lr, eps=eps, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam([param], lr=lr, eps=eps)

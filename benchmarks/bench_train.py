@@ -42,14 +42,28 @@ def ensure_town(width: int, height: int) -> Path:
     return out
 
 
-def ensure_edges(data: Path, scene) -> Path:
+def edges_dir(data: Path) -> Path:
+    return data.parent / f"{data.name}_edges"
+
+
+def ensure_edges(data: Path, scene=None) -> Path:
     """Edge cache from the town's ground-truth building masks (no SAM 3 needed)."""
     from sharpsplat.edges.cache import build_cache
     from sharpsplat.edges.masks import SceneMasks
 
-    out = data.parent / f"{data.name}_edges"
+    if scene is None:
+        from sharpsplat.scene import load_scene
+
+        scene = load_scene(data)
+    out = edges_dir(data)
     build_cache(scene.train, SceneMasks(), out, previews=False, progress=False)
     return out
+
+
+def ensure_edges_elsewhere(data: Path) -> Path:
+    """Build/refresh the cache in a child process, so its memory is not this process's peak."""
+    subprocess.run([sys.executable, __file__, "--build-edges", "--data", str(data)], check=True)
+    return edges_dir(data)
 
 
 def run_mode(args: argparse.Namespace) -> dict:
@@ -60,10 +74,11 @@ def run_mode(args: argparse.Namespace) -> dict:
     from sharpsplat.scene import load_scene
     from sharpsplat.train.loop import Trainer
 
-    torch.set_num_threads(args.threads) if args.threads else None
+    if args.threads:
+        torch.set_num_threads(args.threads)
     data = Path(args.data)
     scene = load_scene(data)
-    edges = ensure_edges(data, scene) if args.mode == "sharpsplat" else None
+    edges = ensure_edges_elsewhere(data) if args.mode == "sharpsplat" else None
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(
             data=str(data),
@@ -124,6 +139,55 @@ def run_mode(args: argparse.Namespace) -> dict:
         }
 
 
+def interleave(args: argparse.Namespace, data: Path) -> int:
+    """Alternate steps of a baseline and a SharpSplat trainer (same seed, same views in the
+    same order); print the median of each phase and the ratio of the median step times."""
+    import torch
+
+    from sharpsplat.config import TrainConfig
+    from sharpsplat.scene import load_scene
+    from sharpsplat.train.loop import Trainer
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    scene = load_scene(data)
+    edges = ensure_edges(data, scene)
+    trainers = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode, lam in (("baseline", 0.0), ("sharpsplat", args.edge_weight)):
+            cfg = TrainConfig(
+                data=str(data),
+                edges=str(edges) if lam else None,
+                out=str(Path(tmp) / mode),
+                iterations=max(args.steps, args.interleave),
+                eval_at=(),
+                backend=args.backend,
+                progress=False,
+                checkpoint_every=0,
+                seed=args.seed,
+            )
+            cfg.loss.lambda_edge = lam
+            trainers[mode] = Trainer(cfg, scene)
+        times = {m: {p: [] for p in PHASES} for m in trainers}
+        for step in range(1, args.interleave + 1):
+            for mode, tr in trainers.items():
+                tm: dict[str, float] = {}
+                tr.step(step, tm)
+                for p in PHASES:
+                    times[mode][p].append(tm.get(p, 0.0))
+    warm = slice(min(10, args.interleave // 5), None)  # drop the first steps (warm-up)
+    med = {}
+    print(f"interleaved: {args.interleave} steps each, {data.name}, backend {args.backend}")
+    for mode, t in times.items():
+        total = [sum(t[p][i] for p in PHASES) for i in range(args.interleave)][warm]
+        med[mode] = statistics.median(total)
+        parts = "  ".join(f"{p} {1e3 * statistics.median(t[p][warm]):.2f}" for p in PHASES)
+        n = trainers[mode].model.num_gaussians
+        print(f"  {mode:<11} median step {1e3 * med[mode]:.1f} ms ({parts} ms), {n} Gaussians")
+    print(f"  sharpsplat / baseline median step time: x{med['sharpsplat'] / med['baseline']:.3f}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="dataset (default: the built-in town, generated once)")
@@ -136,13 +200,28 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     ap.add_argument("--modes", default="baseline,sharpsplat")
     ap.add_argument("--mode", help=argparse.SUPPRESS)  # internal: run one mode, print JSON
+    ap.add_argument("--build-edges", action="store_true", help=argparse.SUPPRESS)  # internal
+    ap.add_argument(
+        "--interleave",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead: N steps of baseline and SharpSplat alternating in one process "
+        "(the edge term's time cost, robust to load drift on a shared machine)",
+    )
     ap.add_argument("--json", help="also write the results to this file")
     ap.add_argument("--report-every", type=int, default=250, help="progress line interval")
     args = ap.parse_args()
 
+    if args.build_edges:
+        ensure_edges(Path(args.data))
+        return 0
     if args.mode:
         print("RESULT " + json.dumps(run_mode(args)))
         return 0
+    if args.interleave:
+        data = Path(args.data) if args.data else ensure_town(args.width, args.height)
+        return interleave(args, data)
 
     data = Path(args.data) if args.data else ensure_town(args.width, args.height)
     results = []

@@ -200,3 +200,10 @@ def test_cli_train_and_resume(tmp_path, capsys):
     assert load_config(run / "config.json").iterations == 8
     assert main(["train", str(data), "--out", str(tmp_path / "r2"), *common]) == 1
     assert "needs an edge cache" in capsys.readouterr().err
+    # Fine-tune from a PLY (e.g. one trained elsewhere).
+    ply = run / "point_cloud" / "iteration_8" / "point_cloud.ply"
+    args = ["train", str(data), "--out", str(tmp_path / "ft"), "--edge-weight", "0"]
+    assert main([*args, "--iterations", "2", "--init-ply", str(ply), *common]) == 0
+    assert read_jsonl(tmp_path / "ft" / "metrics.jsonl")[0]["num_gaussians"] == (
+        GaussianModel.from_ply(ply).num_gaussians
+    )

@@ -47,18 +47,18 @@ class DemoBudget:
 
 # Full demo: sized to finish within 15 minutes on a 2-core CPU from a fresh set-up.
 FULL = DemoBudget(
-    num_views=32,
-    width=240,
-    height=180,
+    num_views=24,
+    width=200,
+    height=150,
     samples=2,
-    iterations=1500,
-    eval_at=(750, 1500),
+    iterations=800,
+    eval_at=(400, 800),
     edge_weights=(0.01,),
-    max_gaussians=40000,
+    max_gaussians=20000,
     sh_degree=1,
     test_every=8,
-    densify_start=200,
-    densify_stop=900,
+    densify_start=100,
+    densify_stop=500,
 )
 # --quick: the CI end-to-end test (well under a minute).
 QUICK = DemoBudget(

@@ -461,7 +461,11 @@ def read_metrics_jsonl(path: Path) -> list[dict[str, Any]]:
 
 
 def plot_curves(curves: dict[str, Path], path: Path) -> Path | None:
-    """Training curves PNG (loss, train PSNR, edge loss, Gaussian count vs step), or None."""
+    """Training curves PNG (loss, train PSNR, edge loss, Gaussian count vs step), or None.
+
+    Logged values are single-view (noisy): with enough points each curve is drawn faintly
+    with its running mean over 1/20 of the run on top.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -474,12 +478,21 @@ def plot_curves(curves: dict[str, Path], path: Path) -> Path | None:
     panels = [("loss", "loss"), ("psnr", "train PSNR (dB)"), ("edge", "L_edge")]
     panels.append(("num_gaussians", "Gaussians"))
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    color = {name: f"C{i % 10}" for i, name in enumerate(series)}  # same run, same colour
     for ax, (key, label) in zip(axes, panels, strict=True):
         for name, rows in series.items():
             pts = [(r["step"], r[key]) for r in rows if r.get(key) is not None and "step" in r]
             if pts:
-                xs, ys = zip(*pts, strict=True)
-                ax.plot(xs, ys, label=name, lw=1.2)
+                xs, ys = (np.asarray(v, float) for v in zip(*pts, strict=True))
+                win = max(3, len(ys) // 20) if key != "num_gaussians" and len(ys) >= 15 else 0
+                if win >= 3:
+                    # Each logged value is one view's: show it faintly, and its running mean.
+                    ax.plot(xs, ys, lw=0.6, alpha=0.3, color=color[name])
+                    kernel = np.ones(win) / win
+                    smooth = np.convolve(ys, kernel, mode="valid")
+                    ax.plot(xs[win - 1 :], smooth, lw=1.4, color=color[name], label=name)
+                else:
+                    ax.plot(xs, ys, label=name, lw=1.2, color=color[name])
         ax.set_title(label)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)

@@ -50,6 +50,17 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     assert cli.main(["eval", str(run), "--iteration", "20", "--out", str(tmp_path / "e")]) == 0
     assert "mean over" in capsys.readouterr().out
     assert (tmp_path / "e" / "metrics.json").is_file()
+    # A bare PLY plus the dataset (how a model trained elsewhere is scored).
+    ply = run / "point_cloud" / "iteration_40" / "point_cloud.ply"
+    e2 = tmp_path / "e2"
+    argv = ["eval", "--ply", str(ply), "--data", str(out / "town"), "--no-lpips", "--out", str(e2)]
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    ply_psnr = json.loads((e2 / "metrics.json").read_text())["mean"]["psnr"]
+    run_psnr = next(
+        r["psnr"] for r in data["results"] if r["method"] == "3DGS" and r["iteration"] == 40
+    )
+    assert ply_psnr == pytest.approx(run_psnr, abs=1e-3)
     # Same data at half resolution: a one-line camera error, exit code 1.
     assert cli.main(["eval", str(run), "--downscale", "2"]) == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]

@@ -62,22 +62,24 @@ class _Rasterize(torch.autograd.Function):
     def forward(
         ctx, means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
     ):
-        image, alpha, depth, offsets, ids, last, tfinal = _ext().rasterize_forward(
+        image, alpha, depth, offsets, ids, last, tfinal, order = _ext().rasterize_forward(
             means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
         )
         ctx.save_for_backward(
-            means2d, conics, colors, opacities, depths, bg, offsets, ids, last, tfinal, depth
-        )
+            means2d, conics, colors, opacities, depths, bg, offsets, ids, order, last, tfinal,
+            depth,
+        )  # fmt: skip
         ctx.cfg = (width, height, amax)
         ctx.n_isect = int(ids.numel())
         return image, alpha, depth, ids
 
     @staticmethod
     def backward(ctx, v_image, v_alpha, v_depth, _v_ids):
-        m2, con, col, op, dep, bg, offsets, ids, last, tfinal, depth = ctx.saved_tensors
+        m2, con, col, op, dep, bg, offsets, ids, order, last, tfinal, depth = ctx.saved_tensors
         width, height, amax = ctx.cfg
         v_m2, v_con, v_col, v_op, v_dep = _ext().rasterize_backward(
-            m2, con, col, op, dep, width, height, bg, amax, offsets, ids, last, tfinal, depth,
+            m2, con, col, op, dep, width, height, bg, amax, offsets, ids, order, last, tfinal,
+            depth,
             _dense(v_image), _dense(v_alpha), _dense(v_depth),
         )  # fmt: skip
         return v_m2, v_con, v_col, v_op, v_dep, None, None, None, None, None, None

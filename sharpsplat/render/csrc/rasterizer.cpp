@@ -488,20 +488,22 @@ static std::vector<int32_t> depth_order(const float* depths, const int32_t* radi
 }
 
 struct Bins {
+  std::vector<int32_t> order;    // [V] Gaussian id at each depth-sorted position
   std::vector<int32_t> offsets;  // [n_tiles + 1]
-  std::vector<int32_t> ids;      // [n_isect] Gaussian ids, per tile in depth order
+  std::vector<int32_t> ids;      // [n_isect] depth-sorted positions (not ids), per tile
 };
 
 static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* rects, int64_t N, int tiles_x,
                       int tiles_y) {
   const int n_tiles = tiles_x * tiles_y;
-  std::vector<int32_t> order = depth_order(depths, radii, N);
+  Bins bins;
+  bins.order = depth_order(depths, radii, N);
+  const std::vector<int32_t>& order = bins.order;
   const int64_t n = (int64_t)order.size();
   const int nt = omp_get_max_threads();
   // Each thread takes a contiguous chunk of the depth order and counts per tile; a thread's
   // slots in a tile come after those of earlier chunks, so per-tile lists stay depth-sorted.
   std::vector<int64_t> counts((size_t)nt * n_tiles, 0);
-  Bins bins;
   bins.offsets.assign(n_tiles + 1, 0);
 #pragma omp parallel num_threads(nt)
   {
@@ -530,10 +532,9 @@ static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* 
       bins.ids.resize(total);
     }
     for (int64_t k = lo; k < hi; ++k) {
-      const int32_t g = order[k];
-      const int32_t* r = rects + 4 * g;
+      const int32_t* r = rects + 4 * order[k];
       for (int ty = r[2]; ty < r[3]; ++ty)
-        for (int tx = r[0]; tx < r[1]; ++tx) bins.ids[cnt[ty * tiles_x + tx]++] = g;
+        for (int tx = r[0]; tx < r[1]; ++tx) bins.ids[cnt[ty * tiles_x + tx]++] = (int32_t)k;
     }
   }
   return bins;
@@ -548,13 +549,15 @@ struct Packed {
   float x, y, a, b, c, o, r, g, bl, z, dymax, pad;
 };
 
-static void pack(std::vector<Packed>& P, int64_t N, const float* m2, const float* con, const float* col,
-                 const float* op, const float* dep, const int32_t* radii /* null: all with a > 0 */) {
-  P.resize(N);
-#pragma omp parallel for schedule(static) if (N > 20000)
-  for (int64_t i = 0; i < N; ++i) {
-    if (radii ? radii[i] <= 0 : !(con[3 * i] > 0.f)) continue;  // never in a tile list
-    Packed& p = P[i];
+// P[s] = Gaussian order[s]: packed in depth order, so each tile's depth-sorted list walks P
+// forwards (prefetch-friendly) instead of jumping around it.
+static void pack(std::vector<Packed>& P, const int32_t* order, int64_t V, const float* m2, const float* con,
+                 const float* col, const float* op, const float* dep) {
+  P.resize(V);
+#pragma omp parallel for schedule(static) if (V > 20000)
+  for (int64_t s = 0; s < V; ++s) {
+    const int64_t i = order[s];
+    Packed& p = P[s];
     p.x = m2[2 * i];
     p.y = m2[2 * i + 1];
     p.a = con[3 * i];
@@ -716,7 +719,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   // Reused across calls (no fresh pages to fault in). thread_local belongs to the calling
   // thread: the parallel regions below must use these pointers, never the names.
   static thread_local std::vector<Packed> P_store;
-  pack(P_store, N, m2, con, col, op, dep, radii.data_ptr<int32_t>());
+  pack(P_store, bins.order.data(), (int64_t)bins.order.size(), m2, con, col, op, dep);
   const Packed* P = P_store.data();
 
 #pragma omp parallel
@@ -790,25 +793,29 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   }
   auto offsets = torch::from_blob(bins.offsets.data(), {(int64_t)bins.offsets.size()}, i32).clone();
   auto ids = torch::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, i32).clone();
-  return {image, alpha, depth, offsets, ids, last, tfinal};
+  auto order = torch::from_blob(bins.order.data(), {(int64_t)bins.order.size()}, i32).clone();
+  return {image, alpha, depth, offsets, ids, last, tfinal, order};
 }
 
 // -> v_means2d [N,2], v_conics [N,3], v_colors [N,3], v_opacities [N], v_depths [N]
 std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                               torch::Tensor opacities, torch::Tensor depths, int64_t width,
                                               int64_t height, torch::Tensor background, double alpha_max,
-                                              torch::Tensor offsets, torch::Tensor ids, torch::Tensor last,
-                                              torch::Tensor tfinal, torch::Tensor depth_out, torch::Tensor v_image,
+                                              torch::Tensor offsets, torch::Tensor ids, torch::Tensor order,
+                                              torch::Tensor last, torch::Tensor tfinal, torch::Tensor depth_out,
+                                              torch::Tensor v_image,
                                               torch::Tensor v_alpha, torch::Tensor v_depth) {
   const int64_t N = means2d.size(0);
   const int W = (int)width, H = (int)height;
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
   constexpr int NG = 10;  // per-Gaussian gradient slots: mx my a b c r g b o z
   const int nt = omp_get_max_threads();
+  const int64_t V = order.numel();  // visible Gaussians, in depth order
+  const int32_t* pord = order.data_ptr<int32_t>();
   // Per-thread gradient accumulators, reused across calls (fresh pages cost more than zeroing).
   // (thread_local belongs to the calling thread: parallel regions use the pointer `bufp`.)
   static thread_local std::vector<float> buf;
-  buf.resize((size_t)nt * N * NG);
+  buf.resize((size_t)nt * V * NG);  // indexed by depth-sorted position
   float* bufp = buf.data();
   const float* m2 = means2d.data_ptr<float>();
   const float* con = conics.data_ptr<float>();
@@ -833,14 +840,14 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   for (int l = 0; l < TILE; ++l) lane[l] = (float)l + 0.5f;
 
   static thread_local std::vector<Packed> P_store;
-  pack(P_store, N, m2, con, col, op, dep, nullptr);
+  pack(P_store, pord, V, m2, con, col, op, dep);
   const Packed* P = P_store.data();
 
 #pragma omp parallel num_threads(nt)
   {
     TileData td;
-    float* mybuf = bufp + (size_t)omp_get_thread_num() * N * NG;
-    std::fill(mybuf, mybuf + (size_t)N * NG, 0.f);
+    float* mybuf = bufp + (size_t)omp_get_thread_num() * V * NG;
+    std::fill(mybuf, mybuf + (size_t)V * NG, 0.f);
 #pragma omp barrier
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
@@ -924,7 +931,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
           a_c -= 0.5f * vpow * dy * dy;
         }
         if (!touched) continue;
-        float* dst = mybuf + (size_t)pid[start + k] * NG;
+        float* dst = mybuf + (size_t)pid[start + k] * NG;  // position in depth order
         dst[0] += hsum(a_mx);
         dst[1] += hsum(a_my);
         dst[2] += hsum(a_a);
@@ -939,30 +946,31 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
     }
   }
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto v_means2d = torch::empty({N, 2}, f32);
-  auto v_conics = torch::empty({N, 3}, f32);
-  auto v_colors = torch::empty({N, 3}, f32);
-  auto v_opac = torch::empty({N}, f32);
-  auto v_depths = torch::empty({N}, f32);
+  auto v_means2d = torch::zeros({N, 2}, f32);  // culled Gaussians keep zeros
+  auto v_conics = torch::zeros({N, 3}, f32);
+  auto v_colors = torch::zeros({N, 3}, f32);
+  auto v_opac = torch::zeros({N}, f32);
+  auto v_depths = torch::zeros({N}, f32);
   float *o2 = v_means2d.data_ptr<float>(), *oc = v_conics.data_ptr<float>(), *ocl = v_colors.data_ptr<float>();
   float *oo = v_opac.data_ptr<float>(), *oz = v_depths.data_ptr<float>();
-#pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
-  for (int64_t i = 0; i < N; ++i) {
-    float s[NG] = {0};
+#pragma omp parallel for schedule(static) if (V > 20000)
+  for (int64_t s = 0; s < V; ++s) {
+    float g[NG] = {0};
     for (int t = 0; t < nt; ++t) {
-      const float* b = bufp + ((size_t)t * N + i) * NG;
-      for (int k = 0; k < NG; ++k) s[k] += b[k];
+      const float* b = bufp + ((size_t)t * V + s) * NG;
+      for (int k = 0; k < NG; ++k) g[k] += b[k];
     }
-    o2[2 * i] = s[0];
-    o2[2 * i + 1] = s[1];
-    oc[3 * i] = s[2];
-    oc[3 * i + 1] = s[3];
-    oc[3 * i + 2] = s[4];
-    ocl[3 * i] = s[5];
-    ocl[3 * i + 1] = s[6];
-    ocl[3 * i + 2] = s[7];
-    oo[i] = s[8];
-    oz[i] = s[9];
+    const int64_t i = pord[s];
+    o2[2 * i] = g[0];
+    o2[2 * i + 1] = g[1];
+    oc[3 * i] = g[2];
+    oc[3 * i + 1] = g[3];
+    oc[3 * i + 2] = g[4];
+    ocl[3 * i] = g[5];
+    ocl[3 * i + 1] = g[6];
+    ocl[3 * i + 2] = g[7];
+    oo[i] = g[8];
+    oz[i] = g[9];
   }
   return {v_means2d, v_conics, v_colors, v_opac, v_depths};
 }

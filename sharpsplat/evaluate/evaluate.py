@@ -337,6 +337,11 @@ def evaluate_run(
     te = int(test_every if test_every is not None else (cfg.test_every if cfg else 8))
     bg = tuple(background if background is not None else (cfg.background if cfg else (0, 0, 0)))
     data_path = Path(data) if data is not None else Path(cfg.data)
+    if data is None and scene is None and not data_path.exists():
+        raise FileNotFoundError(
+            f"the run's dataset {data_path} (from {run_dir / 'config.json'}) is not there; "
+            "pass --data DATA"
+        )
 
     if scene is None:
         scene = load_scene(data_path, downscale=ds, test_every=te)

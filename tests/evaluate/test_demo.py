@@ -12,14 +12,18 @@ from sharpsplat import cli
 
 def test_demo_quick_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert cli.main(["demo", "--quick", "--out", str(out)]) == 0
+    # A two-λ sweep, so the sweep part of the report is exercised end to end too.
+    argv = ["demo", "--quick", "--out", str(out), "--edge-weight", "0.01,0.1"]
+    assert cli.main(argv) == 0
     printed = capsys.readouterr().out
     assert "| Dataset | Method | Iter | PSNR↑ | SSIM↑ | LPIPS↓" in printed
     assert f"report: {out / 'report' / 'report.html'}" in printed
 
     data = json.loads((out / "report" / "results.json").read_text())
     got = {(r["method"], r["iteration"]) for r in data["results"]}
-    assert got == {(m, i) for m in ("3DGS", "SharpSplat λ=0.01") for i in (20, 40)}
+    methods = ("3DGS", "SharpSplat λ=0.01", "SharpSplat λ=0.1")
+    assert got == {(m, i) for m in methods for i in (20, 40)}
+    assert (out / "report" / "sweep.png").is_file()
     for r in data["results"]:
         assert 5 < r["psnr"] < 60 and 0 < r["lpips"] < 1 and 0 <= r["edge_f1"] <= 1
     assert data["verdicts"] and all("vs 3DGS" in v for v in data["verdicts"])
@@ -39,7 +43,7 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     assert (out / "town" / "runs" / "3dgs" / "eval" / "iteration_40" / "metrics.csv").is_file()
 
     # A second run reuses everything: no training, same numbers.
-    assert cli.main(["demo", "--quick", "--out", str(out)]) == 0
+    assert cli.main(argv) == 0
     again = capsys.readouterr().out
     assert "test PSNR" not in again  # the trainer's per-eval line: nothing was retrained
     assert json.loads((out / "report" / "results.json").read_text())["results"] == data["results"]

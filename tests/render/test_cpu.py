@@ -166,3 +166,20 @@ def test_means2d_grad_drives_densification_statistic():
     a, ga = render_with_grads("cpu", *sc.args(), background=BG)
     g = ga["means2d"].norm(dim=-1)
     assert (g[~a.visible] == 0).all() and (g[a.visible] > 0).float().mean() > 0.5
+
+
+def test_thread_count_does_not_change_results():
+    # Each tile is one thread's work: the image is bitwise identical for 1 and 2 threads; the
+    # gradients only differ by the order of float sums over per-thread buffers.
+    sc = random_scene(300, 70, 50, sh_degree=2, seed=12)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        a, ga = render_with_grads("cpu", *sc.args(), sh_degree=2, background=BG)
+        torch.set_num_threads(2)
+        b, gb = render_with_grads("cpu", *sc.args(), sh_degree=2, background=BG)
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(a.image, b.image) and torch.equal(a.alpha, b.alpha)
+    for name in ga:
+        torch.testing.assert_close(ga[name], gb[name], rtol=1e-5, atol=1e-6)

@@ -507,8 +507,9 @@ static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* 
   bins.offsets.assign(n_tiles + 1, 0);
 #pragma omp parallel num_threads(nt)
   {
-    const int t = omp_get_thread_num();
-    const int64_t lo = n * t / nt, hi = n * (t + 1) / nt;
+    // Chunk by the team actually granted (it can be smaller than asked, e.g. when nested).
+    const int t = omp_get_thread_num(), nth = omp_get_num_threads();
+    const int64_t lo = n * t / nth, hi = n * (t + 1) / nth;
     int64_t* cnt = counts.data() + (size_t)t * n_tiles;
     for (int64_t k = lo; k < hi; ++k) {
       const int32_t* r = rects + 4 * order[k];
@@ -843,12 +844,14 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   pack(P_store, pord, V, m2, con, col, op, dep);
   const Packed* P = P_store.data();
 
+  int team = nt;  // threads actually granted (only their buffers are zeroed and summed)
 #pragma omp parallel num_threads(nt)
   {
     TileData td;
+#pragma omp single nowait
+    team = omp_get_num_threads();
     float* mybuf = bufp + (size_t)omp_get_thread_num() * V * NG;
-    std::fill(mybuf, mybuf + (size_t)V * NG, 0.f);
-#pragma omp barrier
+    std::fill(mybuf, mybuf + (size_t)V * NG, 0.f);  // each thread writes only its own buffer
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
       const int tx = tile % tiles_x, ty = tile / tiles_x;
@@ -956,7 +959,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
 #pragma omp parallel for schedule(static) if (V > 20000)
   for (int64_t s = 0; s < V; ++s) {
     float g[NG] = {0};
-    for (int t = 0; t < nt; ++t) {
+    for (int t = 0; t < team; ++t) {
       const float* b = bufp + ((size_t)t * V + s) * NG;
       for (int k = 0; k < NG; ++k) g[k] += b[k];
     }

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from sharpsplat.render import rasterize
-from sharpsplat.render.parity import compare, render_with_grads
+from sharpsplat.render.parity import compare, rel_err, render_with_grads
 from sharpsplat.render.synthetic import random_scene
 
 BG = torch.tensor([0.2, 0.5, 0.9])
@@ -181,5 +181,5 @@ def test_thread_count_does_not_change_results():
     finally:
         torch.set_num_threads(before)
     assert torch.equal(a.image, b.image) and torch.equal(a.alpha, b.alpha)
-    for name in ga:
-        torch.testing.assert_close(ga[name], gb[name], rtol=1e-5, atol=1e-6)
+    for name in ga:  # relative to the gradient's scale (single elements may cancel)
+        assert rel_err(ga[name], gb[name]) < 1e-5, name

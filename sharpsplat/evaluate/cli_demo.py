@@ -51,14 +51,14 @@ FULL = DemoBudget(
     width=200,
     height=150,
     samples=2,
-    iterations=800,
-    eval_at=(400, 800),
+    iterations=600,
+    eval_at=(300, 600),
     edge_weights=(0.01,),
     max_gaussians=20000,
     sh_degree=1,
     test_every=8,
     densify_start=100,
-    densify_stop=500,
+    densify_stop=400,
 )
 # --quick: the CI end-to-end test (well under a minute).
 QUICK = DemoBudget(

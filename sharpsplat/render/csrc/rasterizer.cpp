@@ -609,10 +609,22 @@ struct TileData {
   }
 };
 
-// One tile row of 16 pixels as a GCC/Clang vector (AVX-512: one register; AVX2: two; SSE: four).
-typedef float vf __attribute__((vector_size(64)));
-typedef int32_t vi __attribute__((vector_size(64)));
-static_assert(sizeof(vf) == TILE * sizeof(float), "a vector is one tile row");
+// A segment of a tile row as one native GCC/Clang vector: 16 pixels with AVX-512, 8 with AVX,
+// 4 otherwise (wider vectors than the ISA has would be expanded piecewise, ~5x slower). A tile
+// row is SEGS segments; segment s of a tile is row s / SEGS, columns (s % SEGS) * LANES + l.
+#if defined(__AVX512F__)
+#define SHARPSPLAT_LANES 16
+#elif defined(__AVX__)
+#define SHARPSPLAT_LANES 8
+#else
+#define SHARPSPLAT_LANES 4
+#endif
+constexpr int LANES = SHARPSPLAT_LANES;
+constexpr int SEGS = TILE / LANES;
+constexpr int MAXSEG = TILE * SEGS;
+typedef float vf __attribute__((vector_size(SHARPSPLAT_LANES * 4)));
+typedef int32_t vi __attribute__((vector_size(SHARPSPLAT_LANES * 4)));
+static_assert(sizeof(vf) == LANES * sizeof(float), "one native vector per segment");
 
 static inline vf splat(float s) { return vf{} + s; }
 static inline vi splati(int32_t s) { return vi{} + s; }
@@ -622,16 +634,14 @@ static inline bool any(vi m) {
   __m512i x;
   std::memcpy(&x, &m, sizeof(x));
   return _mm512_test_epi32_mask(x, x) != 0;
-#elif defined(__AVX2__)
-  __m256i a, b;
-  std::memcpy(&a, &m, 32);
-  std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
-  const __m256i o = _mm256_or_si256(a, b);
-  return !_mm256_testz_si256(o, o);
+#elif defined(__AVX__)
+  __m256i x;
+  std::memcpy(&x, &m, sizeof(x));
+  return !_mm256_testz_si256(x, x);
 #else
-  int64_t q[8];
+  int64_t q[2];
   std::memcpy(q, &m, sizeof(q));
-  return (q[0] | q[1] | q[2] | q[3] | q[4] | q[5] | q[6] | q[7]) != 0;
+  return (q[0] | q[1]) != 0;
 #endif
 }
 static inline float hsum(vf v) {
@@ -641,7 +651,7 @@ static inline float hsum(vf v) {
   return _mm512_reduce_add_ps(x);
 #else
   float s = 0.f;
-  for (int l = 0; l < TILE; ++l) s += v[l];
+  for (int l = 0; l < LANES; ++l) s += v[l];
   return s;
 #endif
 }
@@ -716,7 +726,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   int32_t* olast = last.data_ptr<int32_t>();
   float* oT = tfinal.data_ptr<float>();
   vf lane;
-  for (int l = 0; l < TILE; ++l) lane[l] = (float)l + 0.5f;
+  for (int l = 0; l < LANES; ++l) lane[l] = (float)l + 0.5f;
   // Reused across calls (no fresh pages to fault in). thread_local belongs to the calling
   // thread: the parallel regions below must use these pointers, never the names.
   static thread_local std::vector<Packed> P_store;
@@ -732,29 +742,33 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       const int start = bins.offsets[tile], n = bins.offsets[tile + 1] - start;
       const int xb = tx * TILE, y0 = ty * TILE, rows = std::min(H - y0, TILE);
       td.load(bins.ids.data() + start, n, P, y0, rows);
-      const vf PX = lane + (float)xb;
-      vi inside;
-      for (int l = 0; l < TILE; ++l) inside[l] = (xb + l < W) ? -1 : 0;
-      // Tile-major: each Gaussian visits the tile's rows (state for 256 pixels stays in L1).
-      vf T[TILE], Cr[TILE], Cg[TILE], Cb[TILE], Cd[TILE];
-      vi lst[TILE], alive[TILE];
-      bool row_alive[TILE];
-      int n_alive = rows;
-      for (int r = 0; r < rows; ++r) {
+      vf PX[SEGS];
+      vi inside[SEGS];
+      for (int q = 0; q < SEGS; ++q) {
+        PX[q] = lane + (float)(xb + q * LANES);
+        for (int l = 0; l < LANES; ++l) inside[q][l] = (xb + q * LANES + l < W) ? -1 : 0;
+      }
+      // Tile-major: each Gaussian visits the tile's segments (state for 256 pixels stays in L1).
+      vf T[MAXSEG], Cr[MAXSEG], Cg[MAXSEG], Cb[MAXSEG], Cd[MAXSEG];
+      vi lst[MAXSEG], alive[MAXSEG];
+      bool seg_alive[MAXSEG];
+      int n_alive = 0;
+      for (int r = 0; r < rows * SEGS; ++r) {
         T[r] = splat(1.f);
         Cr[r] = Cg[r] = Cb[r] = Cd[r] = splat(0.f);
         lst[r] = splati(0);
-        alive[r] = inside;
-        row_alive[r] = true;
+        alive[r] = inside[r % SEGS];
+        seg_alive[r] = any(alive[r]);  // a segment wholly right of the image never runs
+        n_alive += seg_alive[r];
       }
       for (int k = 0; k < n && n_alive > 0; ++k) {
         const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
-        for (int r = td.row0[k]; r < td.row1[k]; ++r) {
-          const float py = (float)(y0 + r) + 0.5f;
-          if (!row_alive[r]) continue;
+        for (int r = td.row0[k] * SEGS; r < td.row1[k] * SEGS; ++r) {
+          if (!seg_alive[r]) continue;
+          const float py = (float)(y0 + r / SEGS) + 0.5f;
           vf dx, power, al;
           float dy;
-          row_eval(td, k, PX, py, dx, dy, power, al);
+          row_eval(td, k, PX[r % SEGS], py, dx, dy, power, al);
           al = al < amax ? al : splat(amax);
           const vi valid = alive[r] & row_valid(power, al);
           const vf testT = T[r] * (1.f - al);
@@ -770,15 +784,16 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
           if (any(stop)) {
             alive[r] &= ~stop;
             if (!any(alive[r])) {
-              row_alive[r] = false;
+              seg_alive[r] = false;
               --n_alive;
             }
           }
         }
       }
-      for (int r = 0; r < rows; ++r) {
-        for (int l = 0; l < TILE && xb + l < W; ++l) {
-          const int64_t pix = (int64_t)(y0 + r) * W + xb + l;
+      for (int r = 0; r < rows * SEGS; ++r) {
+        const int xs = xb + (r % SEGS) * LANES;
+        for (int l = 0; l < LANES && xs + l < W; ++l) {
+          const int64_t pix = (int64_t)(y0 + r / SEGS) * W + xs + l;
           const float t = T[r][l];
           oimg[3 * pix] = Cr[r][l] + t * bg[0];
           oimg[3 * pix + 1] = Cg[r][l] + t * bg[1];
@@ -838,7 +853,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const float* galpha = v_alpha.numel() ? v_alpha.data_ptr<float>() : zeros.data();
   const float* gdepth = v_depth.numel() ? v_depth.data_ptr<float>() : zeros.data();
   vf lane;
-  for (int l = 0; l < TILE; ++l) lane[l] = (float)l + 0.5f;
+  for (int l = 0; l < LANES; ++l) lane[l] = (float)l + 0.5f;
 
   static thread_local std::vector<Packed> P_store;
   pack(P_store, pord, V, m2, con, col, op, dep);
@@ -859,23 +874,25 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
       if (n == 0) continue;
       const int xb = tx * TILE, y0 = ty * TILE, rows = std::min(H - y0, TILE);
       td.load(pid + start, n, P, y0, rows);
-      const vf PX = lane + (float)xb;
-      vf T[TILE], Tf[TILE], gR[TILE], gG[TILE], gB[TILE], gD[TILE], gAb[TILE];
-      vf Sr[TILE], Sg[TILE], Sb[TILE], Sd[TILE];
-      vi lst[TILE];
-      int row_kmax[TILE];
+      vf PX[SEGS];
+      for (int q = 0; q < SEGS; ++q) PX[q] = lane + (float)(xb + q * LANES);
+      vf T[MAXSEG], Tf[MAXSEG], gR[MAXSEG], gG[MAXSEG], gB[MAXSEG], gD[MAXSEG], gAb[MAXSEG];
+      vf Sr[MAXSEG], Sg[MAXSEG], Sb[MAXSEG], Sd[MAXSEG];
+      vi lst[MAXSEG];
+      int row_kmax[MAXSEG];  // per segment
       int kmax = 0;
-      for (int r = 0; r < rows; ++r) {
+      for (int r = 0; r < rows * SEGS; ++r) {
         Sr[r] = Sg[r] = Sb[r] = Sd[r] = splat(0.f);
         row_kmax[r] = 0;
-        for (int l = 0; l < TILE; ++l) {
-          if (xb + l >= W) {
+        const int xs = xb + (r % SEGS) * LANES;
+        for (int l = 0; l < LANES; ++l) {
+          if (xs + l >= W) {
             lst[r][l] = 0;
             T[r][l] = Tf[r][l] = 1.f;
             gR[r][l] = gG[r][l] = gB[r][l] = gD[r][l] = gAb[r][l] = 0.f;
             continue;
           }
-          const int64_t pix = (int64_t)(y0 + r) * W + xb + l;
+          const int64_t pix = (int64_t)(y0 + r / SEGS) * W + xs + l;
           lst[r][l] = plast[pix];
           row_kmax[r] = std::max(row_kmax[r], (int)plast[pix]);
           T[r][l] = Tf[r][l] = pT[pix];
@@ -898,12 +915,12 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         const float ga = td.a[k], gb = td.b[k], gc = td.c[k], go = td.o[k];
         vf a_mx{}, a_my{}, a_a{}, a_b{}, a_c{}, a_r{}, a_g{}, a_bl{}, a_o{}, a_z{};
         bool touched = false;
-        for (int r = td.row0[k]; r < td.row1[k]; ++r) {
-          const float py = (float)(y0 + r) + 0.5f;
+        for (int r = td.row0[k] * SEGS; r < td.row1[k] * SEGS; ++r) {
           if (k >= row_kmax[r]) continue;
+          const float py = (float)(y0 + r / SEGS) + 0.5f;
           vf dx, power, oa;
           float dy;
-          const vf G = row_eval(td, k, PX, py, dx, dy, power, oa);
+          const vf G = row_eval(td, k, PX[r % SEGS], py, dx, dy, power, oa);
           const vf al = oa < amax ? oa : splat(amax);
           const vi valid = (splati(k) < lst[r]) & row_valid(power, al);
           if (!any(valid)) continue;

@@ -7,15 +7,7 @@
 Conventions: docs/rendering.md.
 """
 
-import os
-
-# OpenMP threads that spin while waiting (libgomp's default) starve their partner threads when
-# the cores are shared with other processes: a 2-thread render then ran ~3x slower than with
-# sleeping waits, and sleeping costs microseconds per parallel region on an idle machine.
-# Only a default, and only effective if torch's OpenMP has not started yet (libgomp reads it
-# once); set OMP_WAIT_POLICY yourself to override.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-from sharpsplat.render.api import RenderOutput, available_backends, rasterize  # noqa: E402
+# OMP_WAIT_POLICY=PASSIVE is set by the package import (sharpsplat/__init__.py).
+from sharpsplat.render.api import RenderOutput, available_backends, rasterize
 
 __all__ = ["RenderOutput", "available_backends", "rasterize"]

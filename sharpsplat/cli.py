@@ -12,24 +12,25 @@ import sys
 # verb -> (module, one-line help). Modules are imported lazily so `sharpsplat --help` is fast
 # and a verb's heavy dependencies (transformers, pycolmap) load only when that verb runs.
 VERBS: dict[str, tuple[str, str]] = {
-    "edges": (
-        "sharpsplat.edges.cli_edges",
-        "building masks (SAM 3, folder, scene, none) + edge maps, cached for training",
+    # In pipeline order, as `sharpsplat --help` lists them.
+    "demo": (
+        "sharpsplat.evaluate.cli_demo",
+        "the whole method on the built-in town, with its report",
     ),
-    "town": ("sharpsplat.scene.town_cli", "generate the procedural UAV town example dataset"),
-    "train": ("sharpsplat.train.cli_train", "train 3DGS (+ the edge loss) into a run folder"),
-    "eval": ("sharpsplat.evaluate.cli_eval", "score a trained run or PLY on its held-out views"),
+    "town": ("sharpsplat.scene.cli_town", "generate the procedural UAV town example dataset"),
     "prepare": (
         "sharpsplat.scene.cli_prepare",
         "photos -> COLMAP dataset: SfM, or triangulation from known poses",
     ),
+    "edges": (
+        "sharpsplat.edges.cli_edges",
+        "building masks (SAM 3, folder, scene, none) + edge maps, cached for training",
+    ),
+    "train": ("sharpsplat.train.cli_train", "train 3DGS (+ the edge loss) into a run folder"),
+    "eval": ("sharpsplat.evaluate.cli_eval", "score a trained run or PLY on its held-out views"),
     "compare": (
         "sharpsplat.evaluate.cli_compare",
         "train 3DGS and SharpSplat alike, evaluate both, write a report",
-    ),
-    "demo": (
-        "sharpsplat.evaluate.cli_demo",
-        "the whole method on the built-in town, with its report",
     ),
 }
 

@@ -35,8 +35,8 @@ from urllib.parse import quote
 
 import numpy as np
 
+from sharpsplat.atomic import atomic_write_text
 from sharpsplat.edges.io import (
-    atomic_write_text,
     decode_rgb,
     list_names,
     read_bytes,

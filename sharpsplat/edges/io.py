@@ -7,14 +7,12 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
-import tempfile
 import zlib
-from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
+
+from sharpsplat.atomic import atomic_save
 
 # How many names an error lists before it says "and N more".
 MAX_LISTED = 10
@@ -109,38 +107,6 @@ def resize_mask(mask: np.ndarray, width: int, height: int) -> np.ndarray:
 def same_aspect(w0: int, h0: int, w1: int, h1: int, tol: float = 0.01) -> bool:
     """True when two sizes differ by a uniform scale (within `tol`, relative)."""
     return abs((w0 / h0) / (w1 / h1) - 1.0) <= tol
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-# mkstemp creates 0600 files; finished files get the usual permissions (0666 minus umask).
-_FILE_MODE = 0o666 & ~_umask()
-
-
-def atomic_save(dst: Path, write: Callable[[BinaryIO], object]) -> None:
-    """Call `write(file)` on a temp file beside `dst`, then rename it over `dst`.
-
-    A crash leaves at most a hidden ``.<name>.*.tmp`` file, never a partial `dst`.
-    """
-    dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.chmod(tmp, _FILE_MODE)
-        os.replace(tmp, dst)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(dst: Path, text: str) -> None:
-    atomic_save(dst, lambda f: f.write(text.encode("utf-8")))
 
 
 def write_png16(dst: Path, values: np.ndarray) -> None:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from sharpsplat.edges.io import atomic_save
+from sharpsplat.atomic import atomic_save
 
 _EDGE_RGB = np.array([255.0, 220.0, 0.0], dtype=np.float32)
 _OUTLINE_RGB = np.array([0, 230, 255], dtype=np.uint8)

@@ -98,7 +98,7 @@ def ensure_town(out: Path, b: DemoBudget, seed: int, progress: bool) -> Path:
     if out.is_dir() and stamp.is_file() and json.loads(stamp.read_text()) == want:
         return out
     path = generate_town(out, overwrite=True, progress=progress, **want)
-    from sharpsplat.evaluate.report import atomic_write_text
+    from sharpsplat.atomic import atomic_write_text
 
     atomic_write_text(stamp, json.dumps(want) + "\n")
     return Path(path)

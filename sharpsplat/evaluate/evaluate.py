@@ -23,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from sharpsplat.atomic import atomic_write_text
 from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
-from sharpsplat.evaluate.report import _json_safe, atomic_write_text, write_csv
+from sharpsplat.evaluate.report import _json_safe, write_csv
 
 # A render whose mean alpha is below this sees (almost) nothing of the model.
 _EMPTY_ALPHA = 1e-3
@@ -85,11 +86,11 @@ def _save_png(path: Path, image: np.ndarray) -> None:
 
     from PIL import Image
 
-    from sharpsplat.evaluate.report import _atomic_write_bytes
+    from sharpsplat.atomic import atomic_write_bytes
 
     buf = io.BytesIO()
     Image.fromarray((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)).save(buf, format="PNG")
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def evaluate_views(

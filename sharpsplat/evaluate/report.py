@@ -22,13 +22,13 @@ import io
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sharpsplat.atomic import atomic_write_bytes, atomic_write_text
 from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
 
 # Table columns: (metric key, header). Arrows say which way is better.
@@ -104,23 +104,6 @@ class Report:
 
 # --------------------------------------------------------------------------------------------
 # Small helpers
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Writes ``text`` to ``path`` via a temporary file and rename."""
-    _atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def _fmt(key: str, value: float | None) -> str:
@@ -393,7 +376,7 @@ def _save_png(path: Path, arr: np.ndarray) -> None:
 
     buf = io.BytesIO()
     Image.fromarray(arr).save(buf, format="PNG")
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def make_figures(
@@ -503,7 +486,7 @@ def plot_curves(curves: dict[str, Path], path: Path) -> Path | None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 
@@ -548,7 +531,7 @@ def plot_sweep(rows: list[ReportRow], path: Path) -> Path | None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 

@@ -256,7 +256,9 @@ def undistort_mask(mask_path: Path, distorted_cam, out_path: Path) -> Path:
     """
     import pycolmap
 
-    from .io import atomic_save, read_mask
+    from sharpsplat.atomic import atomic_save
+
+    from .io import read_mask
 
     mask = read_mask(mask_path, (distorted_cam.height, distorted_cam.width))
     rgb = np.repeat((mask * 255).astype(np.uint8)[..., None], 3, axis=2)

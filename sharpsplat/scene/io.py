@@ -6,11 +6,11 @@ naming that file, so the CLI can print it as is.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from sharpsplat.atomic import atomic_save
 
 # Extensions COLMAP and PIL both read; compared lower-case.
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
@@ -120,22 +120,3 @@ def resize_image_file(src: Path, dst: Path, size: tuple[int, int]) -> None:
         im = im.convert("RGB")
     out = im.resize(size, Image.Resampling.LANCZOS)
     atomic_save(dst, lambda f: out.save(f, format="PNG"))
-
-
-def atomic_save(dst: Path, write) -> None:
-    """Call ``write(file_object)`` on a temp file beside ``dst``, then rename it over ``dst``."""
-    dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, dst)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(dst: Path, text: str) -> None:
-    """Write a text file atomically (temp file + rename)."""
-    atomic_save(dst, lambda f: f.write(text.encode("utf-8")))

@@ -25,8 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sharpsplat.atomic import atomic_write_text
+
 from . import colmap
-from .io import atomic_write_text, image_size, read_rgb, resize_image_file
+from .io import image_size, read_rgb, resize_image_file
 from .types import Scene, View
 
 

@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from sharpsplat.atomic import atomic_save
 
 
 def write_gaussian_ply(
@@ -65,16 +66,7 @@ def write_gaussian_ply(
         vertex[name] = columns[:, i]
     ply = PlyData([PlyElement.describe(vertex, "vertex")])
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            ply.write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_save(Path(path), ply.write)
 
 
 def read_gaussian_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from sharpsplat.atomic import atomic_save
 
 _NAME = re.compile(r"^step_(\d+)\.pt$")
 
@@ -19,15 +19,7 @@ def checkpoint_path(run_dir: Path, step: int) -> Path:
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """torch.save through a temporary file + os.replace: never a half-written checkpoint."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_save(path, lambda f: torch.save(state, f))
 
 
 def list_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:

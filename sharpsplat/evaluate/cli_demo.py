@@ -45,20 +45,21 @@ class DemoBudget:
         }
 
 
-# Full demo: sized to finish within 15 minutes on a 2-core CPU from a fresh set-up.
+# Full demo: the town at its default size with the trainer's own densification schedule
+# (500 to half the run), sized to finish within 15 minutes on 2 idle CPU cores.
 FULL = DemoBudget(
-    num_views=24,
-    width=200,
-    height=150,
-    samples=2,
-    iterations=600,
-    eval_at=(300, 600),
+    num_views=48,
+    width=320,
+    height=240,
+    samples=3,
+    iterations=2000,
+    eval_at=(1000, 2000),
     edge_weights=(0.01,),
-    max_gaussians=20000,
-    sh_degree=1,
+    max_gaussians=150000,
+    sh_degree=3,
     test_every=8,
-    densify_start=100,
-    densify_stop=400,
+    densify_start=500,
+    densify_stop=1000,
 )
 # --quick: the CI end-to-end test (well under a minute).
 QUICK = DemoBudget(

@@ -72,13 +72,24 @@ def make_views(tmp_path: Path) -> Callable[..., list[View]]:
     return make
 
 
+def _write_tiny_tokenizer(folder: Path) -> None:
+    """A CLIP tokenizer over single letters (no merges): enough for short prompts, no download."""
+    from transformers import CLIPTokenizer
+
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for c in "abcdefghijklmnopqrstuvwxyz":
+        vocab[c] = len(vocab)
+        vocab[c + "</w>"] = len(vocab)
+    CLIPTokenizer(vocab=vocab, merges=[]).save_pretrained(folder)
+
+
 def write_tiny_sam3(folder: Path, image_size: int = 112) -> Path:
     """A randomly initialised Sam3Model (~0.25 M parameters) + CLIP BPE tokenizer + preprocessor.
 
     Everything is built here; nothing is downloaded.
     """
     import torch
-    from transformers import CLIPTokenizer, Sam3Config, Sam3Model
+    from transformers import Sam3Config, Sam3Model
 
     torch.manual_seed(0)
     grid = image_size // 14
@@ -127,11 +138,7 @@ def write_tiny_sam3(folder: Path, image_size: int = 112) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(folder)
     # Character-level BPE vocabulary: every letter alone and word-final, no merges.
-    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
-    for c in "abcdefghijklmnopqrstuvwxyz":
-        vocab[c] = len(vocab)
-        vocab[c + "</w>"] = len(vocab)
-    CLIPTokenizer(vocab=vocab, merges=[]).save_pretrained(folder)
+    _write_tiny_tokenizer(folder)
     pre = {
         "size": {"height": image_size, "width": image_size},
         "image_mean": [0.5, 0.5, 0.5],
@@ -151,7 +158,7 @@ def tiny_sam3(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def write_tiny_clipseg(folder: Path, image_size: int = 64) -> Path:
     """A randomly initialised CLIPSegForImageSegmentation (tiny) + tokenizer + preprocessor."""
     import torch
-    from transformers import CLIPSegConfig, CLIPSegForImageSegmentation, CLIPTokenizer
+    from transformers import CLIPSegConfig, CLIPSegForImageSegmentation
 
     torch.manual_seed(0)
     cfg = CLIPSegConfig(
@@ -170,11 +177,7 @@ def write_tiny_clipseg(folder: Path, image_size: int = 64) -> Path:
     model = CLIPSegForImageSegmentation(cfg).eval()
     folder.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(folder)
-    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
-    for c in "abcdefghijklmnopqrstuvwxyz":
-        vocab[c] = len(vocab)
-        vocab[c + "</w>"] = len(vocab)
-    CLIPTokenizer(vocab=vocab, merges=[]).save_pretrained(folder)
+    _write_tiny_tokenizer(folder)
     pre = {
         "size": image_size,
         "image_mean": [0.485, 0.456, 0.406],

@@ -69,10 +69,11 @@ def _pick_device(cfg: TrainConfig) -> torch.device:
         return torch.device(cfg.device)
     if cfg.backend == "cuda":
         return torch.device("cuda")
-    if cfg.backend == "auto" and torch.cuda.is_available():
-        from sharpsplat.render.api import _gsplat_importable
+    if cfg.backend == "auto":
+        from sharpsplat.render import available_backends
 
-        if _gsplat_importable():
+        # "cuda" is listed only when a GPU is visible and gsplat imports.
+        if "cuda" in available_backends():
             return torch.device("cuda")
     return torch.device("cpu")
 

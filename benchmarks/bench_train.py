@@ -140,8 +140,13 @@ def run_mode(args: argparse.Namespace) -> dict:
 
 
 def interleave(args: argparse.Namespace, data: Path) -> int:
-    """Alternate steps of a baseline and a SharpSplat trainer (same seed, same views in the
-    same order); print the median of each phase and the ratio of the median step times."""
+    """One SharpSplat run whose steps alternate with and without the edge term; print the
+    median of each phase for both kinds of step and the ratio of their median step times.
+
+    Both kinds of step see the same model (size, Gaussians in view) and the same warm caches,
+    so the difference is what the edge term itself costs, robust to load drift on a shared
+    machine.
+    """
     import torch
 
     from sharpsplat.config import TrainConfig
@@ -152,39 +157,44 @@ def interleave(args: argparse.Namespace, data: Path) -> int:
         torch.set_num_threads(args.threads)
     scene = load_scene(data)
     edges = ensure_edges(data, scene)
-    trainers = {}
+    kinds = ("without edge term", "with edge term")
+    times = {k: {p: [] for p in PHASES} for k in kinds}
     with tempfile.TemporaryDirectory() as tmp:
-        for mode, lam in (("baseline", 0.0), ("sharpsplat", args.edge_weight)):
-            cfg = TrainConfig(
-                data=str(data),
-                edges=str(edges) if lam else None,
-                out=str(Path(tmp) / mode),
-                iterations=max(args.steps, args.interleave),
-                eval_at=(),
-                backend=args.backend,
-                progress=False,
-                checkpoint_every=0,
-                seed=args.seed,
-            )
-            cfg.loss.lambda_edge = lam
-            trainers[mode] = Trainer(cfg, scene)
-        times = {m: {p: [] for p in PHASES} for m in trainers}
+        cfg = TrainConfig(
+            data=str(data),
+            edges=str(edges),
+            out=str(Path(tmp) / "run"),
+            iterations=max(args.steps, args.interleave),
+            eval_at=(),
+            backend=args.backend,
+            progress=False,
+            checkpoint_every=0,
+            seed=args.seed,
+        )
+        cfg.loss.lambda_edge = args.edge_weight
+        tr = Trainer(cfg, scene)
         for step in range(1, args.interleave + 1):
-            for mode, tr in trainers.items():
-                tm: dict[str, float] = {}
-                tr.step(step, tm)
-                for p in PHASES:
-                    times[mode][p].append(tm.get(p, 0.0))
-    warm = slice(min(10, args.interleave // 5), None)  # drop the first steps (warm-up)
+            kind = kinds[step % 2]
+            # The trainer adds the edge term from edge_start_iter on: move it past this step
+            # to leave the term out.
+            tr.cfg.loss.edge_start_iter = 0 if kind == kinds[1] else step + 1
+            tm: dict[str, float] = {}
+            tr.step(step, tm)
+            for p in PHASES:
+                times[kind][p].append(tm.get(p, 0.0))
+        n = tr.model.num_gaussians
+    warm = slice(min(10, args.interleave // 10), None)  # drop the first steps (warm-up)
     med = {}
-    print(f"interleaved: {args.interleave} steps each, {data.name}, backend {args.backend}")
-    for mode, t in times.items():
-        total = [sum(t[p][i] for p in PHASES) for i in range(args.interleave)][warm]
-        med[mode] = statistics.median(total)
+    print(f"interleaved: {args.interleave} steps of one SharpSplat run (edge weight "
+          f"{args.edge_weight}), {data.name}, backend {args.backend}, {n} Gaussians at the end")  # fmt: skip
+    for kind, t in times.items():
+        count = len(t[PHASES[0]])
+        total = [sum(t[p][i] for p in PHASES) for i in range(count)][warm]
+        med[kind] = statistics.median(total)
         parts = "  ".join(f"{p} {1e3 * statistics.median(t[p][warm]):.2f}" for p in PHASES)
-        n = trainers[mode].model.num_gaussians
-        print(f"  {mode:<11} median step {1e3 * med[mode]:.1f} ms ({parts} ms), {n} Gaussians")
-    print(f"  sharpsplat / baseline median step time: x{med['sharpsplat'] / med['baseline']:.3f}")
+        print(f"  {kind:<17} median step {1e3 * med[kind]:.1f} ms ({parts} ms)")
+    ratio = med[kinds[1]] / med[kinds[0]]
+    print(f"  edge term: +{1e3 * (med[kinds[1]] - med[kinds[0]]):.2f} ms per step, x{ratio:.3f}")
     return 0
 
 
@@ -206,8 +216,8 @@ def main() -> int:
         type=int,
         default=0,
         metavar="N",
-        help="instead: N steps of baseline and SharpSplat alternating in one process "
-        "(the edge term's time cost, robust to load drift on a shared machine)",
+        help="instead: N steps of one SharpSplat run, the edge term on every other step "
+        "(the edge term's own time cost, robust to load drift on a shared machine)",
     )
     ap.add_argument("--json", help="also write the results to this file")
     ap.add_argument("--report-every", type=int, default=250, help="progress line interval")

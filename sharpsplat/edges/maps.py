@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 import kornia
 import torch
+import torch.nn.functional as F
 
 NormMode = Literal["max", "percentile"]
 
@@ -105,21 +106,45 @@ def to_gray(images: torch.Tensor) -> torch.Tensor:
     return kornia.color.rgb_to_grayscale(images)
 
 
+def _kornia_sobel(gray: torch.Tensor) -> torch.Tensor:
+    """kornia's normalised Sobel pair: [B, 1, H, W] -> [B, 1, 2, H, W] (d/dx, d/dy)."""
+    return kornia.filters.spatial_gradient(gray, mode="sobel", order=1, normalized=True)
+
+
+def _sliced_sobel(gray: torch.Tensor) -> torch.Tensor:
+    """The same normalised Sobel pair as `_kornia_sobel`, from shifted slices of the padded image.
+
+    Mathematically identical (separable form: [1, 2, 1] smoothing across, central difference
+    along, / 8; replicated border) and used where a gradient is needed: on the CPU (torch 2.13)
+    the backward of kornia's one-channel convolution took 7 ms at 320x240 on 2 cores, which made
+    the edge term cost ~10 % of a training step, and autograd through these slices takes a
+    fraction of that (docs/training.md). tests/edges checks values and gradients against kornia.
+    """
+    p = F.pad(gray, (1, 1, 1, 1), mode="replicate")  # [B, 1, H + 2, W + 2]
+    smooth_y = p[..., :-2, :] + 2.0 * p[..., 1:-1, :] + p[..., 2:, :]  # [B, 1, H, W + 2]
+    smooth_x = p[..., :-2] + 2.0 * p[..., 1:-1] + p[..., 2:]  # [B, 1, H + 2, W]
+    gx = (smooth_y[..., 2:] - smooth_y[..., :-2]) * 0.125
+    gy = (smooth_x[..., 2:, :] - smooth_x[..., :-2, :]) * 0.125
+    return torch.stack([gx, gy], dim=2)
+
+
 def edge_magnitude(gray: torch.Tensor) -> torch.Tensor:
     """Sobel magnitude sqrt(Gx^2 + Gy^2) of a grayscale image, differentiable everywhere.
 
     Uses kornia's normalised 3x3 Sobel kernel (sum of |weights| = 1 per axis, so a unit step
-    gives 0.5) with a replicated border: the image border itself makes no edge.
+    gives 0.5) with a replicated border: the image border itself makes no edge. When `gray`
+    needs a gradient (the training loss) the identical sliced form computes it (`_sliced_sobel`).
 
     Args:
         gray: [B, 1, H, W].
     Returns:
         [B, 1, H, W] >= 0, intensity per pixel.
     """
-    grad = kornia.filters.spatial_gradient(gray, mode="sobel", order=1, normalized=True)
+    grad = _sliced_sobel(gray) if gray.requires_grad else _kornia_sobel(gray)
     gx, gy = grad[:, :, 0], grad[:, :, 1]  # [B, 1, H, W] each
-    mag = torch.sqrt(gx * gx + gy * gy + _MAG_EPS) - _MAG_EPS**0.5
-    return mag.clamp_min(0.0)
+    # Never negative: x + eps >= eps and sqrt are monotone in floating point, so no clamp (whose
+    # backward was a measurable share of the edge term's cost).
+    return torch.sqrt(gx * gx + gy * gy + _MAG_EPS) - _MAG_EPS**0.5
 
 
 def normalize_edges(
@@ -155,6 +180,8 @@ def normalize_edges(
             scales.append(values.kthvalue(k).values)
         scale = torch.stack(scales)
     scale = scale.clamp_min(params.min_scale).reshape(b, 1, 1, 1)
+    if params.normalize == "max":
+        return mag / scale  # scale >= max(mag) >= 0: already in [0, 1]
     return (mag / scale).clamp(0.0, 1.0)
 
 

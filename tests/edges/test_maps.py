@@ -33,6 +33,31 @@ def test_magnitude_matches_scipy_sobel() -> None:
     np.testing.assert_allclose(ours, np.hypot(gx, gy), atol=1e-6)
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 5), (4, 1), (2, 3), (20, 30), (57, 41)])
+def test_training_side_sobel_equals_kornia_in_values_and_gradients(shape) -> None:
+    """The loss side (a gradient needed: sliced Sobel) and the target side (no gradient:
+    kornia's convolution) give the same map, and the same gradient as autograd through kornia,
+    borders and one-pixel images included."""
+    from sharpsplat.edges.maps import _kornia_sobel
+
+    h, w = shape
+    gray = torch.rand(2, 1, h, w, generator=torch.Generator().manual_seed(h * 100 + w)).double()
+    weights = torch.rand(2, 1, h, w, dtype=torch.float64)  # an arbitrary upstream gradient
+    x = gray.clone().requires_grad_(True)
+    sliced = edge_magnitude(x)
+    (g_sliced,) = torch.autograd.grad((sliced * weights).sum(), x)
+    with torch.no_grad():
+        target_side = edge_magnitude(gray)
+    torch.testing.assert_close(sliced.detach(), target_side, rtol=0, atol=1e-12)
+
+    y = gray.clone().requires_grad_(True)
+    grad = _kornia_sobel(y)
+    gx, gy = grad[:, :, 0], grad[:, :, 1]
+    reference = torch.sqrt(gx * gx + gy * gy + 1e-12) - 1e-6
+    (g_kornia,) = torch.autograd.grad((reference * weights).sum(), y)
+    torch.testing.assert_close(g_sliced, g_kornia, rtol=0, atol=1e-10)
+
+
 def test_gray_weights_bt601() -> None:
     img = torch.tensor([1.0, 0.0, 0.0]).view(1, 3, 1, 1).expand(1, 3, 2, 2)
     assert to_gray(img)[0, 0, 0, 0].item() == pytest.approx(0.299, abs=1e-6)

@@ -183,3 +183,20 @@ def test_thread_count_does_not_change_results():
     assert torch.equal(a.image, b.image) and torch.equal(a.alpha, b.alpha)
     for name in ga:  # relative to the gradient's scale (single elements may cancel)
         assert rel_err(ga[name], gb[name]) < 1e-5, name
+
+
+def test_gradients_are_bitwise_reproducible_for_a_thread_count():
+    # Tiles are dealt to threads in a fixed order, so every float sum happens in the same
+    # order each call: training on the cpu backend is reproducible run to run.
+    sc = random_scene(2000, 96, 80, sh_degree=2, seed=13)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        runs = [render_with_grads("cpu", *sc.args(), sh_degree=2, background=BG) for _ in range(4)]
+    finally:
+        torch.set_num_threads(before)
+    (a, ga), rest = runs[0], runs[1:]
+    for b, gb in rest:
+        assert torch.equal(a.image, b.image)
+        for name in ga:
+            assert torch.equal(ga[name], gb[name]), name

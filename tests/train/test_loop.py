@@ -71,12 +71,11 @@ def test_training_fits_and_writes_the_run_folder(tiny_scene, tmp_path):
     assert torch.equal(model.params["means"], final_params(run)["means"])
 
 
-def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path):
+@pytest.mark.parametrize("backend", ["reference", "cpu"])
+def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path, backend):
     def config(out):
-        # The reference rasterizer: the C++ backend's parallel backward is not bitwise
-        # reproducible run to run, and this test is about the loop's saved state.
         cfg = small_config(out, iterations=30, random_background=True, seed=3)
-        cfg.backend = "reference"
+        cfg.backend = backend
         cfg.densify.start_iter = 5
         cfg.densify.stop_iter = 25  # refinements at 10 (before the stop) and 20 (after it)
         return cfg

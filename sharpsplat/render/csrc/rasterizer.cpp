@@ -867,7 +867,10 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
     team = omp_get_num_threads();
     float* mybuf = bufp + (size_t)omp_get_thread_num() * V * NG;
     std::fill(mybuf, mybuf + (size_t)V * NG, 0.f);  // each thread writes only its own buffer
-#pragma omp for schedule(dynamic, 1)
+    // Static round-robin tiles: which thread sums which tile, and so the order of every
+    // floating-point sum, is the same each run -> bitwise reproducible gradients for a given
+    // thread count (dynamic scheduling made training runs drift apart by ~1e-3 in 40 steps).
+#pragma omp for schedule(static, 1)
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
       const int tx = tile % tiles_x, ty = tile / tiles_x;
       const int start = offs[tile], n = offs[tile + 1] - start;

@@ -89,7 +89,7 @@ def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path, backend):
     a, b = final_params(full), final_params(part)
     assert a["means"].shape == b["means"].shape
     for k in a:
-        assert torch.allclose(a[k], b[k], atol=1e-6, rtol=1e-5), k
+        assert torch.equal(a[k], b[k]), k
     # The metrics log has each step once.
     steps = [m["step"] for m in read_jsonl(part / "metrics.jsonl")]
     assert steps == [m["step"] for m in read_jsonl(full / "metrics.jsonl")]

@@ -62,12 +62,12 @@ def build_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
 
 
-def _source_hash() -> str:
+def _source_hash(csrc: Path = CSRC) -> str:
     h = hashlib.sha256()
-    for name in sorted(os.listdir(CSRC)):
+    for name in sorted(os.listdir(csrc)):
         if name.endswith((".cpp", ".h")):
             h.update(name.encode())
-            h.update((CSRC / name).read_bytes())
+            h.update((csrc / name).read_bytes())
     h.update(" ".join(cflags() + LDFLAGS).encode())
     if "-march=native" in cflags():
         h.update(_cpu_signature().encode())
@@ -76,21 +76,35 @@ def _source_hash() -> str:
 
 @functools.cache
 def load_extension(verbose: bool = False) -> ModuleType:
-    """Compile (first time or after a source change) and import the C++ extension."""
+    """Compile (first time or after a source change) and import the rasterizer extension."""
+    return build_extension("sharpsplat_rasterizer", CSRC, SOURCES, "the 'cpu' rasterizer", verbose)
+
+
+def build_extension(
+    prefix: str, csrc: Path, sources: tuple[str, ...], what: str, verbose: bool = False
+) -> ModuleType:
+    """Compile (first time or after a source change) and import a C++ extension of the package.
+
+    Args:
+        prefix: extension name before the source hash, e.g. "sharpsplat_rasterizer".
+        csrc: folder of its sources; every .cpp/.h file there is part of the hash.
+        sources: the files to compile, relative to `csrc`.
+        what: what needs it, for error messages.
+    """
     if find_compiler() is None:
         raise RuntimeError(
-            "the 'cpu' rasterizer needs a C++ compiler (g++ or clang++) to build its extension; "
+            f"{what} needs a C++ compiler (g++ or clang++) to build its extension; "
             "install one (e.g. apt-get install g++) or set CXX, or use backend='reference'"
         )
     import torch.utils.cpp_extension as cpp_ext
 
-    name = f"sharpsplat_rasterizer_{_source_hash()}"
+    name = f"{prefix}_{_source_hash(csrc)}"
     out = build_dir() / name
     out.mkdir(parents=True, exist_ok=True)
     try:
         return cpp_ext.load(
             name=name,
-            sources=[str(CSRC / s) for s in SOURCES],
+            sources=[str(csrc / s) for s in sources],
             extra_cflags=list(cflags()),
             extra_ldflags=list(LDFLAGS),
             build_directory=str(out),
@@ -98,6 +112,6 @@ def load_extension(verbose: bool = False) -> ModuleType:
         )
     except Exception as exc:  # compiler errors are long; keep the first line useful
         raise RuntimeError(
-            f"building the C++ rasterizer in {out} failed ({type(exc).__name__}); "
+            f"building the C++ extension of {what} in {out} failed ({type(exc).__name__}); "
             "rerun with SHARPSPLAT_BUILD_VERBOSE=1 for the compiler output"
         ) from exc

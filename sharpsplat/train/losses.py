@@ -89,13 +89,31 @@ def edge_loss(
         params: the cache's EdgeParams, so both sides normalise alike (default EdgeParams()).
         mask: optional [B, 1, H, W] loss mask.
     """
-    from sharpsplat.edges.maps import image_edges
+    from sharpsplat.edges.maps import EdgeParams
 
     if target_edges.shape[-2:] != render.shape[-2:]:
         raise ValueError(
             f"edge map is {tuple(target_edges.shape[-2:])} but the render is "
             f"{tuple(render.shape[-2:])} (H, W)"
         )
+    from sharpsplat.train import fused_edge_loss as fused
+
+    if render.requires_grad and fused.supported(render, params, mask):
+        min_scale = params.min_scale if params is not None else EdgeParams().min_scale
+        return fused.fused_edge_loss(render, target_edges, min_scale, mask)
+    return edge_loss_reference(render, target_edges, params, mask)
+
+
+def edge_loss_reference(
+    render: torch.Tensor,
+    target_edges: torch.Tensor,
+    params=None,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """`edge_loss` as tensor operations: its definition, and the path on CUDA, for the
+    percentile normalisation and without gradients. Same arguments as `edge_loss`."""
+    from sharpsplat.edges.maps import image_edges
+
     return _masked_mean((image_edges(render, params) - target_edges).abs(), mask)
 
 

@@ -90,10 +90,9 @@ def test_build_dir_and_source_hash(tmp_path, monkeypatch):
     src = tmp_path / "csrc"
     src.mkdir()
     (src / "rasterizer.cpp").write_text("int x;\n")
-    monkeypatch.setattr(_build, "CSRC", src)
-    h1 = _build._source_hash()
+    h1 = _build._source_hash(src)
     (src / "rasterizer.cpp").write_text("int y;\n")
-    assert _build._source_hash() != h1
+    assert _build._source_hash(src) != h1
 
 
 def test_missing_compiler_is_a_clear_error(monkeypatch):

@@ -1,0 +1,195 @@
+// The edge-alignment loss L = sum_i w_i |E_i - T_i| / sum_i w_i, with
+// E = Sobel magnitude of gray(render) / max(max_i magnitude, min_scale), in two fused passes
+// (forward, backward) for the CPU. Same definition as sharpsplat.edges.maps.image_edges with
+// normalize="max" (BT.601 gray, kornia's normalised Sobel with a replicated border,
+// sqrt(gx^2 + gy^2 + 1e-12) - 1e-6, gradient through the maximum as torch.amax gives it).
+// Why: on the CPU the same loss as ~40 tensor ops cost ~7 ms per 320x240 training step, most of
+// it per-op overhead rather than arithmetic. tests/train checks it against the tensor version.
+#include <torch/extension.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace {
+
+constexpr float kEps = 1e-12f;
+constexpr float kW[3] = {0.299f, 0.587f, 0.114f};  // BT.601, as kornia.color.rgb_to_grayscale
+
+inline int clampi(int v, int hi) { return v < 0 ? 0 : (v > hi ? hi : v); }
+
+// kornia's normalised Sobel pair at (y, x) of g [H, W], replicated border.
+inline void sobel_at(const float* g, int H, int W, int y, int x, float& gx, float& gy) {
+  const int ym = clampi(y - 1, H - 1), yp = clampi(y + 1, H - 1);
+  const int xm = clampi(x - 1, W - 1), xp = clampi(x + 1, W - 1);
+  const float* a = g + (size_t)ym * W;
+  const float* b = g + (size_t)y * W;
+  const float* c = g + (size_t)yp * W;
+  gx = 0.125f * ((a[xp] - a[xm]) + 2.f * (b[xp] - b[xm]) + (c[xp] - c[xm]));
+  gy = 0.125f * ((c[xm] - a[xm]) + 2.f * (c[x] - a[x]) + (c[xp] - a[xp]));
+}
+
+void check(const torch::Tensor& render, const torch::Tensor& target, const torch::Tensor& weight) {
+  TORCH_CHECK(render.dim() == 4 && render.size(1) == 3, "render must be [B, 3, H, W]");
+  TORCH_CHECK(render.scalar_type() == torch::kFloat32 && render.is_contiguous(),
+              "render must be contiguous float32");
+  TORCH_CHECK(target.scalar_type() == torch::kFloat32 && target.is_contiguous() &&
+                  target.numel() == render.numel() / 3,
+              "target must be contiguous float32 [B, 1, H, W]");
+  TORCH_CHECK(weight.numel() == 0 || (weight.scalar_type() == torch::kFloat32 &&
+                                      weight.is_contiguous() && weight.numel() == target.numel()),
+              "weight must be empty or contiguous float32 [B, 1, H, W]");
+}
+
+}  // namespace
+
+// Returns (loss [], gray [B, H, W], scale [B], peak [B]): scale = max(peak, min_scale).
+std::vector<torch::Tensor> edge_loss_forward(torch::Tensor render, torch::Tensor target,
+                                             torch::Tensor weight, double min_scale) {
+  check(render, target, weight);
+  const int B = (int)render.size(0), H = (int)render.size(2), W = (int)render.size(3);
+  const int64_t HW = (int64_t)H * W;
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto gray = torch::empty({B, H, W}, f32);
+  auto scale = torch::empty({B}, f32);
+  auto peak = torch::empty({B}, f32);
+  std::vector<float> mag((size_t)HW);
+  const float* r = render.data_ptr<float>();
+  const float* t = target.data_ptr<float>();
+  const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
+  const float root_eps = std::sqrt(kEps);
+  double total = 0.0, wsum = 0.0;
+  for (int b = 0; b < B; ++b) {
+    float* g = gray.data_ptr<float>() + b * HW;
+    const float* rb = r + b * 3 * HW;
+    for (int64_t i = 0; i < HW; ++i) g[i] = kW[0] * rb[i] + kW[1] * rb[HW + i] + kW[2] * rb[2 * HW + i];
+    float m_max = 0.f;
+    for (int y = 0; y < H; ++y)
+      for (int x = 0; x < W; ++x) {
+        float gx, gy;
+        sobel_at(g, H, W, y, x, gx, gy);
+        const float m = std::sqrt(gx * gx + gy * gy + kEps) - root_eps;
+        mag[(size_t)y * W + x] = m;
+        m_max = std::max(m_max, m);
+      }
+    const float s = std::max(m_max, (float)min_scale);
+    peak.data_ptr<float>()[b] = m_max;
+    scale.data_ptr<float>()[b] = s;
+    const float* tb = t + b * HW;
+    const float* wb = w ? w + b * HW : nullptr;
+    for (int64_t i = 0; i < HW; ++i) {
+      const float d = std::fabs(mag[i] / s - tb[i]);
+      total += wb ? (double)wb[i] * d : d;
+      wsum += wb ? wb[i] : 1.0;
+    }
+  }
+  const double denom = w ? std::max(wsum, 1.0) : (double)B * HW;
+  return {torch::full({}, (float)(total / denom), f32), gray, scale, peak};
+}
+
+// d loss / d render [B, 3, H, W] for the upstream gradient `grad` (a 0-dim tensor).
+torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::Tensor target,
+                                 torch::Tensor weight, torch::Tensor scale, torch::Tensor peak,
+                                 double min_scale) {
+  const int B = (int)gray.size(0), H = (int)gray.size(1), W = (int)gray.size(2);
+  const int64_t HW = (int64_t)H * W;
+  const float G = grad.item<float>();
+  const float* t = target.data_ptr<float>();
+  const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
+  double wsum = 0.0;
+  if (w) {
+    for (int64_t i = 0; i < (int64_t)B * HW; ++i) wsum += w[i];
+    wsum = std::max(wsum, 1.0);
+  } else {
+    wsum = (double)B * HW;
+  }
+  const float root_eps = std::sqrt(kEps);
+  auto out = torch::empty({B, 3, H, W}, torch::TensorOptions().dtype(torch::kFloat32));
+  // U, V: d loss / d gx, d gy, zero-padded by 2 so the adjoint stencil below needs no bounds
+  // checks; P: d loss / d (gray padded by 1, replicate), folded back onto gray afterwards.
+  const int PW = W + 4, QW = W + 2;
+  std::vector<float> U((size_t)(H + 4) * PW), V((size_t)(H + 4) * PW), P((size_t)(H + 2) * QW);
+  std::vector<float> m((size_t)HW), gxs((size_t)HW), gys((size_t)HW), rs((size_t)HW);
+  for (int b = 0; b < B; ++b) {
+    const float* g = gray.data_ptr<float>() + b * HW;
+    const float* tb = t + b * HW;
+    const float* wb = w ? w + b * HW : nullptr;
+    const float s = scale.data_ptr<float>()[b], mx = peak.data_ptr<float>()[b];
+    // d loss / d magnitude: the direct term, and (through scale = max) the maximum's term.
+    double dscale = 0.0;
+    int64_t ties = 0;
+    for (int y = 0; y < H; ++y)
+      for (int x = 0; x < W; ++x) {
+        const size_t i = (size_t)y * W + x;
+        float gx, gy;
+        sobel_at(g, H, W, y, x, gx, gy);
+        const float root = std::sqrt(gx * gx + gy * gy + kEps);
+        m[i] = root - root_eps;
+        gxs[i] = gx;
+        gys[i] = gy;
+        rs[i] = root;
+        const float d = m[i] / s - tb[i];
+        const float sign = (d > 0.f) - (d < 0.f);
+        const float a = (float)(G * (wb ? wb[i] : 1.f) * sign / wsum);
+        dscale -= (double)a * m[i] / ((double)s * s);
+        rs[i] = a / s / root;  // reuse: direct d loss / d magnitude, over the root
+        ties += (m[i] == mx);
+      }
+    // torch: clamp_min passes the gradient where peak >= min_scale; amax shares it among ties.
+    const float dpeak = (mx >= (float)min_scale && ties) ? (float)(dscale / ties) : 0.f;
+    std::fill(U.begin(), U.end(), 0.f);
+    std::fill(V.begin(), V.end(), 0.f);
+    for (int y = 0; y < H; ++y)
+      for (int x = 0; x < W; ++x) {
+        const size_t i = (size_t)y * W + x;
+        float k = rs[i];  // d loss / d m / root
+        if (dpeak != 0.f && m[i] == mx) {
+          const float root = m[i] + root_eps;
+          k += dpeak / root;
+        }
+        U[(size_t)(y + 2) * PW + x + 2] = 0.125f * k * gxs[i];
+        V[(size_t)(y + 2) * PW + x + 2] = 0.125f * k * gys[i];
+      }
+    // Adjoint of gx = sum_dy w (P[y+1+dy][x+2] - P[y+1+dy][x]), gy likewise over rows.
+    for (int Y = 0; Y < H + 2; ++Y) {
+      const float* u0 = U.data() + (size_t)(Y + 1) * PW;  // U row Y - 1 (padded +2)
+      const float* u1 = U.data() + (size_t)(Y) * PW;      // U row Y - 2
+      const float* u2 = U.data() + (size_t)(Y + 2) * PW;  // U row Y
+      const float* va = V.data() + (size_t)(Y) * PW;      // V row Y - 2
+      const float* vb = V.data() + (size_t)(Y + 2) * PW;  // V row Y
+      float* p = P.data() + (size_t)Y * QW;
+      for (int X = 0; X < W + 2; ++X) {
+        // U at (row, col) with col X - 2 -> padded index X; col X -> X + 2.
+        const float cu_l = u1[X] + 2.f * u0[X] + u2[X];
+        const float cu_r = u1[X + 2] + 2.f * u0[X + 2] + u2[X + 2];
+        const float cv_a = va[X] + 2.f * va[X + 1] + va[X + 2];
+        const float cv_b = vb[X] + 2.f * vb[X + 1] + vb[X + 2];
+        p[X] = (cu_l - cu_r) + (cv_a - cv_b);
+      }
+    }
+    // Replicate padding's adjoint: fold the outer ring onto the border pixels.
+    for (int X = 0; X < QW; ++X) {
+      P[(size_t)1 * QW + X] += P[X];
+      P[(size_t)H * QW + X] += P[(size_t)(H + 1) * QW + X];
+    }
+    for (int Y = 1; Y <= H; ++Y) {
+      P[(size_t)Y * QW + 1] += P[(size_t)Y * QW];
+      P[(size_t)Y * QW + W] += P[(size_t)Y * QW + W + 1];
+    }
+    float* o = out.data_ptr<float>() + b * 3 * HW;
+    for (int y = 0; y < H; ++y)
+      for (int x = 0; x < W; ++x) {
+        const float gg = P[(size_t)(y + 1) * QW + x + 1];
+        const size_t i = (size_t)y * W + x;
+        o[i] = kW[0] * gg;
+        o[HW + i] = kW[1] * gg;
+        o[2 * HW + i] = kW[2] * gg;
+      }
+  }
+  return out;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("edge_loss_forward", &edge_loss_forward);
+  m.def("edge_loss_backward", &edge_loss_backward);
+}

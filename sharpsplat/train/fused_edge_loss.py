@@ -11,6 +11,7 @@ tests/train/test_fused_edge_loss.py checks values and gradients against it.
 from __future__ import annotations
 
 import functools
+import warnings
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -30,7 +31,8 @@ def _ext() -> ModuleType | None:
         return _build.build_extension(
             "sharpsplat_edge_loss", _CSRC, ("edge_loss.cpp",), "the fused edge loss"
         )
-    except RuntimeError:
+    except RuntimeError as exc:  # training still runs, on the slower tensor version
+        warnings.warn(f"{exc}; the edge loss falls back to tensor operations", stacklevel=2)
         return None
 
 

@@ -75,3 +75,24 @@ def test_edge_loss_dispatches_to_the_fused_path_only_where_it_is_exact(monkeypat
     edge_loss(x.detach(), target, EdgeParams())  # not fused: no gradient wanted
     edge_loss(x.double(), target.double(), EdgeParams())  # not fused: float64
     assert len(calls) == 1
+
+
+def test_a_failed_build_warns_and_falls_back_to_the_tensor_version(monkeypatch) -> None:
+    from sharpsplat.render import _build
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("building the C++ extension of the fused edge loss failed")
+
+    monkeypatch.setattr(_build, "build_extension", fail)
+    fused._ext.cache_clear()
+    try:
+        with pytest.warns(UserWarning, match="falls back to tensor operations"):
+            assert fused._ext() is None
+        hwc, render, target = _case(1, 9, 8, seed=2)
+        x = render.clone().requires_grad_(True)
+        assert not fused.supported(x, EdgeParams(), None)
+        loss = edge_loss(x, target, EdgeParams())
+        torch.testing.assert_close(loss, edge_loss_reference(x, target, EdgeParams()))
+    finally:
+        monkeypatch.undo()
+        fused._ext.cache_clear()

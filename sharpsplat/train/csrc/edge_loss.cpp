@@ -127,12 +127,11 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
         m[i] = root - root_eps;
         gxs[i] = gx;
         gys[i] = gy;
-        rs[i] = root;
         const float d = m[i] / s - tb[i];
         const float sign = (d > 0.f) - (d < 0.f);
         const float a = (float)(G * (wb ? wb[i] : 1.f) * sign / wsum);
         dscale -= (double)a * m[i] / ((double)s * s);
-        rs[i] = a / s / root;  // reuse: direct d loss / d magnitude, over the root
+        rs[i] = a / s / root;  // direct d loss / d magnitude, over the root
         ties += (m[i] == mx);
       }
     // torch: clamp_min passes the gradient where peak >= min_scale; amax shares it among ties.

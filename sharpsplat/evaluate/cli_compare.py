@@ -24,6 +24,14 @@ def parse_ints(text: str, what: str) -> tuple[int, ...]:
     return tuple(int(v) for v in vals)
 
 
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """ "1,2,3" -> (1, 2, 3): non-negative integers, duplicates dropped, order kept."""
+    vals = parse_floats(text, "--seed")
+    if any(v != int(v) or v < 0 for v in vals):
+        raise ValueError(f"--seed wants non-negative integers, got {text!r}")
+    return tuple(dict.fromkeys(int(v) for v in vals))
+
+
 def parse_overrides(items: list[str] | None) -> dict[str, object]:
     """["densify.max_gaussians=50000", "sh_degree=1"] -> dict (values parsed as JSON if they can be)."""
     out: dict[str, object] = {}
@@ -58,7 +66,13 @@ def add_common(
         default=eval_at,
         help=f"iterations to evaluate, comma-separated (default {eval_at})",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed",
+        default="0",
+        metavar="S[,S...]",
+        help="training seed; several (e.g. 1,2,3) train every method once per seed and report "
+        "means ± std and the differences paired by seed (default 0)",
+    )
     parser.add_argument("--backend", default="auto", choices=["auto", "cpu", "cuda", "reference"])
     parser.add_argument("--device", default="auto")
     parser.add_argument(
@@ -118,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         iterations=args.iterations,
         eval_at=parse_ints(args.eval_at, "--eval-at"),
         edge_weights=parse_floats(args.edge_weight, "--edge-weight"),
-        seed=args.seed,
+        seeds=parse_seeds(args.seed),
         downscale=args.downscale,
         test_every=args.test_every,
         backend=args.backend,

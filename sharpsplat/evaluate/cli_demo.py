@@ -85,7 +85,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, help="override the training iterations")
     parser.add_argument("--edge-weight", help="override λ_edge, comma-separated for a sweep")
     parser.add_argument("--backend", default="auto", choices=["auto", "cpu", "cuda", "reference"])
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the town and the training")
+    parser.add_argument(
+        "--seeds",
+        metavar="S,S,...",
+        help="training seeds instead (e.g. 1,2,3): every method once per seed, means ± std and "
+        "differences paired by seed in the report",
+    )
     parser.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
 
 
@@ -108,7 +114,7 @@ def ensure_town(out: Path, b: DemoBudget, seed: int, progress: bool) -> Path:
 def run(args: argparse.Namespace) -> int:
     import time
 
-    from sharpsplat.evaluate.cli_compare import parse_floats
+    from sharpsplat.evaluate.cli_compare import parse_floats, parse_seeds
     from sharpsplat.evaluate.compare import CompareConfig, compare
 
     t0 = time.perf_counter()
@@ -126,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         iterations=iterations,
         eval_at=eval_at,
         edge_weights=weights,
-        seed=args.seed,
+        seeds=parse_seeds(args.seeds) if args.seeds else (args.seed,),
         downscale=1,
         test_every=b.test_every,
         backend=args.backend,

@@ -2,12 +2,13 @@
 
 For each dataset: load the scene once, make (or take) its edge cache, train the baseline and one
 SharpSplat run per λ with identical seeds and settings through ``sharpsplat.train.loop.train``,
-evaluate every run at every ``eval_at`` iteration (and the last), and write one report.
+evaluate every run at every ``eval_at`` iteration (and the last), and write one report. With
+several seeds every method is trained once per seed, and the report pairs them by seed.
 
 Layout of ``out``::
 
     out/<dataset>/runs/3dgs/                 run folders (config.json, metrics.jsonl, PLYs, eval/)
-    out/<dataset>/runs/sharpsplat_l0.01/
+    out/<dataset>/runs/sharpsplat_l0.01/     (with several seeds: 3dgs_seed1/, ... per seed)
     out/<dataset>/edges/                     edge cache built here when none was given
     out/report/report.html, report.md, results.csv, results.json, curves.png, figures/
 
@@ -36,7 +37,8 @@ class CompareConfig:
         iterations: training iterations per run.
         eval_at: iterations evaluated (the last is always added).
         edge_weights: λ_edge of the SharpSplat runs (the baseline, λ = 0, always runs).
-        seed, downscale, test_every, backend, device: passed to every run unchanged.
+        seeds: training seeds; each method is trained once per seed (the same seeds for all).
+        downscale, test_every, backend, device: passed to every run unchanged.
         overrides: extra TrainConfig fields for every run, dotted keys allowed
             (e.g. {"densify.max_gaussians": 100000, "sh_degree": 1}).
         mask_source: where the edge cache's building masks come from when no cache is given:
@@ -49,7 +51,7 @@ class CompareConfig:
     iterations: int = 15000
     eval_at: tuple[int, ...] = (7000, 15000)
     edge_weights: tuple[float, ...] = (0.01,)
-    seed: int = 0
+    seeds: tuple[int, ...] = (0,)
     downscale: float = 1
     test_every: int = 8
     backend: str = "auto"
@@ -69,9 +71,10 @@ def method_label(lambda_edge: float) -> str:
     return "3DGS" if lambda_edge == 0 else f"SharpSplat λ={lambda_edge:g}"
 
 
-def run_name(lambda_edge: float) -> str:
-    """Folder name of a run: ``3dgs`` or ``sharpsplat_l<λ>``."""
-    return "3dgs" if lambda_edge == 0 else f"sharpsplat_l{lambda_edge:g}"
+def run_name(lambda_edge: float, seed: int | None = None) -> str:
+    """Folder name of a run: ``3dgs`` or ``sharpsplat_l<λ>``, ``_seed<k>`` added when given."""
+    name = "3dgs" if lambda_edge == 0 else f"sharpsplat_l{lambda_edge:g}"
+    return name if seed is None else f"{name}_seed{seed}"
 
 
 def _set_dotted(cfg: Any, key: str, value: Any) -> None:
@@ -88,9 +91,15 @@ def _set_dotted(cfg: Any, key: str, value: Any) -> None:
 
 
 def train_config(
-    data: Path, out: Path, lambda_edge: float, edges: Path | None, cc: CompareConfig
+    data: Path,
+    out: Path,
+    lambda_edge: float,
+    edges: Path | None,
+    cc: CompareConfig,
+    seed: int | None = None,
 ) -> Any:
-    """The TrainConfig of one run: everything from ``cc``, only λ_edge and the cache differ."""
+    """The TrainConfig of one run: everything from ``cc``, only λ_edge and the cache differ
+    (and the seed, ``cc.seeds[0]`` unless given)."""
     from sharpsplat.config import TrainConfig
 
     cfg = TrainConfig()
@@ -99,7 +108,7 @@ def train_config(
     cfg.edges = str(edges) if (edges is not None and lambda_edge > 0) else None
     cfg.iterations = int(cc.iterations)
     cfg.eval_at = tuple(cc.eval_steps())
-    cfg.seed = int(cc.seed)
+    cfg.seed = int(cc.seeds[0] if seed is None else seed)
     cfg.downscale = cc.downscale
     cfg.test_every = int(cc.test_every)
     cfg.backend = cc.backend
@@ -211,7 +220,7 @@ class CompareResult:
     report: Path  # report.html
     rows: list[ReportRow]
     table: str  # the Markdown table
-    runs: dict[str, dict[float, Path]]  # dataset -> λ -> run folder
+    runs: dict[str, dict[tuple[float, int], Path]]  # dataset -> (λ, seed) -> run folder
 
 
 def compare(
@@ -251,9 +260,13 @@ def compare(
     lambdas = [0.0] + sorted({float(w) for w in cc.edge_weights if float(w) > 0})
     if any(float(w) < 0 for w in cc.edge_weights):
         raise ValueError(f"edge weights must be >= 0, got {list(cc.edge_weights)}")
+    seeds = list(dict.fromkeys(int(s) for s in cc.seeds))
+    if not seeds:
+        raise ValueError("compare needs at least one seed")
+    multi = len(seeds) > 1
 
     rows: list[ReportRow] = []
-    runs: dict[str, dict[float, Path]] = {}
+    runs: dict[str, dict[tuple[float, int], Path]] = {}
     gts: dict[str, dict[str, Path]] = {}
     masks: dict[str, dict[str, Path]] = {}
     edge_maps: dict[str, dict[str, Any]] = {}
@@ -276,29 +289,35 @@ def compare(
             log(f"[{label}] edge maps ({cc.mask_source} masks)")
             cache = ensure_edges(scene, base / "edges", cc)
         runs[label] = {}
-        for lam in lambdas:
-            cfg = train_config(data, base / "runs" / run_name(lam), lam, cache, cc)
-            log(f"[{label}] training {method_label(lam)}: {cc.iterations} iterations")
-            run = ensure_run(cfg, scene)
-            runs[label][lam] = run
-            if (run / "metrics.jsonl").is_file():
-                key = method_label(lam) if len(datasets) == 1 else f"{label}: {method_label(lam)}"
-                curves[key] = run / "metrics.jsonl"
-            for it in cc.eval_steps():
-                log(f"[{label}] evaluating {method_label(lam)} @ {it}")
-                res = ensure_eval(run, it, scene, cc)
-                rows.append(
-                    ReportRow(
-                        dataset=label,
-                        method=method_label(lam),
-                        lambda_edge=lam,
-                        iteration=it,
-                        metrics=dict(res.mean),
-                        renders=run / "eval" / f"iteration_{it}" / "renders",
-                        per_image=res.per_image,
-                        run=run,
+        # Seed-major: after the first seed the report could already be read.
+        for seed in seeds:
+            for lam in lambdas:
+                name = run_name(lam, seed if multi else None)
+                cfg = train_config(data, base / "runs" / name, lam, cache, cc, seed=seed)
+                what = method_label(lam) + (f", seed {seed}" if multi else "")
+                log(f"[{label}] training {what}: {cc.iterations} iterations")
+                run = ensure_run(cfg, scene)
+                runs[label][(lam, seed)] = run
+                # Curves of the first seed only: one line per method stays readable.
+                if seed == seeds[0] and (run / "metrics.jsonl").is_file():
+                    key = method_label(lam)
+                    curves[key if len(datasets) == 1 else f"{label}: {key}"] = run / "metrics.jsonl"
+                for it in cc.eval_steps():
+                    log(f"[{label}] evaluating {what} @ {it}")
+                    res = ensure_eval(run, it, scene, cc)
+                    rows.append(
+                        ReportRow(
+                            dataset=label,
+                            method=method_label(lam),
+                            lambda_edge=lam,
+                            iteration=it,
+                            metrics=dict(res.mean),
+                            renders=run / "eval" / f"iteration_{it}" / "renders",
+                            per_image=res.per_image,
+                            run=run,
+                            seed=seed,
+                        )
                     )
-                )
         edge_maps[label] = test_edge_maps(Path(cache) if cache else None, scene.test)
         gts[label] = {v.name: Path(v.image_path) for v in scene.test}
         masks[label] = {

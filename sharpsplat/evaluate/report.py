@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from sharpsplat.atomic import atomic_write_bytes, atomic_write_text
+from sharpsplat.evaluate import across_seeds
 from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
 
 # Table columns: (metric key, header). Arrows say which way is better.
@@ -60,6 +61,9 @@ class ReportRow:
         renders: folder holding this evaluation's renders, ``<image stem>.png``; optional.
         per_image: optional list of {"name": ..., metric: value} rows.
         run: optional run folder (for the record).
+        seed: the training seed; rows of several seeds make the report show means over seeds
+            and the differences paired by seed (``sharpsplat.evaluate.across_seeds``).
+        spread, n_seeds: set on rows that are means over seeds (std per metric, count).
     """
 
     dataset: str
@@ -70,6 +74,9 @@ class ReportRow:
     renders: Path | None = None
     per_image: list[dict[str, Any]] = field(default_factory=list)
     run: Path | None = None
+    seed: int | None = None
+    spread: dict[str, float] = field(default_factory=dict)
+    n_seeds: int = 1
 
     @property
     def is_baseline(self) -> bool:
@@ -121,7 +128,10 @@ def _better(key: str, a: float, b: float) -> bool:
 
 
 def _sorted_rows(rows: list[ReportRow]) -> list[ReportRow]:
-    return sorted(rows, key=lambda r: (r.dataset, r.iteration, r.lambda_edge, r.method))
+    def key(r: ReportRow) -> tuple:
+        return (r.dataset, r.iteration, r.lambda_edge, r.method, -1 if r.seed is None else r.seed)
+
+    return sorted(rows, key=key)
 
 
 def _groups(rows: list[ReportRow]) -> dict[tuple[str, int], list[ReportRow]]:
@@ -148,29 +158,42 @@ def markdown_table(rows: list[ReportRow]) -> str:
 
     The best value of each (dataset, iteration) group is bold, and every value tied with it
     (within the verdicts' tie tolerance), so a difference the table cannot show is not bold.
+    Rows of several seeds are shown as "mean ± std" over the seeds (bold by the mean).
     """
-    header = ["Dataset", "Method", "Iter"] + [h for _, h in COLUMNS]
+    multi = across_seeds.is_multi_seed(rows)
+    if multi:
+        rows = across_seeds.aggregate_seeds(rows)
+    header = ["Dataset", "Method", "Iter"] + (["Seeds"] if multi else []) + [h for _, h in COLUMNS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for (_, _), group in _groups(rows).items():
         best = {k: _best_in_group(group, k) for k, _ in COLUMNS}
         for r in group:
-            cells = [r.dataset, r.method, str(r.iteration)]
+            cells = [r.dataset, r.method, str(r.iteration)] + ([str(r.n_seeds)] if multi else [])
             for k, _ in COLUMNS:
                 v = r.metrics.get(k, math.nan)
                 s = _fmt(k, v)
                 if best[k] is not None and not math.isnan(v) and not _better(k, best[k], v):
                     s = f"**{s}**"
-                cells.append(s)
+                cells.append(s + _spread_suffix(r, k))
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _spread_suffix(r: ReportRow, key: str) -> str:
+    sd = r.spread.get(key, math.nan)
+    return "" if math.isnan(sd) else f" ± {_fmt(key, sd)}"
 
 
 def verdicts(rows: list[ReportRow]) -> list[str]:
     """Plain sentences: for each SharpSplat row, where it beats, ties or loses to the baseline.
 
     Compares against the baseline row of the same dataset and iteration; says so plainly when
-    there is none, and when SharpSplat is worse on a metric, with both numbers.
+    there is none, and when SharpSplat is worse on a metric, with both numbers. With several
+    seeds: the sign of each difference across seeds (:func:`across_seeds.seed_verdicts`).
     """
+    if across_seeds.is_multi_seed(rows):
+        diffs = across_seeds.seed_differences(rows, [k for k, _ in COLUMNS])
+        return across_seeds.seed_verdicts(diffs, COLUMNS)
     out: list[str] = []
     for (dataset, it), group in _groups(rows).items():
         base = [r for r in group if r.is_baseline]
@@ -214,6 +237,7 @@ def results_records(rows: list[ReportRow]) -> list[dict[str, Any]]:
             "method": r.method,
             "lambda_edge": r.lambda_edge,
             "iteration": r.iteration,
+            "seed": r.seed,
         }
         rec.update({k: r.metrics.get(k, math.nan) for k in HIGHER_IS_BETTER})
         recs.append(rec)
@@ -390,6 +414,9 @@ def make_figures(
     paths = []
     for dataset, gts in sorted(report.ground_truth.items()):
         rows = [r for r in report.rows if r.dataset == dataset and r.renders is not None]
+        seeds = across_seeds.seeds_of(rows)
+        if len(seeds) > 1:  # one panel per method: the lowest seed's renders
+            rows = [r for r in rows if r.seed == seeds[0]]
         if not rows:
             continue
         last = max(r.iteration for r in rows)
@@ -404,7 +431,8 @@ def make_figures(
                 if p.is_file():
                     img = _load_rgb(p)
                     if img.shape == gt.shape:
-                        panels.append((f"{r.method}", img))
+                        seed = f" (seed {r.seed})" if len(seeds) > 1 else ""
+                        panels.append((f"{r.method}{seed}", img))
             if len(panels) < 2:
                 continue
             mask_path = report.masks.get(dataset, {}).get(name)
@@ -497,6 +525,8 @@ def plot_sweep(rows: list[ReportRow], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if across_seeds.is_multi_seed(rows):
+        rows = across_seeds.aggregate_seeds(rows)
     data = {}
     for dataset in sorted({r.dataset for r in rows}):
         rs = [r for r in rows if r.dataset == dataset]
@@ -545,7 +575,11 @@ def _img_tag(path: Path, alt: str) -> str:
 
 
 def _html_table(rows: list[ReportRow]) -> str:
-    head = "".join(f"<th>{html.escape(h)}</th>" for h in ["Dataset", "Method", "Iter"])
+    multi = across_seeds.is_multi_seed(rows)
+    if multi:
+        rows = across_seeds.aggregate_seeds(rows)
+    first = ["Dataset", "Method", "Iter"] + (["Seeds"] if multi else [])
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in first)
     head += "".join(f"<th>{html.escape(h)}</th>" for _, h in COLUMNS)
     body = []
     for (_, _), group in _groups(rows).items():
@@ -553,12 +587,13 @@ def _html_table(rows: list[ReportRow]) -> str:
         for r in group:
             cls = ' class="base"' if r.is_baseline else ""
             cells = [html.escape(r.dataset), html.escape(r.method), str(r.iteration)]
+            cells += [str(r.n_seeds)] if multi else []
             for k, _ in COLUMNS:
                 v = r.metrics.get(k, math.nan)
                 s = html.escape(_fmt(k, v))
                 if best[k] is not None and not math.isnan(v) and not _better(k, best[k], v):
                     s = f"<b>{s}</b>"
-                cells.append(s)
+                cells.append(s + html.escape(_spread_suffix(r, k)))
             body.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     return f"<table><tr>{head}</tr>{''.join(body)}</table>"
 
@@ -574,7 +609,8 @@ def _per_image_html(rows: list[ReportRow]) -> str:
             cells = [html.escape(str(rec.get("name", "")))]
             cells += [html.escape(_fmt(k, rec.get(k, math.nan))) for k, _ in COLUMNS]
             body += "<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
-        summary = html.escape(f"{r.dataset} · {r.method} · iteration {r.iteration}")
+        seed = "" if r.seed is None else f" · seed {r.seed}"
+        summary = html.escape(f"{r.dataset} · {r.method} · iteration {r.iteration}{seed}")
         parts.append(
             f"<details><summary>{summary}</summary><table><tr>{head}</tr>{body}</table></details>"
         )
@@ -599,6 +635,33 @@ _METRIC_HELP = (
 )
 
 
+_DIFF_HELP = (
+    "Each cell: the mean over seeds of (SharpSplat − 3DGS) for runs with the same seed, ± its "
+    "standard deviation, and in brackets on how many seeds SharpSplat was better (for LPIPS "
+    "and GMSD lower is better, so better means a negative difference). A sign that changes "
+    "across seeds is not settled by these runs. differences.csv adds the range and a paired "
+    "t-test p-value."
+)
+
+
+def _seed_list(seeds: list[int]) -> str:
+    return ", ".join(str(s) for s in seeds)
+
+
+def _seed_rows(rows: list[ReportRow], seed: int) -> list[ReportRow]:
+    return [r for r in rows if r.seed == seed]
+
+
+def _html_difference_table(diffs: list[across_seeds.SeedDifference]) -> str:
+    md = across_seeds.difference_table(diffs, COLUMNS).splitlines()
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in md if line]
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in cells[0])
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in cells[2:]
+    )
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
 def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     """Writes the whole report into ``out_dir``; returns the path of ``report.html``."""
     out = Path(out_dir)
@@ -607,6 +670,15 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     said = verdicts(report.rows)
     records = results_records(report.rows)
     write_csv(out / "results.csv", records)
+    seeds = across_seeds.seeds_of(report.rows)
+    multi = len(seeds) > 1
+    diffs = across_seeds.seed_differences(report.rows, [k for k, _ in COLUMNS]) if multi else []
+    diff_table = across_seeds.difference_table(diffs, COLUMNS) if multi else ""
+    if multi:
+        write_csv(
+            out / "differences.csv",
+            [{k: v for k, v in d.record().items() if k not in ("seeds", "diffs")} for d in diffs],
+        )
     payload = {
         "title": report.title,
         "results": records,
@@ -615,6 +687,7 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
                 "dataset": r.dataset,
                 "method": r.method,
                 "iteration": r.iteration,
+                "seed": r.seed,
                 "images": r.per_image,
             }
             for r in _sorted_rows(report.rows)
@@ -623,16 +696,29 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
         "settings": report.settings,
         "notes": report.notes,
     }
+    if multi:
+        payload["seeds"] = seeds
+        payload["differences"] = [d.record() for d in diffs]
     atomic_write_text(out / "results.json", json.dumps(_json_safe(payload), indent=2) + "\n")
 
     curves = plot_curves(report.curves, out / "curves.png") if report.curves else None
     sweep = plot_sweep(report.rows, out / "sweep.png")
     figures = make_figures(report, out)
 
-    md = [f"# {report.title}", "", table, "## Verdict", ""]
+    md = [f"# {report.title}", ""]
+    if multi:
+        md += [f"Means ± standard deviations over {len(seeds)} seeds ({_seed_list(seeds)}).", ""]
+    md += [table]
+    if multi:
+        md += ["## SharpSplat − 3DGS, paired by seed", "", _DIFF_HELP, "", diff_table]
+    md += ["## Verdict", ""]
     md += [f"- {s}" for s in said] or ["- (no SharpSplat rows to compare)"]
     md += [f"- {n}" for n in report.notes]
     md += ["", "## Metrics", "", _METRIC_HELP, ""]
+    if multi:
+        md += ["## Every run", ""]
+        for seed in seeds:
+            md += [f"### seed {seed}", "", markdown_table(_seed_rows(report.rows, seed))]
     if curves:
         md += ["## Training curves", "", "![curves](curves.png)", ""]
     if sweep:
@@ -655,10 +741,18 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
         "<!doctype html><html><head><meta charset='utf-8'>",
         f"<title>{html.escape(report.title)}</title><style>{_CSS}</style></head><body>",
         f"<h1>{html.escape(report.title)}</h1>",
-        _html_table(report.rows),
-        f"<p><small>{html.escape(_METRIC_HELP)}</small></p>",
-        "<h2>Verdict</h2><ul>",
     ]
+    if multi:
+        means = f"Means ± standard deviations over {len(seeds)} seeds ({_seed_list(seeds)})."
+        h.append(f"<p>{html.escape(means)}</p>")
+    h += [_html_table(report.rows), f"<p><small>{html.escape(_METRIC_HELP)}</small></p>"]
+    if multi:
+        h += [
+            "<h2>SharpSplat − 3DGS, paired by seed</h2>",
+            f"<p>{html.escape(_DIFF_HELP)}</p>",
+            _html_difference_table(diffs),
+        ]
+    h.append("<h2>Verdict</h2><ul>")
     h += [f"<li>{html.escape(s)}</li>" for s in said] or ["<li>(no SharpSplat rows)</li>"]
     h += [f"<li>{html.escape(n)}</li>" for n in report.notes]
     h.append("</ul>")
@@ -670,6 +764,10 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
         h.append("<h2>Renders: ground truth | methods, zoomed where edges are strongest</h2>")
         for p in figures:
             h += [f"<h3>{html.escape(p.stem)}</h3>", _img_tag(p, p.stem)]
+    if multi:
+        h.append("<h2>Every run</h2>")
+        for seed in seeds:
+            h += [f"<h3>seed {seed}</h3>", _html_table(_seed_rows(report.rows, seed))]
     per_image = _per_image_html(report.rows)
     if per_image:
         h += ["<h2>Per image</h2>", per_image]

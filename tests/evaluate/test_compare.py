@@ -16,7 +16,7 @@ def test_runs_differ_only_in_lambda_and_edges(tmp_path):
         iterations=300,
         eval_at=(100, 9999),
         edge_weights=(0.1, 0.01),
-        seed=7,
+        seeds=(7, 8),
         overrides={"densify.max_gaussians": 1234, "sh_degree": 1},
     )
     base = C.train_config(tmp_path / "d", tmp_path / "a", 0.0, tmp_path / "edges", cc)
@@ -25,6 +25,7 @@ def test_runs_differ_only_in_lambda_and_edges(tmp_path):
     assert sharp.edges == str(tmp_path / "edges") and sharp.loss.lambda_edge == 0.01
     assert base.eval_at == (100, 300)  # out-of-range steps dropped, the last one added
     assert base.seed == sharp.seed == 7 and base.densify.max_gaussians == 1234
+    assert C.train_config(tmp_path, tmp_path / "c", 0.0, None, cc, seed=8).seed == 8
     a, b = base.to_dict(), sharp.to_dict()
     diff = {k for k in a if a[k] != b[k]}
     assert diff == {"out", "edges", "loss"}
@@ -40,6 +41,7 @@ def test_runs_differ_only_in_lambda_and_edges(tmp_path):
 def test_labels_and_names():
     assert C.method_label(0) == "3DGS" and C.method_label(0.01) == "SharpSplat λ=0.01"
     assert C.run_name(0.0) == "3dgs" and C.run_name(0.001) == "sharpsplat_l0.001"
+    assert C.run_name(0.01, seed=2) == "sharpsplat_l0.01_seed2"
     assert C._label(Path("/x/strecha/entry-P10")) == "entry-P10"
 
 
@@ -65,7 +67,7 @@ def test_ensure_run_reuses_finished_and_refuses_other_settings(tmp_path, monkeyp
     C.ensure_run(C.train_config(tmp_path / "d", tmp_path / "run", 0.0, None, cc), scene=None)
     assert len(calls) == 1  # the second call found the run finished
     other = C.train_config(
-        tmp_path / "d", tmp_path / "run", 0.0, None, dataclasses.replace(cc, seed=3)
+        tmp_path / "d", tmp_path / "run", 0.0, None, dataclasses.replace(cc, seeds=(3,))
     )
     with pytest.raises(ValueError, match="other settings"):
         C.ensure_run(other, scene=None)
@@ -82,6 +84,10 @@ def test_option_parsing():
         "densify.max_gaussians": 5,
         "backend": "cpu",
     }
+    assert cli_compare.parse_seeds("0") == (0,)
+    assert cli_compare.parse_seeds("3,1,3") == (3, 1)
+    with pytest.raises(ValueError, match="non-negative"):
+        cli_compare.parse_seeds("1,-2")
     with pytest.raises(ValueError, match="KEY=VALUE"):
         cli_compare.parse_overrides(["oops"])
 

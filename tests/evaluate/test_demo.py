@@ -72,3 +72,24 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     assert "cameras do not match" in err
     with pytest.raises(SystemExit):
         cli.main(["eval", str(run), "--backend", "nope"])
+
+
+def test_demo_quick_with_seeds(tmp_path, capsys):
+    out = tmp_path / "demo"
+    argv = ["demo", "--quick", "--out", str(out), "--seeds", "0,1", "--iterations", "20"]
+    assert cli.main([*argv, "--no-lpips"]) == 0
+    printed = capsys.readouterr().out
+    assert "| Dataset | Method | Iter | Seeds | PSNR↑" in printed
+    runs = out / "town" / "runs"
+    names = sorted(p.name for p in runs.iterdir())
+    assert names == ["3dgs_seed0", "3dgs_seed1", "sharpsplat_l0.01_seed0", "sharpsplat_l0.01_seed1"]
+    seeds = {n: json.loads((runs / n / "config.json").read_text())["seed"] for n in names}
+    assert seeds == {n: int(n[-1]) for n in names}
+    data = json.loads((out / "report" / "results.json").read_text())
+    assert data["seeds"] == [0, 1]
+    psnr = next(d for d in data["differences"] if d["metric"] == "psnr" and d["iteration"] == 20)
+    by = {(r["method"], r["seed"]): r["psnr"] for r in data["results"] if r["iteration"] == 20}
+    want = [by[("SharpSplat λ=0.01", s)] - by[("3DGS", s)] for s in (0, 1)]
+    assert psnr["diffs"] == pytest.approx(want) and psnr["n_seeds"] == 2
+    assert (out / "report" / "differences.csv").is_file()
+    assert all("over 2 seeds" in v for v in data["verdicts"])

@@ -1,0 +1,243 @@
+"""Several training seeds per method: means ± spread, and SharpSplat − 3DGS paired by seed.
+
+One run of 3DGS is chaotic enough that a rounding-level change moves its held-out PSNR by a dB
+(docs/evaluation.md), so a single pair of runs cannot settle whether the edge term helps. With
+each method trained once per seed (same seed = same initial model and view order for both),
+the questions become: how large is the mean difference, and does its sign hold on every seed?
+
+Everything here works on :class:`~sharpsplat.evaluate.report.ReportRow` lists whose ``seed``
+is set; rows without a seed count as one seed.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
+
+if TYPE_CHECKING:  # report.py imports this module; the type is only for annotations
+    from sharpsplat.evaluate.report import ReportRow
+
+
+def seeds_of(rows: Sequence[ReportRow]) -> list[int]:
+    """The distinct training seeds among ``rows`` (rows without one are left out), sorted."""
+    return sorted({r.seed for r in rows if r.seed is not None})
+
+
+def is_multi_seed(rows: Sequence[ReportRow]) -> bool:
+    return len(seeds_of(rows)) > 1
+
+
+def _finite(vals: list[float]) -> list[float]:
+    return [v for v in vals if v is not None and not math.isnan(v)]
+
+
+def aggregate_seeds(rows: Sequence[ReportRow]) -> list[ReportRow]:
+    """One row per (dataset, method, λ, iteration) with each metric's mean over its seeds.
+
+    The returned rows carry ``spread`` (sample standard deviation over seeds, nan with one
+    seed) and ``n_seeds``; ``renders`` is the lowest seed's (for the figures), ``seed`` None.
+    Undefined values (nan) are skipped per metric. Input order does not matter.
+    """
+    groups: dict[tuple[str, str, float, int], list[ReportRow]] = {}
+    for r in rows:
+        groups.setdefault((r.dataset, r.method, r.lambda_edge, r.iteration), []).append(r)
+    out = []
+    for group in groups.values():
+        group = sorted(group, key=lambda r: -1 if r.seed is None else r.seed)
+        mean: dict[str, float] = {}
+        spread: dict[str, float] = {}
+        for k in HIGHER_IS_BETTER:
+            vals = _finite([r.metrics.get(k, math.nan) for r in group])
+            mean[k] = statistics.fmean(vals) if vals else math.nan
+            spread[k] = statistics.stdev(vals) if len(vals) > 1 else math.nan
+        out.append(
+            replace(
+                group[0], metrics=mean, spread=spread, n_seeds=len(group), seed=None, per_image=[]
+            )
+        )
+    return out
+
+
+@dataclass
+class SeedDifference:
+    """SharpSplat − baseline on one metric, paired by seed, at one (dataset, iteration).
+
+    Attributes:
+        diffs: per seed, method − baseline in metric units (sorted by seed).
+        seeds: the seeds, in the order of ``diffs``.
+        better, worse: seeds where the method is better / worse beyond the tie tolerance
+            (direction-aware: for LPIPS and GMSD lower is better).
+        p_value: two-sided paired t-test (scipy ``ttest_rel``) over the seeds; nan with
+            fewer than 2 seeds or no spread. With 3 seeds it detects only large effects.
+    """
+
+    dataset: str
+    method: str
+    lambda_edge: float
+    iteration: int
+    metric: str
+    seeds: list[int]
+    diffs: list[float]
+    better: int
+    worse: int
+    p_value: float
+
+    @property
+    def n(self) -> int:
+        return len(self.diffs)
+
+    @property
+    def mean(self) -> float:
+        return statistics.fmean(self.diffs) if self.diffs else math.nan
+
+    @property
+    def std(self) -> float:
+        return statistics.stdev(self.diffs) if len(self.diffs) > 1 else math.nan
+
+    def record(self) -> dict[str, Any]:
+        return {
+            "dataset": self.dataset,
+            "method": self.method,
+            "lambda_edge": self.lambda_edge,
+            "iteration": self.iteration,
+            "metric": self.metric,
+            "n_seeds": self.n,
+            "mean_diff": self.mean,
+            "std_diff": self.std,
+            "min_diff": min(self.diffs) if self.diffs else math.nan,
+            "max_diff": max(self.diffs) if self.diffs else math.nan,
+            "better_seeds": self.better,
+            "worse_seeds": self.worse,
+            "p_value": self.p_value,
+            "seeds": self.seeds,
+            "diffs": self.diffs,
+        }
+
+
+def _paired_p(a: list[float], b: list[float]) -> float:
+    if len(a) < 2:
+        return math.nan
+    d = [x - y for x, y in zip(a, b, strict=True)]
+    if statistics.pstdev(d) == 0:
+        return math.nan
+    from scipy.stats import ttest_rel
+
+    return float(ttest_rel(a, b).pvalue)
+
+
+def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[SeedDifference]:
+    """Every non-baseline method against the baseline of the same dataset, iteration and seed.
+
+    Seeds without a baseline row (or with the metric undefined on either side) are skipped.
+    Sorted by dataset, iteration, λ, then the order of ``metrics``.
+    """
+    from sharpsplat.evaluate.report import _better
+
+    base = {(r.dataset, r.iteration, r.seed): r for r in rows if r.is_baseline}
+    groups: dict[tuple[str, int, float, str], list[ReportRow]] = {}
+    for r in rows:
+        if not r.is_baseline:
+            groups.setdefault((r.dataset, r.iteration, r.lambda_edge, r.method), []).append(r)
+    out = []
+    for (dataset, it, lam, method), group in sorted(groups.items()):
+        group = sorted(group, key=lambda r: -1 if r.seed is None else r.seed)
+        for k in metrics:
+            seeds, a, b = [], [], []
+            for r in group:
+                br = base.get((dataset, it, r.seed))
+                if br is None:
+                    continue
+                va, vb = r.metrics.get(k, math.nan), br.metrics.get(k, math.nan)
+                if math.isnan(va) or math.isnan(vb) or math.isinf(va) or math.isinf(vb):
+                    continue
+                seeds.append(-1 if r.seed is None else r.seed)
+                a.append(va)
+                b.append(vb)
+            if not seeds:
+                continue
+            out.append(
+                SeedDifference(
+                    dataset=dataset,
+                    method=method,
+                    lambda_edge=lam,
+                    iteration=it,
+                    metric=k,
+                    seeds=seeds,
+                    diffs=[x - y for x, y in zip(a, b, strict=True)],
+                    better=sum(_better(k, x, y) for x, y in zip(a, b, strict=True)),
+                    worse=sum(_better(k, y, x) for x, y in zip(a, b, strict=True)),
+                    p_value=_paired_p(a, b),
+                )
+            )
+    return out
+
+
+def _signed(key: str, v: float) -> str:
+    from sharpsplat.evaluate.report import _DECIMALS
+
+    if math.isnan(v):
+        return "–"
+    return f"{v:+.{_DECIMALS.get(key, 4)}f}".replace("-", "−")
+
+
+def difference_cell(d: SeedDifference) -> str:
+    """ "−0.44 ± 0.17 (0/3)": mean difference ± its std over seeds (better on k of n seeds)."""
+    s = _signed(d.metric, d.mean)
+    if d.n > 1:
+        s += f" ± {_signed(d.metric, d.std).lstrip('+')}"
+    return f"{s} ({d.better}/{d.n})"
+
+
+def difference_table(diffs: Sequence[SeedDifference], columns: Sequence[tuple[str, str]]) -> str:
+    """Markdown: one line per (dataset, method, iteration), one cell per metric column."""
+    header = ["Dataset", "Method − 3DGS", "Iter", "Seeds"] + [h for _, h in columns]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for (dataset, method, it), cells in _by_row(diffs).items():
+        n = max(d.n for d in cells.values())
+        row = [dataset, method, str(it), str(n)]
+        row += [difference_cell(cells[k]) if k in cells else "–" for k, _ in columns]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _by_row(diffs: Sequence[SeedDifference]) -> dict[tuple[str, str, int], dict[str, Any]]:
+    out: dict[tuple[str, str, int], dict[str, SeedDifference]] = {}
+    for d in diffs:
+        out.setdefault((d.dataset, d.method, d.iteration), {})[d.metric] = d
+    return out
+
+
+def seed_verdicts(diffs: Sequence[SeedDifference], columns: Sequence[tuple[str, str]]) -> list[str]:
+    """Plain sentences per (dataset, method, iteration): the sign of each metric across seeds.
+
+    A metric counts as better (or worse) only when it is so on every seed; the rest are
+    called mixed, with the counts.
+    """
+    out = []
+    for (dataset, method, it), cells in _by_row(diffs).items():
+        always_better, always_worse, mixed = [], [], []
+        for k, h in columns:
+            d = cells.get(k)
+            if d is None:
+                continue
+            name = h.rstrip("↑↓")
+            desc = f"{name} {_signed(k, d.mean)}"
+            if d.better == d.n:
+                always_better.append(desc)
+            elif d.worse == d.n:
+                always_worse.append(desc)
+            else:
+                mixed.append(f"{name} ({d.better} better, {d.worse} worse)")
+        n = max(d.n for d in cells.values())
+        s = f"{dataset} @ {it}: {method} vs 3DGS over {n} seeds (mean difference):"
+        s += " better on every seed: " + (", ".join(always_better) or "none")
+        s += "; worse on every seed: " + (", ".join(always_worse) or "none")
+        if mixed:
+            s += "; mixed: " + ", ".join(mixed)
+        out.append(s + ".")
+    return out

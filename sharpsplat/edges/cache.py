@@ -40,7 +40,7 @@ from sharpsplat.edges.io import (
     decode_rgb,
     list_names,
     read_bytes,
-    read_png16,
+    read_png16_raw,
     sha256_bytes,
     write_mask_png,
     write_png16,
@@ -489,17 +489,25 @@ class EdgeCache:
         """Edge map of `name`: torch float32 [H, W] in [0, 1] (CPU)."""
         import torch
 
+        raw, scale = self.load_raw(name)
+        return raw.to(torch.float32) / scale
+
+    def load_raw(self, name: str) -> tuple[Any, float]:
+        """Edge map of `name` as stored: (torch uint16 [H, W] (uint8 for a hand-made 8-bit
+        file), full scale); `load` = raw / scale. A quarter / half of float32's memory."""
+        import torch
+
         e = self._entry(name)
         path = self.root / "entries" / e["files"]["edges"]
         try:
-            arr = read_png16(path)
+            arr, scale = read_png16_raw(path)
         except (OSError, ValueError) as exc:
             raise ValueError(f"cannot read cached edge map {path}: {exc}") from None
         if arr.shape != (e["height"], e["width"]):
             raise ValueError(
                 f"cached edge map {path} has size {arr.shape[::-1]}, expected {self.size(name)}"
             )
-        return torch.from_numpy(arr)
+        return torch.from_numpy(np.array(arr, copy=True)), scale  # writable, for torch
 
     def load_mask(self, name: str) -> Any:
         """Building mask of `name` (before dilation): torch bool [H, W] (CPU)."""

@@ -147,16 +147,25 @@ def write_png16(dst: Path, values: np.ndarray) -> None:
     atomic_write_bytes(dst, encode_png16(q))
 
 
-def read_png16(path: Path) -> np.ndarray:
-    """Inverse of `write_png16`: [H, W] float32 in [0, 1]."""
+def read_png16_raw(path: Path) -> tuple[np.ndarray, float]:
+    """The stored integers of a `write_png16` file and their full scale: ([H, W] uint16,
+    65535.0), or (uint8, 255.0) for an 8-bit file (hand-made). Value = integer / scale."""
     from PIL import Image
 
     with Image.open(path) as im:
         im.load()
         arr = np.asarray(im)
-    if arr.dtype == np.uint8:  # an 8-bit file (hand-made): scale accordingly
-        return arr.astype(np.float32) / 255.0
-    return arr.astype(np.float32) / 65535.0
+    if arr.dtype == np.uint8:
+        return arr, 255.0
+    if arr.dtype != np.uint16:  # Pillow gives 16-bit grayscale as uint16 (mode I;16)
+        arr = arr.astype(np.uint16)
+    return arr, 65535.0
+
+
+def read_png16(path: Path) -> np.ndarray:
+    """Inverse of `write_png16`: [H, W] float32 in [0, 1]."""
+    arr, scale = read_png16_raw(path)
+    return arr.astype(np.float32) / scale
 
 
 def write_mask_png(dst: Path, mask: np.ndarray) -> None:

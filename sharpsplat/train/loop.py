@@ -35,6 +35,7 @@ from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.losses import dssim_loss, edge_loss, l1_loss, psnr
 from sharpsplat.train.render import render_view
 from sharpsplat.train.schedules import active_sh_degree, exponential_lr
+from sharpsplat.train.view_data import CompactViews
 
 PHASES = ("render", "loss", "backward", "optimizer", "densify")
 
@@ -80,6 +81,11 @@ def _pick_device(cfg: TrainConfig) -> torch.device:
 
 def _load_rgb(path: Path, width: int, height: int) -> torch.Tensor:
     """[1, 3, H, W] float32 in [0, 1]; the size must be the view's working resolution."""
+    return _load_rgb_u8(path, width, height).to(torch.float32) / 255.0
+
+
+def _load_rgb_u8(path: Path, width: int, height: int) -> torch.Tensor:
+    """[1, 3, H, W] uint8 as stored (value = integer / 255); size checked as `_load_rgb`."""
     from PIL import Image
 
     path = Path(path)
@@ -90,12 +96,12 @@ def _load_rgb(path: Path, width: int, height: int) -> torch.Tensor:
             raise ValueError(
                 f"{path}: image is {im.size[0]}x{im.size[1]} but its camera says {width}x{height}"
             )
-        arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+        arr = np.array(im.convert("RGB"), dtype=np.uint8)  # a writable copy for torch
     return torch.from_numpy(arr).permute(2, 0, 1).unsqueeze(0).contiguous()
 
 
 def _load_mask(path: Path, width: int, height: int) -> torch.Tensor:
-    """[1, 1, H, W] float32 in {0, 1} (nonzero = pixel used by the loss)."""
+    """[1, 1, H, W] bool (nonzero pixel in the file = pixel used by the loss)."""
     from PIL import Image
 
     path = Path(path)
@@ -105,7 +111,7 @@ def _load_mask(path: Path, width: int, height: int) -> torch.Tensor:
         if im.size != (width, height):
             raise ValueError(f"{path}: mask is {im.size[0]}x{im.size[1]}, want {width}x{height}")
         arr = np.asarray(im.convert("L")) > 0
-    return torch.from_numpy(arr.astype(np.float32))[None, None]
+    return torch.from_numpy(arr)[None, None]
 
 
 class Trainer:
@@ -140,18 +146,24 @@ class Trainer:
         self.scene = scene
         self.views = list(scene.train)
 
-        # Images and masks loaded once: no disk I/O inside the loop.
-        self.images = [
-            _load_rgb(v.image_path, v.width, v.height).to(self.device) for v in self.views
-        ]
-        self.loss_masks = [
-            _load_mask(v.loss_mask_path, v.width, v.height).to(self.device)
-            if v.loss_mask_path
-            else None
-            for v in self.views
-        ]
+        # Images and masks loaded once: no disk I/O inside the loop. Held as stored (uint8,
+        # bool), converted to float32 per step (view_data.py: a quarter of the memory).
+        n = len(self.views)
+        self.images = CompactViews(
+            [_load_rgb_u8(v.image_path, v.width, v.height).to(self.device) for v in self.views],
+            [255.0] * n,
+        )
+        self.loss_masks = CompactViews(
+            [
+                _load_mask(v.loss_mask_path, v.width, v.height).to(self.device)
+                if v.loss_mask_path
+                else None
+                for v in self.views
+            ],
+            [1.0] * n,
+        )
         self.edge_params = None
-        self.edge_maps: list[torch.Tensor] | None = None
+        self.edge_maps: CompactViews | None = None
         if cfg.loss.lambda_edge > 0:
             self._load_edges()
 
@@ -199,17 +211,18 @@ class Trainer:
         cache = EdgeCache.open(cfg.edges)
         cache.check(self.views)  # clear error on missing images / wrong resolution
         self.edge_params = getattr(cache, "params", None)
-        maps = []
+        maps, scales = [], []
         for v in self.views:
-            e = cache.load(v.name)
+            e, scale = cache.load_raw(v.name)  # uint16, half of float32's memory
             if tuple(e.shape) != (v.height, v.width):
                 raise ValueError(
                     f"edge cache {cfg.edges}: map of {v.name} is {tuple(e.shape)} (H, W) but "
                     f"the training image is ({v.height}, {v.width}); rebuild the cache at "
                     "this --downscale"
                 )
-            maps.append(e.to(torch.float32)[None, None].to(self.device))
-        self.edge_maps = maps
+            maps.append(e[None, None].to(self.device))
+            scales.append(scale)
+        self.edge_maps = CompactViews(maps, scales)
 
     def _restore(self, path: Path) -> None:
         state = ckpt.load_checkpoint(path)
@@ -266,8 +279,8 @@ class Trainer:
         t = time.perf_counter()
         idx = self.next_view()
         view = self.views[idx]
-        gt = self.images[idx]
-        mask = self.loss_masks[idx]
+        gt = self.images.get(idx)
+        mask = self.loss_masks.get(idx)
         if cfg.random_background:
             bg = torch.rand(3, generator=self.generator).to(self.device)
         else:
@@ -298,7 +311,7 @@ class Trainer:
         loss = (1.0 - lam) * l1 + lam * dssim
         le = None
         if self.edge_maps is not None and step >= cfg.loss.edge_start_iter:
-            le = edge_loss(img, self.edge_maps[idx], self.edge_params, mask)
+            le = edge_loss(img, self.edge_maps.get(idx), self.edge_params, mask)
             loss = loss + cfg.loss.lambda_edge * le
         loss_value = float(loss.detach())
         if not math.isfinite(loss_value):

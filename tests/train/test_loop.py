@@ -14,6 +14,7 @@ from sharpsplat.config import TrainConfig, load_config
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.loop import Trainer, TrainingInterrupted, train
+from sharpsplat.train.view_data import CompactViews
 
 from .conftest import make_scene, write_colmap_text
 
@@ -170,8 +171,8 @@ def test_divergence_stops_with_the_last_good_checkpoint(tiny_scene, tmp_path):
         tr.run()
     assert ckpt.latest_checkpoint(tmp_path / "run").name == "step_000005.pt"
     tr = Trainer(cfg, tiny_scene)  # the kept checkpoint is intact
-    tr.images[0] = tr.images[0] * float("nan")
-    tr.images = [tr.images[0]] * len(tr.images)
+    nan = torch.full_like(tr.images.get(0), float("nan"))
+    tr.images = CompactViews([nan] * len(tr.images), [1.0] * len(tr.images))
     with pytest.raises(RuntimeError, match="diverged at step 6.*the loss is nan"):
         tr.run()
 

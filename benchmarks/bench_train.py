@@ -9,6 +9,12 @@ then the SharpSplat / baseline ratios.
     .venv/bin/python benchmarks/bench_train.py                 # 3000 steps, 320x240 town
     .venv/bin/python benchmarks/bench_train.py --steps 300     # quick look
     .venv/bin/python benchmarks/bench_train.py --backend cuda  # the same runs through gsplat
+    ... --backend cuda --compare-with benchmarks/results/train_cpu_town320.json   # vs the CPU
+
+``--compare-with`` sets the results beside earlier ones (e.g. the CPU's, saved with --json) and
+exits 1 unless they are close: training PSNR within 1 dB, test PSNR within 1.5 dB and the final
+Gaussian count within a factor 1.33 (single runs of the same code swing by up to ~1.7 dB on
+the town's test views, docs/evaluation.md; a different rasterizer follows another trajectory).
 
 The town is generated once into build/bench/ (or pass --data).
 """
@@ -220,6 +226,7 @@ def main() -> int:
         "(the edge term's own time cost, robust to load drift on a shared machine)",
     )
     ap.add_argument("--json", help="also write the results to this file")
+    ap.add_argument("--compare-with", metavar="JSON", help="earlier results (--json) to compare")
     ap.add_argument("--report-every", type=int, default=250, help="progress line interval")
     args = ap.parse_args()
 
@@ -274,7 +281,44 @@ def main() -> int:
         print(f"{r['mode']} training PSNR curve (every {args.steps // 10} steps): {curve}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    if args.compare_with:
+        return compare_results(results, json.loads(Path(args.compare_with).read_text()))
     return 0
+
+
+# Tolerances of --compare-with (see the module docstring).
+TRAIN_PSNR_TOL, TEST_PSNR_TOL, GAUSSIAN_RATIO_TOL = 1.0, 1.5, 1.33
+
+
+def compare_results(now: list[dict], before: list[dict]) -> int:
+    """Prints these results beside earlier ones, mode by mode; 1 unless all are close."""
+    old = {r["mode"]: r for r in before}
+    ok = True
+    print(f"\ncompared with earlier results ({', '.join(sorted(old))}):")
+    for r in now:
+        b = old.get(r["mode"])
+        if b is None:
+            print(f"  {r['mode']}: no earlier result")
+            ok = False
+            continue
+        d_train = r["train_psnr_final"] - b["train_psnr_final"]
+        d_test = (r["test_psnr"] or float("nan")) - (b["test_psnr"] or float("nan"))
+        ratio = r["num_gaussians"] / max(1, b["num_gaussians"])
+        close = (
+            abs(d_train) <= TRAIN_PSNR_TOL
+            and abs(d_test) <= TEST_PSNR_TOL
+            and 1 / GAUSSIAN_RATIO_TOL <= ratio <= GAUSSIAN_RATIO_TOL
+        )
+        ok &= close
+        print(
+            f"  {'close' if close else 'FAR  '} {r['mode']:<11} ({r['device']} vs {b['device']}): "
+            f"train PSNR {r['train_psnr_final']:.2f} vs {b['train_psnr_final']:.2f} "
+            f"({d_train:+.2f} dB), test PSNR {r['test_psnr']:.2f} vs {b['test_psnr']:.2f} "
+            f"({d_test:+.2f} dB), Gaussians {r['num_gaussians']} vs {b['num_gaussians']} "
+            f"(x{ratio:.2f}), it/s {r['it_per_s']:.1f} vs {b['it_per_s']:.1f}"
+        )
+    print("results close" if ok else "results NOT close")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

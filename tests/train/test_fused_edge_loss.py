@@ -32,7 +32,11 @@ def _grads(loss_fn, hwc, target, params, mask):
     return loss.detach(), g
 
 
-@pytest.mark.parametrize("shape", [(1, 1, 1), (1, 2, 3), (1, 5, 1), (1, 17, 23), (2, 48, 64)])
+# (1, 130, 150) and (2, 96, 200): above the kernel's threshold for sharing rows among threads.
+SHAPES = [(1, 1, 1), (1, 2, 3), (1, 5, 1), (1, 17, 23), (2, 48, 64), (1, 130, 150), (2, 96, 200)]
+
+
+@pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("with_mask", [False, True])
 def test_fused_matches_tensor_version(shape, with_mask) -> None:
     b, h, w = shape
@@ -44,6 +48,22 @@ def test_fused_matches_tensor_version(shape, with_mask) -> None:
     torch.testing.assert_close(l_fused, l_ref, rtol=1e-5, atol=1e-7)
     scale = g_ref.abs().max().clamp_min(1e-12)
     assert ((g_fused - g_ref).abs().max() / scale) < 1e-4
+
+
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_thread_count_does_not_change_a_bit(with_mask) -> None:
+    hwc, _, target = _case(2, 130, 150, seed=5)
+    mask = (torch.rand(2, 1, 130, 150) > 0.3).float() if with_mask else None
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)  # also OpenMP's thread count for the kernel
+            results.append(_grads(_fused, hwc, target, EdgeParams(), mask))
+    finally:
+        torch.set_num_threads(threads)
+    for loss, grad in results[1:]:
+        assert torch.equal(loss, results[0][0]) and torch.equal(grad, results[0][1])
 
 
 def test_flat_image_uses_the_floor_and_the_gradient_stays_finite() -> None:

@@ -5,6 +5,8 @@
 // sqrt(gx^2 + gy^2 + 1e-12) - 1e-6, gradient through the maximum as torch.amax gives it).
 // Why: on the CPU the same loss as ~40 tensor ops cost ~7 ms per 320x240 training step, most of
 // it per-op overhead rather than arithmetic. tests/train checks it against the tensor version.
+// Rows are shared among OpenMP threads; sums are taken per row and then added in row order, so
+// the result does not depend on the thread count.
 #include <torch/extension.h>
 
 #include <algorithm>
@@ -12,6 +14,9 @@
 #include <vector>
 
 namespace {
+
+// Below this many pixels per image the threads' start-up costs more than they save.
+constexpr int64_t kParallelPixels = 16384;
 
 constexpr float kEps = 1e-12f;
 constexpr float kW[3] = {0.299f, 0.587f, 0.114f};  // BT.601, as kornia.color.rgb_to_grayscale
@@ -58,29 +63,47 @@ std::vector<torch::Tensor> edge_loss_forward(torch::Tensor render, torch::Tensor
   const float* t = target.data_ptr<float>();
   const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
   const float root_eps = std::sqrt(kEps);
+  const bool par = HW >= kParallelPixels;
+  std::vector<float> row_max((size_t)H);
+  std::vector<double> row_total((size_t)H), row_w((size_t)H);
   double total = 0.0, wsum = 0.0;
   for (int b = 0; b < B; ++b) {
     float* g = gray.data_ptr<float>() + b * HW;
     const float* rb = r + b * 3 * HW;
+#pragma omp parallel for schedule(static) if (par)
     for (int64_t i = 0; i < HW; ++i) g[i] = kW[0] * rb[i] + kW[1] * rb[HW + i] + kW[2] * rb[2 * HW + i];
-    float m_max = 0.f;
-    for (int y = 0; y < H; ++y)
+#pragma omp parallel for schedule(static) if (par)
+    for (int y = 0; y < H; ++y) {
+      float mm = 0.f;
       for (int x = 0; x < W; ++x) {
         float gx, gy;
         sobel_at(g, H, W, y, x, gx, gy);
         const float m = std::sqrt(gx * gx + gy * gy + kEps) - root_eps;
         mag[(size_t)y * W + x] = m;
-        m_max = std::max(m_max, m);
+        mm = std::max(mm, m);
       }
+      row_max[y] = mm;
+    }
+    const float m_max = *std::max_element(row_max.begin(), row_max.end());
     const float s = std::max(m_max, (float)min_scale);
     peak.data_ptr<float>()[b] = m_max;
     scale.data_ptr<float>()[b] = s;
     const float* tb = t + b * HW;
     const float* wb = w ? w + b * HW : nullptr;
-    for (int64_t i = 0; i < HW; ++i) {
-      const float d = std::fabs(mag[i] / s - tb[i]);
-      total += wb ? (double)wb[i] * d : d;
-      wsum += wb ? wb[i] : 1.0;
+#pragma omp parallel for schedule(static) if (par)
+    for (int y = 0; y < H; ++y) {
+      double tot = 0.0, ws = 0.0;
+      for (int64_t i = (int64_t)y * W; i < (int64_t)(y + 1) * W; ++i) {
+        const float d = std::fabs(mag[i] / s - tb[i]);
+        tot += wb ? (double)wb[i] * d : d;
+        ws += wb ? wb[i] : 1.0;
+      }
+      row_total[y] = tot;
+      row_w[y] = ws;
+    }
+    for (int y = 0; y < H; ++y) {  // in row order: independent of the thread count
+      total += row_total[y];
+      wsum += row_w[y];
     }
   }
   const double denom = w ? std::max(wsum, 1.0) : (double)B * HW;
@@ -104,6 +127,9 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
     wsum = (double)B * HW;
   }
   const float root_eps = std::sqrt(kEps);
+  const bool par = HW >= kParallelPixels;
+  std::vector<double> row_dscale((size_t)H);
+  std::vector<int64_t> row_ties((size_t)H);
   auto out = torch::empty({B, 3, H, W}, torch::TensorOptions().dtype(torch::kFloat32));
   // U, V: d loss / d gx, d gy, zero-padded by 2 so the adjoint stencil below needs no bounds
   // checks; P: d loss / d (gray padded by 1, replicate), folded back onto gray afterwards.
@@ -116,9 +142,10 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
     const float* wb = w ? w + b * HW : nullptr;
     const float s = scale.data_ptr<float>()[b], mx = peak.data_ptr<float>()[b];
     // d loss / d magnitude: the direct term, and (through scale = max) the maximum's term.
-    double dscale = 0.0;
-    int64_t ties = 0;
-    for (int y = 0; y < H; ++y)
+#pragma omp parallel for schedule(static) if (par)
+    for (int y = 0; y < H; ++y) {
+      double ds = 0.0;
+      int64_t tie = 0;
       for (int x = 0; x < W; ++x) {
         const size_t i = (size_t)y * W + x;
         float gx, gy;
@@ -130,14 +157,24 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
         const float d = m[i] / s - tb[i];
         const float sign = (d > 0.f) - (d < 0.f);
         const float a = (float)(G * (wb ? wb[i] : 1.f) * sign / wsum);
-        dscale -= (double)a * m[i] / ((double)s * s);
+        ds -= (double)a * m[i] / ((double)s * s);
         rs[i] = a / s / root;  // direct d loss / d magnitude, over the root
-        ties += (m[i] == mx);
+        tie += (m[i] == mx);
       }
+      row_dscale[y] = ds;
+      row_ties[y] = tie;
+    }
+    double dscale = 0.0;
+    int64_t ties = 0;
+    for (int y = 0; y < H; ++y) {  // in row order: independent of the thread count
+      dscale += row_dscale[y];
+      ties += row_ties[y];
+    }
     // torch: clamp_min passes the gradient where peak >= min_scale; amax shares it among ties.
     const float dpeak = (mx >= (float)min_scale && ties) ? (float)(dscale / ties) : 0.f;
     std::fill(U.begin(), U.end(), 0.f);
     std::fill(V.begin(), V.end(), 0.f);
+#pragma omp parallel for schedule(static) if (par)
     for (int y = 0; y < H; ++y)
       for (int x = 0; x < W; ++x) {
         const size_t i = (size_t)y * W + x;
@@ -150,6 +187,7 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
         V[(size_t)(y + 2) * PW + x + 2] = 0.125f * k * gys[i];
       }
     // Adjoint of gx = sum_dy w (P[y+1+dy][x+2] - P[y+1+dy][x]), gy likewise over rows.
+#pragma omp parallel for schedule(static) if (par)
     for (int Y = 0; Y < H + 2; ++Y) {
       const float* u0 = U.data() + (size_t)(Y + 1) * PW;  // U row Y - 1 (padded +2)
       const float* u1 = U.data() + (size_t)(Y) * PW;      // U row Y - 2
@@ -176,6 +214,7 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
       P[(size_t)Y * QW + W] += P[(size_t)Y * QW + W + 1];
     }
     float* o = out.data_ptr<float>() + b * 3 * HW;
+#pragma omp parallel for schedule(static) if (par)
     for (int y = 0; y < H; ++y)
       for (int x = 0; x < W; ++x) {
         const float gg = P[(size_t)(y + 1) * QW + x + 1];

@@ -28,7 +28,7 @@ def l1_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None 
 
 
 @functools.lru_cache(maxsize=16)
-def _blur_matrix(n: int, window: int, device: str) -> torch.Tensor:
+def _blur_matrix(n: int, window: int, device: str, dtype: torch.dtype) -> torch.Tensor:
     """[n, n] matrix applying the 1D Gaussian (sigma 1.5) with reflect padding, as kornia."""
     g = get_gaussian_kernel1d(window, 1.5)[0].to(torch.float64)
     r = window // 2
@@ -38,7 +38,7 @@ def _blur_matrix(n: int, window: int, device: str) -> torch.Tensor:
     cols = torch.where(cols > n - 1, 2 * (n - 1) - cols, cols).reshape(-1)  # ... and at n-1
     m = torch.zeros(n, n, dtype=torch.float64)
     m.index_put_((rows, cols), g.repeat(n), accumulate=True)
-    return m.to(torch.float32).to(device)
+    return m.to(dtype).to(device)
 
 
 def ssim(pred: torch.Tensor, target: torch.Tensor, window: int = 11) -> torch.Tensor:
@@ -54,8 +54,8 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, window: int = 11) -> torch.Te
         import kornia
 
         return kornia.metrics.ssim(pred, target, window, eps=0.0)
-    gy = _blur_matrix(h, window, str(pred.device))
-    gx = _blur_matrix(w, window, str(pred.device))
+    gy = _blur_matrix(h, window, str(pred.device), pred.dtype)
+    gx = _blur_matrix(w, window, str(pred.device), pred.dtype)
     # Blur the five moment images in one batched product.
     stack = torch.cat([pred, target, pred * pred, target * target, pred * target], dim=1)
     blurred = gy @ stack @ gx.T
@@ -71,7 +71,23 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, window: int = 11) -> torch.Te
 def dssim_loss(
     pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, window: int = 11
 ) -> torch.Tensor:
-    """1 - mean SSIM over (masked) pixels. (Not kornia's ssim_loss, which halves it.)"""
+    """1 - mean SSIM over (masked) pixels. (Not kornia's ssim_loss, which halves it.)
+
+    In CPU training (``pred`` needs a gradient, ``target`` does not) this is computed by the
+    fused C++ kernel of `sharpsplat.train.fused_ssim` where it applies; the same value and
+    gradient as ``dssim_loss_reference``, its definition.
+    """
+    from sharpsplat.train import fused_ssim as fused
+
+    if pred.requires_grad and not target.requires_grad and fused.supported(pred, mask, window):
+        return fused.fused_dssim(pred, target, mask, window)
+    return dssim_loss_reference(pred, target, mask, window)
+
+
+def dssim_loss_reference(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, window: int = 11
+) -> torch.Tensor:
+    """`dssim_loss` as tensor operations (autograd through both inputs); same arguments."""
     return 1.0 - _masked_mean(ssim(pred, target, window), mask)
 
 

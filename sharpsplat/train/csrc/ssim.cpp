@@ -1,0 +1,248 @@
+// D-SSIM = 1 - sum_i w_i S_i / sum_i w_i for the CPU, forward and backward (gradient with respect
+// to the prediction only; the photo is a constant). S is the SSIM map of
+// sharpsplat.train.losses.ssim: a separable Gaussian window g (odd length K = 2R + 1), reflect
+// padding (index -1 -> 1, as torch's "reflect"), C1 = 0.01^2, C2 = 0.03^2, per channel:
+//   mu_x = g*x, mu_y = g*y, e_xx = g*(x x), e_yy = g*(y y), e_xy = g*(x y)
+//   S = (2 mu_x mu_y + C1)(2 (e_xy - mu_x mu_y) + C2) / ((mu_x^2 + mu_y^2 + C1)(e_xx - mu_x^2 + e_yy - mu_y^2 + C2))
+// Why: on the CPU the tensor version (banded matmuls or kornia's convolutions, with autograd)
+// took ~30 ms forward + backward per 320x240 training step, ~500 ms at 960x720. Here each
+// blur is a 1D pass along rows and one along columns. Rows are shared among OpenMP threads;
+// sums are taken per row and added in row order, so results do not depend on the thread count.
+// tests/train/test_fused_ssim.py checks values and gradients against the tensor version.
+#include <torch/extension.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace {
+
+constexpr float kC1 = 0.01f * 0.01f, kC2 = 0.03f * 0.03f;
+constexpr int kMaps = 5;  // mu_x, mu_y, e_xx, e_yy, e_xy
+// Below this many pixels per image the threads' start-up costs more than they save.
+constexpr int64_t kParallelPixels = 16384;
+
+inline int reflect(int i, int n) { return i < 0 ? -i : (i > n - 1 ? 2 * (n - 1) - i : i); }
+
+// One output row y of the column (vertical) blur of `m` maps laid out [m][H][W], reflect padding.
+inline void blur_column_row(const float* src, float* dst, int m, int H, int W, int y,
+                            const float* g, int R) {
+  for (int c = 0; c < m; ++c) {
+    float* o = dst + ((size_t)c * H + y) * W;
+    std::fill(o, o + W, 0.f);
+    for (int k = -R; k <= R; ++k) {
+      const float* s = src + ((size_t)c * H + reflect(y + k, H)) * W;
+      const float gk = g[k + R];
+      for (int x = 0; x < W; ++x) o[x] += gk * s[x];
+    }
+  }
+}
+
+void check(const torch::Tensor& pred, const torch::Tensor& target, const torch::Tensor& weight,
+           const torch::Tensor& kernel) {
+  TORCH_CHECK(pred.dim() == 4 && pred.scalar_type() == torch::kFloat32 && pred.is_contiguous(),
+              "pred must be contiguous float32 [B, C, H, W]");
+  TORCH_CHECK(target.sizes() == pred.sizes() && target.scalar_type() == torch::kFloat32 &&
+                  target.is_contiguous(),
+              "target must be contiguous float32 like pred");
+  TORCH_CHECK(weight.numel() == 0 ||
+                  (weight.scalar_type() == torch::kFloat32 && weight.is_contiguous() &&
+                   weight.numel() == pred.size(0) * pred.size(2) * pred.size(3)),
+              "weight must be empty or contiguous float32 [B, 1, H, W]");
+  TORCH_CHECK(kernel.dim() == 1 && kernel.size(0) % 2 == 1 &&
+                  kernel.scalar_type() == torch::kFloat32,
+              "kernel must be an odd-length float32 vector");
+  const int R = (int)kernel.size(0) / 2;
+  TORCH_CHECK(pred.size(2) > R && pred.size(3) > R, "image smaller than the window's radius");
+}
+
+double weight_sum(const float* w, int64_t B, int64_t C, int64_t HW) {
+  if (!w) return (double)(B * C * HW);
+  double s = 0.0;
+  for (int64_t i = 0; i < B * HW; ++i) s += w[i];
+  return std::max(s * (double)C, 1.0);
+}
+
+}  // namespace
+
+// Returns (loss [], maps [B, C, 5, H, W]): the five blurred moments, kept for the backward pass.
+std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor target,
+                                         torch::Tensor weight, torch::Tensor kernel) {
+  check(pred, target, weight, kernel);
+  const int B = (int)pred.size(0), C = (int)pred.size(1), H = (int)pred.size(2),
+            W = (int)pred.size(3);
+  const int64_t HW = (int64_t)H * W;
+  const int R = (int)kernel.size(0) / 2;
+  const float* g = kernel.data_ptr<float>();
+  const bool par = HW >= kParallelPixels;
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto maps = torch::empty({B, C, kMaps, H, W}, f32);
+  // Row-blurred moments of every channel of one image, [C][5][H][W]. Each parallel loop runs
+  // over all C x H rows at once: few barriers, which matters when other work shares the cores.
+  std::vector<float> rows((size_t)C * kMaps * HW);
+  std::vector<double> row_sum((size_t)C * H);
+  const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
+  const int PW = W + 2 * R;
+  double total = 0.0;
+  for (int b = 0; b < B; ++b) {
+    const float* xb = pred.data_ptr<float>() + (size_t)b * C * HW;
+    const float* yb = target.data_ptr<float>() + (size_t)b * C * HW;
+    float* mb = maps.data_ptr<float>() + (size_t)b * C * kMaps * HW;
+    const float* wb = w ? w + (size_t)b * HW : nullptr;
+    // Along rows: the five products of a row, reflect-padded, then the 1D window.
+#pragma omp parallel if (par)
+    {
+      std::vector<float> pad((size_t)kMaps * PW);
+#pragma omp for schedule(static)
+      for (int cy = 0; cy < C * H; ++cy) {
+        const int c = cy / H, y = cy % H;
+        const float* xr = xb + (size_t)c * HW + (size_t)y * W;
+        const float* yr = yb + (size_t)c * HW + (size_t)y * W;
+        for (int i = 0; i < PW; ++i) {
+          const int j = reflect(i - R, W);
+          const float a = xr[j], t = yr[j];
+          pad[i] = a;
+          pad[PW + i] = t;
+          pad[2 * PW + i] = a * a;
+          pad[3 * PW + i] = t * t;
+          pad[4 * PW + i] = a * t;
+        }
+        for (int m = 0; m < kMaps; ++m) {
+          float* o = rows.data() + (((size_t)c * kMaps + m) * H + y) * W;
+          const float* pm = pad.data() + (size_t)m * PW;
+          std::fill(o, o + W, 0.f);
+          for (int k = 0; k <= 2 * R; ++k) {
+            const float gk = g[k];
+            for (int x = 0; x < W; ++x) o[x] += gk * pm[x + k];
+          }
+        }
+      }
+    }
+    // Along columns, then the SSIM of that row (its blurred moments are kept for backward).
+#pragma omp parallel for schedule(static) if (par)
+    for (int cy = 0; cy < C * H; ++cy) {
+      const int c = cy / H, y = cy % H;
+      float* mp = mb + (size_t)c * kMaps * HW;
+      blur_column_row(rows.data() + (size_t)c * kMaps * HW, mp, kMaps, H, W, y, g, R);
+      double s = 0.0;
+      for (int x = 0; x < W; ++x) {
+        const size_t i = (size_t)y * W + x;
+        const float mx = mp[i], my = mp[HW + i];
+        const float sxx = mp[2 * HW + i] - mx * mx, syy = mp[3 * HW + i] - my * my;
+        const float sxy = mp[4 * HW + i] - mx * my;
+        const float num = (2.f * mx * my + kC1) * (2.f * sxy + kC2);
+        const float den = (mx * mx + my * my + kC1) * (sxx + syy + kC2);
+        const float ssim = num / den;
+        s += wb ? (double)wb[i] * ssim : ssim;
+      }
+      row_sum[cy] = s;
+    }
+    for (int cy = 0; cy < C * H; ++cy) total += row_sum[cy];  // in order: thread-count independent
+  }
+  const double mean = total / weight_sum(w, B, C, HW);
+  return {torch::full({}, (float)(1.0 - mean), f32), maps};
+}
+
+// d loss / d pred [B, C, H, W] for the upstream gradient `grad` (0-dim).
+torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tensor target,
+                             torch::Tensor weight, torch::Tensor kernel, torch::Tensor maps) {
+  const int B = (int)pred.size(0), C = (int)pred.size(1), H = (int)pred.size(2),
+            W = (int)pred.size(3);
+  const int64_t HW = (int64_t)H * W;
+  const int R = (int)kernel.size(0) / 2;
+  const float* g = kernel.data_ptr<float>();
+  const bool par = HW >= kParallelPixels;
+  const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
+  const float G = grad.item<float>();
+  const double wsum = weight_sum(w, B, C, HW);
+  auto out = torch::empty_like(pred);
+  // d loss / d (mu_x, e_xx, e_xy) of every channel of one image, [C][3][H][W]; then their
+  // adjoint column blurs. Loops run over all C x H rows at once (few barriers).
+  std::vector<float> d((size_t)C * 3 * HW), cols((size_t)C * 3 * HW);
+  const int PW = W + 2 * R;
+  for (int b = 0; b < B; ++b) {
+    const float* xb = pred.data_ptr<float>() + (size_t)b * C * HW;
+    const float* yb = target.data_ptr<float>() + (size_t)b * C * HW;
+    const float* mb = maps.data_ptr<float>() + (size_t)b * C * kMaps * HW;
+    const float* wb = w ? w + (size_t)b * HW : nullptr;
+    float* ob = out.data_ptr<float>() + (size_t)b * C * HW;
+#pragma omp parallel for schedule(static) if (par)
+    for (int cy = 0; cy < C * H; ++cy) {
+      const int c = cy / H, y = cy % H;
+      const float* mp = mb + (size_t)c * kMaps * HW;
+      float* dc = d.data() + (size_t)c * 3 * HW;
+      for (int x = 0; x < W; ++x) {
+        const size_t i = (size_t)y * W + x;
+        const float mx = mp[i], my = mp[HW + i];
+        const float a1 = 2.f * mx * my + kC1;
+        const float a2 = 2.f * (mp[4 * HW + i] - mx * my) + kC2;
+        const float b1 = mx * mx + my * my + kC1;
+        const float b2 = (mp[2 * HW + i] - mx * mx) + (mp[3 * HW + i] - my * my) + kC2;
+        const float den = b1 * b2;
+        const float s = a1 * a2 / den;
+        const float gs = (float)(-(double)G * (wb ? wb[i] : 1.f) / wsum);  // d loss / d S
+        dc[i] = gs * (2.f * my * (a2 - a1) / den - 2.f * mx * s * (1.f / b1 - 1.f / b2));
+        dc[HW + i] = gs * (-s / b2);
+        dc[2 * HW + i] = gs * (2.f * a1 / den);
+      }
+    }
+    // Adjoint of the column blur: row j gathers the window rows p with reflect(p) == j, i.e.
+    // p = j, and p = -j (1 <= j <= R), p = 2(H-1) - j (H-1-R <= j <= H-2).
+#pragma omp parallel for schedule(static) if (par)
+    for (int cj = 0; cj < C * H; ++cj) {
+      const int c = cj / H, j = cj % H;
+      for (int m = 0; m < 3; ++m) {
+        const float* dm = d.data() + ((size_t)c * 3 + m) * HW;
+        float* o = cols.data() + ((size_t)c * 3 + m) * HW + (size_t)j * W;
+        std::fill(o, o + W, 0.f);
+        const int srcs[3] = {j, -j, 2 * (H - 1) - j};
+        for (int s = 0; s < 3; ++s) {
+          if (s == 1 && !(j >= 1 && j <= R)) continue;
+          if (s == 2 && !(j >= H - 1 - R && j <= H - 2)) continue;
+          // Padded row p received g[k] d[y] from every output row y = p - k.
+          for (int k = -R; k <= R; ++k) {
+            const int y = srcs[s] - k;
+            if (y < 0 || y >= H) continue;
+            const float gk = g[k + R];
+            const float* src = dm + (size_t)y * W;
+            for (int x = 0; x < W; ++x) o[x] += gk * src[x];
+          }
+        }
+      }
+    }
+    // Adjoint of the row blur (scatter into a padded row, fold the reflection), then
+    // d loss / d x = A(d mu_x) + 2 x A(d e_xx) + y A(d e_xy).
+#pragma omp parallel if (par)
+    {
+      std::vector<float> pad((size_t)PW), adj((size_t)3 * W);
+#pragma omp for schedule(static)
+      for (int cy = 0; cy < C * H; ++cy) {
+        const int c = cy / H, y = cy % H;
+        for (int m = 0; m < 3; ++m) {
+          const float* src = cols.data() + ((size_t)c * 3 + m) * HW + (size_t)y * W;
+          std::fill(pad.begin(), pad.end(), 0.f);
+          for (int k = 0; k <= 2 * R; ++k) {
+            const float gk = g[k];
+            for (int x = 0; x < W; ++x) pad[x + k] += gk * src[x];
+          }
+          float* o = adj.data() + (size_t)m * W;
+          for (int x = 0; x < W; ++x) o[x] = pad[x + R];
+          for (int i = 0; i < R; ++i) o[reflect(i - R, W)] += pad[i];            // left ring
+          for (int i = W + R; i < PW; ++i) o[reflect(i - R, W)] += pad[i];       // right ring
+        }
+        const size_t off = (size_t)c * HW + (size_t)y * W;
+        const float* xr = xb + off;
+        const float* yr = yb + off;
+        float* orow = ob + off;
+        for (int x = 0; x < W; ++x)
+          orow[x] = adj[x] + 2.f * xr[x] * adj[W + x] + yr[x] * adj[2 * W + x];
+      }
+    }
+  }
+  return out;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("dssim_forward", &dssim_forward);
+  m.def("dssim_backward", &dssim_backward);
+}

@@ -50,17 +50,17 @@ def supported(render: torch.Tensor, params: Any, mask: torch.Tensor | None) -> b
 class _FusedEdgeLoss(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, render, target, weight, min_scale: float):
-        loss, gray, scale, peak = _ext().edge_loss_forward(render, target, weight, min_scale)
-        ctx.save_for_backward(gray, target, weight, scale, peak)
+        loss, gray, mags, scale, peak = _ext().edge_loss_forward(render, target, weight, min_scale)
+        ctx.save_for_backward(gray, mags, target, weight, scale, peak)
         ctx.min_scale = min_scale
         return loss
 
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad):
-        gray, target, weight, scale, peak = ctx.saved_tensors
+        gray, mags, target, weight, scale, peak = ctx.saved_tensors
         g = _ext().edge_loss_backward(
-            grad.contiguous(), gray, target, weight, scale, peak, ctx.min_scale
+            grad.contiguous(), gray, mags, target, weight, scale, peak, ctx.min_scale
         )
         return g, None, None, None
 

@@ -34,6 +34,12 @@ inline void sobel_at(const float* g, int H, int W, int y, int x, float& gx, floa
   gy = 0.125f * ((c[xm] - a[xm]) + 2.f * (c[x] - a[x]) + (c[xp] - a[xp]));
 }
 
+// Gray row y of the RGB planes rb [3, H, W] into out [W] (BT.601).
+inline void gray_row(const float* rb, int64_t HW, int W, int y, float* out) {
+  const float* r0 = rb + (size_t)y * W;
+  for (int x = 0; x < W; ++x) out[x] = kW[0] * r0[x] + kW[1] * r0[HW + x] + kW[2] * r0[2 * HW + x];
+}
+
 void check(const torch::Tensor& render, const torch::Tensor& target, const torch::Tensor& weight) {
   TORCH_CHECK(render.dim() == 4 && render.size(1) == 3, "render must be [B, 3, H, W]");
   TORCH_CHECK(render.scalar_type() == torch::kFloat32 && render.is_contiguous(),
@@ -48,7 +54,9 @@ void check(const torch::Tensor& render, const torch::Tensor& target, const torch
 
 }  // namespace
 
-// Returns (loss [], gray [B, H, W], scale [B], peak [B]): scale = max(peak, min_scale).
+// Returns (loss [], gray [B, H, W], magnitude [B, H, W], scale [B], peak [B]), scale =
+// max(peak, min_scale). The backward pass takes the magnitudes as they were, so it finds the
+// pixels at the maximum by equality with the very values the maximum was taken over.
 std::vector<torch::Tensor> edge_loss_forward(torch::Tensor render, torch::Tensor target,
                                              torch::Tensor weight, double min_scale) {
   check(render, target, weight);
@@ -58,7 +66,7 @@ std::vector<torch::Tensor> edge_loss_forward(torch::Tensor render, torch::Tensor
   auto gray = torch::empty({B, H, W}, f32);
   auto scale = torch::empty({B}, f32);
   auto peak = torch::empty({B}, f32);
-  std::vector<float> mag((size_t)HW);
+  auto mags = torch::empty({B, H, W}, f32);
   const float* r = render.data_ptr<float>();
   const float* t = target.data_ptr<float>();
   const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
@@ -69,20 +77,34 @@ std::vector<torch::Tensor> edge_loss_forward(torch::Tensor render, torch::Tensor
   double total = 0.0, wsum = 0.0;
   for (int b = 0; b < B; ++b) {
     float* g = gray.data_ptr<float>() + b * HW;
+    float* mag = mags.data_ptr<float>() + b * HW;
     const float* rb = r + b * 3 * HW;
-#pragma omp parallel for schedule(static) if (par)
-    for (int64_t i = 0; i < HW; ++i) g[i] = kW[0] * rb[i] + kW[1] * rb[HW + i] + kW[2] * rb[2 * HW + i];
-#pragma omp parallel for schedule(static) if (par)
-    for (int y = 0; y < H; ++y) {
-      float mm = 0.f;
-      for (int x = 0; x < W; ++x) {
-        float gx, gy;
-        sobel_at(g, H, W, y, x, gx, gy);
-        const float m = std::sqrt(gx * gx + gy * gy + kEps) - root_eps;
-        mag[(size_t)y * W + x] = m;
-        mm = std::max(mm, m);
+    // Each row computes the gray of its three rows itself (cheap), so gray and magnitude need
+    // one parallel loop, not two: fewer barriers, which matters when other work shares the cores.
+#pragma omp parallel if (par)
+    {
+      std::vector<float> rows3((size_t)3 * W);
+#pragma omp for schedule(static)
+      for (int y = 0; y < H; ++y) {
+        float* a = rows3.data();
+        float* c = a + W;
+        float* e = c + W;
+        gray_row(rb, HW, W, std::max(y - 1, 0), a);
+        gray_row(rb, HW, W, y, c);
+        gray_row(rb, HW, W, std::min(y + 1, H - 1), e);
+        std::copy(c, c + W, g + (size_t)y * W);  // kept for the backward pass
+        float mm = 0.f;
+        for (int x = 0; x < W; ++x) {
+          // The three rows as a 3-row image: sobel_at's row 1 is row y, borders replicated.
+          const int xm = x > 0 ? x - 1 : 0, xp = x < W - 1 ? x + 1 : W - 1;
+          const float gx = 0.125f * ((a[xp] - a[xm]) + 2.f * (c[xp] - c[xm]) + (e[xp] - e[xm]));
+          const float gy = 0.125f * ((e[xm] - a[xm]) + 2.f * (e[x] - a[x]) + (e[xp] - a[xp]));
+          const float m = std::sqrt(gx * gx + gy * gy + kEps) - root_eps;
+          mag[(size_t)y * W + x] = m;
+          mm = std::max(mm, m);
+        }
+        row_max[y] = mm;
       }
-      row_max[y] = mm;
     }
     const float m_max = *std::max_element(row_max.begin(), row_max.end());
     const float s = std::max(m_max, (float)min_scale);
@@ -107,13 +129,13 @@ std::vector<torch::Tensor> edge_loss_forward(torch::Tensor render, torch::Tensor
     }
   }
   const double denom = w ? std::max(wsum, 1.0) : (double)B * HW;
-  return {torch::full({}, (float)(total / denom), f32), gray, scale, peak};
+  return {torch::full({}, (float)(total / denom), f32), gray, mags, scale, peak};
 }
 
 // d loss / d render [B, 3, H, W] for the upstream gradient `grad` (a 0-dim tensor).
-torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::Tensor target,
-                                 torch::Tensor weight, torch::Tensor scale, torch::Tensor peak,
-                                 double min_scale) {
+torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::Tensor mags,
+                                 torch::Tensor target, torch::Tensor weight, torch::Tensor scale,
+                                 torch::Tensor peak, double min_scale) {
   const int B = (int)gray.size(0), H = (int)gray.size(1), W = (int)gray.size(2);
   const int64_t HW = (int64_t)H * W;
   const float G = grad.item<float>();
@@ -132,34 +154,37 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
   std::vector<int64_t> row_ties((size_t)H);
   auto out = torch::empty({B, 3, H, W}, torch::TensorOptions().dtype(torch::kFloat32));
   // U, V: d loss / d gx, d gy, zero-padded by 2 so the adjoint stencil below needs no bounds
-  // checks; P: d loss / d (gray padded by 1, replicate), folded back onto gray afterwards.
+  // checks (the padding is never written, so it stays zero); P: d loss / d (gray padded by 1,
+  // replicate), folded back onto gray afterwards.
   const int PW = W + 4, QW = W + 2;
   std::vector<float> U((size_t)(H + 4) * PW), V((size_t)(H + 4) * PW), P((size_t)(H + 2) * QW);
-  std::vector<float> m((size_t)HW), gxs((size_t)HW), gys((size_t)HW), rs((size_t)HW);
   for (int b = 0; b < B; ++b) {
     const float* g = gray.data_ptr<float>() + b * HW;
+    const float* mag = mags.data_ptr<float>() + b * HW;
     const float* tb = t + b * HW;
     const float* wb = w ? w + b * HW : nullptr;
     const float s = scale.data_ptr<float>()[b], mx = peak.data_ptr<float>()[b];
-    // d loss / d magnitude: the direct term, and (through scale = max) the maximum's term.
+    // d loss / d (gx, gy) through the direct term; the maximum's share is summed per row.
 #pragma omp parallel for schedule(static) if (par)
     for (int y = 0; y < H; ++y) {
       double ds = 0.0;
       int64_t tie = 0;
+      float* u = U.data() + (size_t)(y + 2) * PW + 2;
+      float* v = V.data() + (size_t)(y + 2) * PW + 2;
       for (int x = 0; x < W; ++x) {
         const size_t i = (size_t)y * W + x;
         float gx, gy;
         sobel_at(g, H, W, y, x, gx, gy);
         const float root = std::sqrt(gx * gx + gy * gy + kEps);
-        m[i] = root - root_eps;
-        gxs[i] = gx;
-        gys[i] = gy;
-        const float d = m[i] / s - tb[i];
+        const float mi = mag[i];
+        const float d = mi / s - tb[i];
         const float sign = (d > 0.f) - (d < 0.f);
         const float a = (float)(G * (wb ? wb[i] : 1.f) * sign / wsum);
-        ds -= (double)a * m[i] / ((double)s * s);
-        rs[i] = a / s / root;  // direct d loss / d magnitude, over the root
-        tie += (m[i] == mx);
+        ds -= (double)a * mi / ((double)s * s);
+        const float k = a / s / root;  // d loss / d m, over the root
+        u[x] = 0.125f * k * gx;
+        v[x] = 0.125f * k * gy;
+        tie += (mi == mx);
       }
       row_dscale[y] = ds;
       row_ties[y] = tie;
@@ -172,20 +197,20 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
     }
     // torch: clamp_min passes the gradient where peak >= min_scale; amax shares it among ties.
     const float dpeak = (mx >= (float)min_scale && ties) ? (float)(dscale / ties) : 0.f;
-    std::fill(U.begin(), U.end(), 0.f);
-    std::fill(V.begin(), V.end(), 0.f);
-#pragma omp parallel for schedule(static) if (par)
-    for (int y = 0; y < H; ++y)
-      for (int x = 0; x < W; ++x) {
-        const size_t i = (size_t)y * W + x;
-        float k = rs[i];  // d loss / d m / root
-        if (dpeak != 0.f && m[i] == mx) {
-          const float root = m[i] + root_eps;
-          k += dpeak / root;
+    if (dpeak != 0.f) {  // the (usually one) pixels at the maximum
+      for (int y = 0; y < H; ++y) {
+        if (!row_ties[y]) continue;
+        for (int x = 0; x < W; ++x) {
+          const size_t i = (size_t)y * W + x;
+          if (mag[i] != mx) continue;
+          float gx, gy;
+          sobel_at(g, H, W, y, x, gx, gy);
+          const float k = dpeak / (mag[i] + root_eps);
+          U[(size_t)(y + 2) * PW + x + 2] += 0.125f * k * gx;
+          V[(size_t)(y + 2) * PW + x + 2] += 0.125f * k * gy;
         }
-        U[(size_t)(y + 2) * PW + x + 2] = 0.125f * k * gxs[i];
-        V[(size_t)(y + 2) * PW + x + 2] = 0.125f * k * gys[i];
       }
+    }
     // Adjoint of gx = sum_dy w (P[y+1+dy][x+2] - P[y+1+dy][x]), gy likewise over rows.
 #pragma omp parallel for schedule(static) if (par)
     for (int Y = 0; Y < H + 2; ++Y) {

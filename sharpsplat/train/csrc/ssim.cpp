@@ -22,6 +22,16 @@ constexpr int kMaps = 5;  // mu_x, mu_y, e_xx, e_yy, e_xy
 // Below this many pixels per image the threads' start-up costs more than they save.
 constexpr int64_t kParallelPixels = 16384;
 
+// The four factors of S = a1 a2 / (b1 b2) at pixel i of one channel's moments mp [5][H][W].
+struct SsimTerms {
+  float a1, a2, b1, b2;
+};
+inline SsimTerms ssim_terms(const float* mp, int64_t HW, size_t i) {
+  const float mx = mp[i], my = mp[HW + i];
+  return {2.f * mx * my + kC1, 2.f * (mp[4 * HW + i] - mx * my) + kC2, mx * mx + my * my + kC1,
+          (mp[2 * HW + i] - mx * mx) + (mp[3 * HW + i] - my * my) + kC2};
+}
+
 inline int reflect(int i, int n) { return i < 0 ? -i : (i > n - 1 ? 2 * (n - 1) - i : i); }
 
 // One output row y of the column (vertical) blur of `m` maps laid out [m][H][W], reflect padding.
@@ -127,12 +137,8 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
       double s = 0.0;
       for (int x = 0; x < W; ++x) {
         const size_t i = (size_t)y * W + x;
-        const float mx = mp[i], my = mp[HW + i];
-        const float sxx = mp[2 * HW + i] - mx * mx, syy = mp[3 * HW + i] - my * my;
-        const float sxy = mp[4 * HW + i] - mx * my;
-        const float num = (2.f * mx * my + kC1) * (2.f * sxy + kC2);
-        const float den = (mx * mx + my * my + kC1) * (sxx + syy + kC2);
-        const float ssim = num / den;
+        const SsimTerms t = ssim_terms(mp, HW, i);
+        const float ssim = t.a1 * t.a2 / (t.b1 * t.b2);
         s += wb ? (double)wb[i] * ssim : ssim;
       }
       row_sum[cy] = s;
@@ -174,10 +180,7 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
       for (int x = 0; x < W; ++x) {
         const size_t i = (size_t)y * W + x;
         const float mx = mp[i], my = mp[HW + i];
-        const float a1 = 2.f * mx * my + kC1;
-        const float a2 = 2.f * (mp[4 * HW + i] - mx * my) + kC2;
-        const float b1 = mx * mx + my * my + kC1;
-        const float b2 = (mp[2 * HW + i] - mx * mx) + (mp[3 * HW + i] - my * my) + kC2;
+        const auto [a1, a2, b1, b2] = ssim_terms(mp, HW, i);
         const float den = b1 * b2;
         const float s = a1 * a2 / den;
         const float gs = (float)(-(double)G * (wb ? wb[i] : 1.f) / wsum);  // d loss / d S

@@ -1,9 +1,11 @@
 """Several training seeds per method: means ± spread, and SharpSplat − 3DGS paired by seed.
 
-One run of 3DGS is chaotic enough that a rounding-level change moves its held-out PSNR by a dB
-(docs/evaluation.md), so a single pair of runs cannot settle whether the edge term helps. With
-each method trained once per seed (same seed = same initial model and view order for both),
-the questions become: how large is the mean difference, and does its sign hold on every seed?
+One run of 3DGS is chaotic enough that a rounding-level change moves its held-out PSNR by
+dB (docs/evaluation.md), so a single pair of runs cannot settle whether the edge term helps.
+With each method trained once per seed (same seed = same initial model and view order for
+both), the questions become: how large is the mean difference, and does its sign hold on every
+seed? The two runs of a seed start alike but drift apart within a few steps, so the test here
+treats the methods' seeds as independent samples (Welch), not as matched pairs.
 
 Everything here works on :class:`~sharpsplat.evaluate.report.ReportRow` lists whose ``seed``
 is set; rows without a seed count as one seed.
@@ -72,8 +74,9 @@ class SeedDifference:
         seeds: the seeds, in the order of ``diffs``.
         better, worse: seeds where the method is better / worse beyond the tie tolerance
             (direction-aware: for LPIPS and GMSD lower is better).
-        p_value: two-sided paired t-test (scipy ``ttest_rel``) over the seeds; nan with
-            fewer than 2 seeds or no spread. With 3 seeds it detects only large effects.
+        p_value: two-sided Welch t-test (scipy ``ttest_ind``, unequal variances) of the
+            method's values against the baseline's over these seeds; nan with fewer than 2
+            seeds or no spread. With 3 seeds it detects only large effects.
     """
 
     dataset: str
@@ -119,15 +122,12 @@ class SeedDifference:
         }
 
 
-def _paired_p(a: list[float], b: list[float]) -> float:
-    if len(a) < 2:
+def _welch_p(a: list[float], b: list[float]) -> float:
+    if len(a) < 2 or len(b) < 2 or (statistics.pstdev(a) == 0 and statistics.pstdev(b) == 0):
         return math.nan
-    d = [x - y for x, y in zip(a, b, strict=True)]
-    if statistics.pstdev(d) == 0:
-        return math.nan
-    from scipy.stats import ttest_rel
+    from scipy.stats import ttest_ind
 
-    return float(ttest_rel(a, b).pvalue)
+    return float(ttest_ind(a, b, equal_var=False).pvalue)
 
 
 def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[SeedDifference]:
@@ -171,7 +171,7 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
                     diffs=[x - y for x, y in zip(a, b, strict=True)],
                     better=sum(_better(k, x, y) for x, y in zip(a, b, strict=True)),
                     worse=sum(_better(k, y, x) for x, y in zip(a, b, strict=True)),
-                    p_value=_paired_p(a, b),
+                    p_value=_welch_p(a, b),
                 )
             )
     return out

@@ -639,8 +639,9 @@ _DIFF_HELP = (
     "Each cell: the mean over seeds of (SharpSplat − 3DGS) for runs with the same seed, ± its "
     "standard deviation, and in brackets on how many seeds SharpSplat was better (for LPIPS "
     "and GMSD lower is better, so better means a negative difference). A sign that changes "
-    "across seeds is not settled by these runs. differences.csv adds the range and a paired "
-    "t-test p-value."
+    "across seeds is not settled by these runs. differences.csv adds the range and a Welch "
+    "t-test p-value (the runs of a seed drift apart within a few steps, so seeds are treated "
+    "as independent samples)."
 )
 
 

@@ -62,11 +62,11 @@ def test_differences_are_paired_by_seed_and_direction_aware():
     want = [sp - bp for bp, sp, _, _ in TABLE.values()]
     assert d.seeds == [1, 2, 3] and d.diffs == pytest.approx(want)
     assert (d.better, d.worse) == (1, 2) and d.mean == pytest.approx(statistics.fmean(want))
-    from scipy.stats import ttest_rel
+    from scipy.stats import ttest_ind
 
     sharp = [v[1] for v in TABLE.values()]
     base = [v[0] for v in TABLE.values()]
-    assert d.p_value == pytest.approx(ttest_rel(sharp, base).pvalue)
+    assert d.p_value == pytest.approx(ttest_ind(sharp, base, equal_var=False).pvalue)
     g = diffs["gmsd"]
     assert (g.better, g.worse) == (3, 0) and g.mean < 0  # lower GMSD is better
     # A seed without its baseline is left out, not paired with another seed's.

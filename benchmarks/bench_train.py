@@ -12,9 +12,11 @@ then the SharpSplat / baseline ratios.
     ... --backend cuda --compare-with benchmarks/results/train_cpu_town320.json   # vs the CPU
 
 ``--compare-with`` sets the results beside earlier ones (e.g. the CPU's, saved with --json) and
-exits 1 unless they are close: training PSNR within 1 dB, test PSNR within 1.5 dB and the final
-Gaussian count within a factor 1.33 (single runs of the same code swing by up to ~1.7 dB on
-the town's test views, docs/evaluation.md; a different rasterizer follows another trajectory).
+exits 1 unless they are close: training PSNR within 1 dB, test PSNR within 3 dB and the final
+Gaussian count within a factor 1.33. A different rasterizer follows another trajectory, and
+single runs whose rounding differs spread over ~3.8 dB of test PSNR on the town (22.4-26.2 dB
+at 2000 steps, docs/evaluation.md, one test view at a time going bad), while the training PSNR
+at the end stays within a few tenths (30.5-30.8 dB in the 3000-step runs measured here).
 
 The town is generated once into build/bench/ (or pass --data).
 """
@@ -287,7 +289,7 @@ def main() -> int:
 
 
 # Tolerances of --compare-with (see the module docstring).
-TRAIN_PSNR_TOL, TEST_PSNR_TOL, GAUSSIAN_RATIO_TOL = 1.0, 1.5, 1.33
+TRAIN_PSNR_TOL, TEST_PSNR_TOL, GAUSSIAN_RATIO_TOL = 1.0, 3.0, 1.33
 
 
 def compare_results(now: list[dict], before: list[dict]) -> int:

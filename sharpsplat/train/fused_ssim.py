@@ -1,9 +1,9 @@
 """D-SSIM (1 - masked mean SSIM) fused into C++ forward and backward passes for CPU training.
 
 Same definition as `losses.ssim` / `losses.dssim_loss` (Gaussian window, sigma 1.5, reflect
-padding, C1 = 0.01^2, C2 = 0.03^2). On the CPU the tensor version, with autograd, took ~30 ms
-of a 320x240 training step and ~0.5-0.8 s at 960x720 (benchmarks/bench_losses.py): five
-blurred moment images and their gradients through generic ops. Here each blur is a 1D pass
+padding, C1 = 0.01^2, C2 = 0.03^2). On the CPU the tensor version, with autograd, takes 21 ms
+forward + backward at 320x240 and 445 ms at 960x720 (2 threads; benchmarks/bench_losses.py):
+five blurred moment images and their gradients through generic ops; fused, 5.5 and 34 ms. Here each blur is a 1D pass
 along rows and columns, the SSIM map and its gradient are one pass each, and rows are shared
 among threads. The tensor version stays the definition (and the path on CUDA, for float64,
 for images narrower than the window's radius, and without a compiler);

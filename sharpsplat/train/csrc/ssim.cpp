@@ -5,7 +5,7 @@
 //   mu_x = g*x, mu_y = g*y, e_xx = g*(x x), e_yy = g*(y y), e_xy = g*(x y)
 //   S = (2 mu_x mu_y + C1)(2 (e_xy - mu_x mu_y) + C2) / ((mu_x^2 + mu_y^2 + C1)(e_xx - mu_x^2 + e_yy - mu_y^2 + C2))
 // Why: on the CPU the tensor version (banded matmuls or kornia's convolutions, with autograd)
-// took ~30 ms forward + backward per 320x240 training step, ~500 ms at 960x720. Here each
+// takes 21 ms forward + backward at 320x240, 445 ms at 960x720 (2 threads, bench_losses.py). Here each
 // blur is a 1D pass along rows and one along columns. Rows are shared among OpenMP threads;
 // sums are taken per row and added in row order, so results do not depend on the thread count.
 // tests/train/test_fused_ssim.py checks values and gradients against the tensor version.

@@ -62,10 +62,13 @@ def build_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
 
 
-def _source_hash(csrc: Path = CSRC) -> str:
+def _source_hash(csrc: Path = CSRC, sources: tuple[str, ...] | None = None) -> str:
+    """Hash of an extension's sources (default: every .cpp of `csrc`), every header in `csrc`,
+    and the flags; so editing one extension's source does not rebuild its neighbours."""
     h = hashlib.sha256()
     for name in sorted(os.listdir(csrc)):
-        if name.endswith((".cpp", ".h")):
+        wanted = name in sources if sources is not None else name.endswith(".cpp")
+        if wanted or name.endswith(".h"):
             h.update(name.encode())
             h.update((csrc / name).read_bytes())
     h.update(" ".join(cflags() + LDFLAGS).encode())
@@ -87,7 +90,7 @@ def build_extension(
 
     Args:
         prefix: extension name before the source hash, e.g. "sharpsplat_rasterizer".
-        csrc: folder of its sources; every .cpp/.h file there is part of the hash.
+        csrc: folder of its sources; `sources` and every .h file there are part of the hash.
         sources: the files to compile, relative to `csrc`.
         what: what needs it, for error messages.
     """
@@ -98,7 +101,7 @@ def build_extension(
         )
     import torch.utils.cpp_extension as cpp_ext
 
-    name = f"{prefix}_{_source_hash(csrc)}"
+    name = f"{prefix}_{_source_hash(csrc, sources)}"
     out = build_dir() / name
     out.mkdir(parents=True, exist_ok=True)
     try:

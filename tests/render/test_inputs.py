@@ -93,6 +93,13 @@ def test_build_dir_and_source_hash(tmp_path, monkeypatch):
     h1 = _build._source_hash(src)
     (src / "rasterizer.cpp").write_text("int y;\n")
     assert _build._source_hash(src) != h1
+    # Per extension: a neighbour's source does not count, a header does.
+    (src / "other.cpp").write_text("int z;\n")
+    h2 = _build._source_hash(src, ("rasterizer.cpp",))
+    (src / "other.cpp").write_text("int w;\n")
+    assert _build._source_hash(src, ("rasterizer.cpp",)) == h2
+    (src / "common.h").write_text("#pragma once\n")
+    assert _build._source_hash(src, ("rasterizer.cpp",)) != h2
 
 
 def test_missing_compiler_is_a_clear_error(monkeypatch):

@@ -304,7 +304,9 @@ def compare_results(now: list[dict], before: list[dict]) -> int:
             ok = False
             continue
         d_train = r["train_psnr_final"] - b["train_psnr_final"]
-        d_test = (r["test_psnr"] or float("nan")) - (b["test_psnr"] or float("nan"))
+        nan = float("nan")
+        t_now, t_old = r["test_psnr"] or nan, b["test_psnr"] or nan  # None: no test views
+        d_test = t_now - t_old
         ratio = r["num_gaussians"] / max(1, b["num_gaussians"])
         close = (
             abs(d_train) <= TRAIN_PSNR_TOL
@@ -315,7 +317,7 @@ def compare_results(now: list[dict], before: list[dict]) -> int:
         print(
             f"  {'close' if close else 'FAR  '} {r['mode']:<11} ({r['device']} vs {b['device']}): "
             f"train PSNR {r['train_psnr_final']:.2f} vs {b['train_psnr_final']:.2f} "
-            f"({d_train:+.2f} dB), test PSNR {r['test_psnr']:.2f} vs {b['test_psnr']:.2f} "
+            f"({d_train:+.2f} dB), test PSNR {t_now:.2f} vs {t_old:.2f} "
             f"({d_test:+.2f} dB), Gaussians {r['num_gaussians']} vs {b['num_gaussians']} "
             f"(x{ratio:.2f}), it/s {r['it_per_s']:.1f} vs {b['it_per_s']:.1f}"
         )

@@ -193,15 +193,26 @@ def difference_cell(d: SeedDifference) -> str:
     return f"{s} ({d.better}/{d.n})"
 
 
-def difference_table(diffs: Sequence[SeedDifference], columns: Sequence[tuple[str, str]]) -> str:
-    """Markdown: one line per (dataset, method, iteration), one cell per metric column."""
+def difference_rows(
+    diffs: Sequence[SeedDifference], columns: Sequence[tuple[str, str]]
+) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the difference table: one row per (dataset, method, iteration), one
+    cell per metric column (`difference_cell`), for the Markdown and the HTML report alike."""
     header = ["Dataset", "Method − 3DGS", "Iter", "Seeds"] + [h for _, h in columns]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    rows = []
     for (dataset, method, it), cells in _by_row(diffs).items():
         n = max(d.n for d in cells.values())
         row = [dataset, method, str(it), str(n)]
         row += [difference_cell(cells[k]) if k in cells else "–" for k, _ in columns]
-        lines.append("| " + " | ".join(row) + " |")
+        rows.append(row)
+    return header, rows
+
+
+def difference_table(diffs: Sequence[SeedDifference], columns: Sequence[tuple[str, str]]) -> str:
+    """`difference_rows` as a Markdown table."""
+    header, rows = difference_rows(diffs, columns)
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines) + "\n"
 
 

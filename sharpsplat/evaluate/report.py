@@ -654,11 +654,10 @@ def _seed_rows(rows: list[ReportRow], seed: int) -> list[ReportRow]:
 
 
 def _html_difference_table(diffs: list[across_seeds.SeedDifference]) -> str:
-    md = across_seeds.difference_table(diffs, COLUMNS).splitlines()
-    cells = [[c.strip() for c in line.strip("|").split("|")] for line in md if line]
-    head = "".join(f"<th>{html.escape(c)}</th>" for c in cells[0])
+    header, rows = across_seeds.difference_rows(diffs, COLUMNS)
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in header)
     body = "".join(
-        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in cells[2:]
+        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows
     )
     return f"<table><tr>{head}</tr>{body}</table>"
 

@@ -41,7 +41,10 @@ SHAPES = [(1, 1, 1), (1, 2, 3), (1, 5, 1), (1, 17, 23), (2, 48, 64), (1, 130, 15
 def test_fused_matches_tensor_version(shape, with_mask) -> None:
     b, h, w = shape
     hwc, _, target = _case(b, h, w, seed=h * 31 + w)
-    mask = (torch.rand(b, 1, h, w) > 0.3).float() if with_mask else None
+    # A seeded mask: a draw that keeps only the maximum pixel of a tiny image makes the true
+    # gradient zero, and both versions' rounding noise (~1e-7) would be compared.
+    g = torch.Generator().manual_seed(b * 1000 + h * 31 + w)
+    mask = (torch.rand(b, 1, h, w, generator=g) > 0.3).float() if with_mask else None
     params = EdgeParams()
     l_fused, g_fused = _grads(_fused, hwc, target, params, mask)
     l_ref, g_ref = _grads(edge_loss_reference, hwc, target, params, mask)

@@ -39,7 +39,8 @@ def _loss_and_grad(fn, pred, target, mask, window=11):
 def test_fused_matches_tensor_version(shape, with_mask, smooth) -> None:
     pred, target = _case(shape, seed=sum(shape), smooth=smooth)
     b, _, h, w = shape
-    mask = (torch.rand(b, 1, h, w) > 0.3).float() if with_mask else None
+    g = torch.Generator().manual_seed(sum(shape) + 7)  # fixed inputs, as for the edge loss
+    mask = (torch.rand(b, 1, h, w, generator=g) > 0.3).float() if with_mask else None
     l_fused, g_fused = _loss_and_grad(fused.fused_dssim, pred, target, mask)
     l_ref, g_ref = _loss_and_grad(dssim_loss_reference, pred, target, mask)
     torch.testing.assert_close(l_fused, l_ref, rtol=1e-5, atol=1e-6)

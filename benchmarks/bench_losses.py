@@ -2,7 +2,7 @@
 
 For each image size, the median (over ``--repeats`` timed calls after 3 warm-ups) of one
 forward and backward pass of D-SSIM (``losses.dssim_loss``: the fused kernel on the CPU, and
-``losses.dssim_loss_reference``, the tensor version) and of the edge loss (``losses.edge_loss``
+``losses.dssim_loss_reference``, the tensor version) and of the edge loss (``edge_term.edge_loss``
 / ``losses.edge_loss_reference``), on a random render, photo and edge map, with 1 thread and
 with the default thread count, all in the same process:
 
@@ -37,12 +37,8 @@ def main() -> int:
     import torch
 
     from sharpsplat.train import fused_edge_loss, fused_ssim
-    from sharpsplat.train.losses import (
-        dssim_loss,
-        dssim_loss_reference,
-        edge_loss,
-        edge_loss_reference,
-    )
+    from sharpsplat.train.edge_term import edge_loss, edge_loss_reference
+    from sharpsplat.train.losses import dssim_loss, dssim_loss_reference
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="320x240,960x720,1368x912", help="WxH,WxH,...")

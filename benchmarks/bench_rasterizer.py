@@ -56,9 +56,9 @@ def worker(n: int, w: int, h: int, backend: str, reps: int, warmup: int) -> dict
     params = [p.requires_grad_(True) for p in sc.params()]
     weight = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(0))
     if backend == "cpu":
-        from sharpsplat.render import _build
+        from sharpsplat.render import cpu
 
-        _build.load_extension()  # compile/load outside the timings
+        cpu.load_extension()  # compile/load outside the timings
     base_rss = _rss_mb()
     fwd, both, cpu_both = [], [], []
     out = None

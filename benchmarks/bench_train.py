@@ -37,11 +37,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from sharpsplat.config import LossConfig  # noqa: E402  (light: no torch)
+
 PHASES = ("render", "loss", "backward", "optimizer", "densify")
 
 
 def ensure_town(width: int, height: int) -> Path:
-    from sharpsplat.scene.town import generate_town
+    from sharpsplat.town.generate import generate_town
 
     out = REPO / "build" / "bench" / f"town_{width}x{height}"  # build/ is git-ignored
     if not (out / "sparse").is_dir():
@@ -99,7 +101,7 @@ def run_mode(args: argparse.Namespace) -> dict:
             checkpoint_every=0,
             seed=args.seed,
         )
-        cfg.loss.lambda_edge = args.edge_weight if args.mode == "sharpsplat" else 0.0
+        cfg.loss.lambda_edge = args.lambda_edge if args.mode == "sharpsplat" else 0.0
         tr = Trainer(cfg, scene)
         cuda = tr.device.type == "cuda"
         if cuda:
@@ -179,7 +181,7 @@ def interleave(args: argparse.Namespace, data: Path) -> int:
             checkpoint_every=0,
             seed=args.seed,
         )
-        cfg.loss.lambda_edge = args.edge_weight
+        cfg.loss.lambda_edge = args.lambda_edge
         tr = Trainer(cfg, scene)
         for step in range(1, args.interleave + 1):
             kind = kinds[step % 2]
@@ -194,7 +196,7 @@ def interleave(args: argparse.Namespace, data: Path) -> int:
     warm = slice(min(10, args.interleave // 10), None)  # drop the first steps (warm-up)
     med = {}
     print(f"interleaved: {args.interleave} steps of one SharpSplat run (edge weight "
-          f"{args.edge_weight}), {data.name}, backend {args.backend}, {n} Gaussians at the end")  # fmt: skip
+          f"{args.lambda_edge}), {data.name}, backend {args.backend}, {n} Gaussians at the end")  # fmt: skip
     for kind, t in times.items():
         count = len(t[PHASES[0]])
         total = [sum(t[p][i] for p in PHASES) for i in range(count)][warm]
@@ -213,7 +215,7 @@ def main() -> int:
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--backend", default="auto")
-    ap.add_argument("--edge-weight", type=float, default=0.01)
+    ap.add_argument("--lambda-edge", type=float, default=LossConfig.lambda_edge)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     ap.add_argument("--modes", default="baseline,sharpsplat")
@@ -247,7 +249,7 @@ def main() -> int:
     for mode in args.modes.split(","):
         # A fresh process per mode: its peak RSS is that mode's alone.
         cmd = [sys.executable, __file__, "--mode", mode, "--data", str(data)]
-        for k in ("steps", "backend", "edge_weight", "seed", "threads", "report_every"):
+        for k in ("steps", "backend", "lambda_edge", "seed", "threads", "report_every"):
             cmd += [f"--{k.replace('_', '-')}", str(getattr(args, k))]
         # stderr (progress lines) passes through; stdout carries the result.
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=os.environ.copy())

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # verb -> (module, one-line help). Modules are imported lazily so `sharpsplat --help` is fast
@@ -14,10 +15,10 @@ import sys
 VERBS: dict[str, tuple[str, str]] = {
     # In pipeline order, as `sharpsplat --help` lists them.
     "demo": (
-        "sharpsplat.evaluate.cli_demo",
+        "sharpsplat.experiments.cli_demo",
         "the whole method on the built-in town, with its report",
     ),
-    "town": ("sharpsplat.scene.cli_town", "generate the procedural UAV town example dataset"),
+    "town": ("sharpsplat.town.cli_town", "generate the procedural UAV town example dataset"),
     "prepare": (
         "sharpsplat.scene.cli_prepare",
         "photos -> COLMAP dataset: SfM, or triangulation from known poses",
@@ -29,8 +30,12 @@ VERBS: dict[str, tuple[str, str]] = {
     "train": ("sharpsplat.train.cli_train", "train 3DGS (+ the edge loss) into a run folder"),
     "eval": ("sharpsplat.evaluate.cli_eval", "score a trained run or PLY on its held-out views"),
     "compare": (
-        "sharpsplat.evaluate.cli_compare",
+        "sharpsplat.experiments.cli_compare",
         "train 3DGS and SharpSplat alike, evaluate both, write a report",
+    ),
+    "export": (
+        "sharpsplat.export.cli_export",
+        "a trained model as .ply, .splat (web viewers), .spz (compressed) or .las (GIS)",
     ),
 }
 
@@ -63,8 +68,6 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         # User-facing errors are one line; tracebacks only with SHARPSPLAT_DEBUG=1.
-        import os
-
         if os.environ.get("SHARPSPLAT_DEBUG"):
             raise
         print(f"sharpsplat {args.verb}: error: {exc}", file=sys.stderr)

@@ -1,6 +1,7 @@
-"""Compiling and caching the C++ extension of the ``cpu`` backend.
+"""Compiling and caching the package's C++ extensions (the ``cpu`` rasterizer, the fused
+D-SSIM and edge losses).
 
-The extension is built with ``torch.utils.cpp_extension.load`` (ninja) into a folder the
+Each extension is built with ``torch.utils.cpp_extension.load`` (ninja) into a folder the
 project controls: ``$SHARPSPLAT_BUILD_DIR`` if set, else ``<repo>/build/torch_extensions``
 (next to the package when installed from a checkout) — never the home directory by surprise.
 The extension's name carries a hash of its sources and flags, so it is rebuilt exactly when
@@ -9,15 +10,12 @@ they change, and an up-to-date build is loaded without recompiling.
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import os
 import shutil
 from pathlib import Path
 from types import ModuleType
 
-CSRC = Path(__file__).resolve().parent / "csrc"
-SOURCES = ("rasterizer.cpp",)
 BASE_CFLAGS = ("-O3", "-fopenmp", "-std=c++17")
 LDFLAGS = ("-fopenmp",)
 
@@ -58,11 +56,11 @@ def build_dir() -> Path:
     env = os.environ.get("SHARPSPLAT_BUILD_DIR")
     if env:
         return Path(env).expanduser().resolve()
-    # sharpsplat/render/_build.py -> repo root is two levels above the package.
-    return Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
+    # sharpsplat/extensions.py -> the repo root is the package's parent.
+    return Path(__file__).resolve().parents[1] / "build" / "torch_extensions"
 
 
-def _source_hash(csrc: Path = CSRC, sources: tuple[str, ...] | None = None) -> str:
+def source_hash(csrc: Path, sources: tuple[str, ...] | None = None) -> str:
     """Hash of an extension's sources (default: every .cpp of `csrc`), every header in `csrc`,
     and the flags; so editing one extension's source does not rebuild its neighbours."""
     h = hashlib.sha256()
@@ -77,12 +75,6 @@ def _source_hash(csrc: Path = CSRC, sources: tuple[str, ...] | None = None) -> s
     return h.hexdigest()[:12]
 
 
-@functools.cache
-def load_extension(verbose: bool = False) -> ModuleType:
-    """Compile (first time or after a source change) and import the rasterizer extension."""
-    return build_extension("sharpsplat_rasterizer", CSRC, SOURCES, "the 'cpu' rasterizer", verbose)
-
-
 def build_extension(
     prefix: str, csrc: Path, sources: tuple[str, ...], what: str, verbose: bool = False
 ) -> ModuleType:
@@ -94,6 +86,7 @@ def build_extension(
         sources: the files to compile, relative to `csrc`.
         what: what needs it, for error messages.
     """
+    verbose = verbose or bool(os.environ.get("SHARPSPLAT_BUILD_VERBOSE"))
     if find_compiler() is None:
         raise RuntimeError(
             f"{what} needs a C++ compiler (g++ or clang++) to build its extension; "
@@ -101,7 +94,7 @@ def build_extension(
         )
     import torch.utils.cpp_extension as cpp_ext
 
-    name = f"{prefix}_{_source_hash(csrc, sources)}"
+    name = f"{prefix}_{source_hash(csrc, sources)}"
     out = build_dir() / name
     out.mkdir(parents=True, exist_ok=True)
     try:

@@ -34,9 +34,12 @@ from typing import Any
 from urllib.parse import quote
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from sharpsplat.atomic import atomic_write_text
 from sharpsplat.edges.io import (
+    decode_mask,
     decode_rgb,
     list_names,
     read_bytes,
@@ -45,8 +48,9 @@ from sharpsplat.edges.io import (
     write_mask_png,
     write_png16,
 )
-from sharpsplat.edges.maps import EdgeParams
+from sharpsplat.edges.maps import EdgeParams, building_edges
 from sharpsplat.edges.masks import MaskSource
+from sharpsplat.edges.preview import contact_sheet, sheet_sample, write_preview
 from sharpsplat.scene.types import View
 
 FORMAT = 1
@@ -100,9 +104,6 @@ class BuildReport:
 
 def _compute_edges(image: np.ndarray, mask: np.ndarray, params: EdgeParams) -> np.ndarray:
     """uint8 [H, W, 3] photo + bool [H, W] mask -> float32 [H, W] edge map."""
-    import torch
-
-    from sharpsplat.edges.maps import building_edges
 
     with torch.no_grad():
         img = torch.from_numpy(image).permute(2, 0, 1)[None].to(torch.float32) / 255.0
@@ -137,7 +138,6 @@ def build_cache(
     Raises:
         ValueError / FileNotFoundError: one message listing every image with bad input.
     """
-    from tqdm import tqdm
 
     t0 = time.perf_counter()
     params = params or EdgeParams()
@@ -200,7 +200,6 @@ def build_cache(
     pending = [p for p in plan if p[4] != "skip"]
     # Edges-only items first (fast, no mask source), then the items that need masks.
     pending.sort(key=lambda p: p[4] != "edges")
-    from sharpsplat.edges.preview import sheet_sample
 
     sheet_names = {views[i].name for i in sheet_sample(len(views))} if previews else set()
     ctx = _Ctx(root, params, source, source_key, previews, sheet_names)
@@ -280,8 +279,6 @@ def build_cache(
         v.name for v in views
     ]
     if previews and (changed or not (root / "contact_sheet.png").is_file()):
-        from sharpsplat.edges.preview import contact_sheet
-
         items = []
         for view in views:
             row = index[view.name]
@@ -319,7 +316,6 @@ def _decode_checked(view: View, image_sha: str) -> np.ndarray:
 
 
 def _read_mask(path: Path) -> np.ndarray:
-    from sharpsplat.edges.io import decode_mask
 
     return decode_mask(read_bytes(path, "cached mask"), path)
 
@@ -342,7 +338,6 @@ class _Ctx:
 
 def torch_threads(n: int) -> int:
     """Set torch's intra-op thread count; returns the previous one."""
-    import torch
 
     old = torch.get_num_threads()
     torch.set_num_threads(n)
@@ -352,7 +347,6 @@ def torch_threads(n: int) -> int:
 def _source_masks(
     source: MaskSource, images: list[np.ndarray], views: list[View]
 ) -> list[np.ndarray]:
-    import torch
 
     tensors = [torch.from_numpy(im).to(torch.float32) / 255.0 for im in images]
     masks = [np.asarray(m, dtype=bool) for m in source.masks(tensors, views)]
@@ -388,8 +382,6 @@ def _process(
     write_png16(paths["edges"], edges)
     thumb = None
     if ctx.previews:
-        from sharpsplat.edges.preview import write_preview
-
         thumb = write_preview(
             paths["preview"], image, mask, edges, thumb=view.name in ctx.sheet_names
         )
@@ -487,7 +479,6 @@ class EdgeCache:
 
     def load(self, name: str) -> Any:
         """Edge map of `name`: torch float32 [H, W] in [0, 1] (CPU)."""
-        import torch
 
         raw, scale = self.load_raw(name)
         return raw.to(torch.float32) / scale
@@ -495,7 +486,6 @@ class EdgeCache:
     def load_raw(self, name: str) -> tuple[Any, float]:
         """Edge map of `name` as stored: (torch uint16 [H, W] (uint8 for a hand-made 8-bit
         file), full scale); `load` = raw / scale. A quarter / half of float32's memory."""
-        import torch
 
         e = self._entry(name)
         path = self.root / "entries" / e["files"]["edges"]
@@ -511,9 +501,6 @@ class EdgeCache:
 
     def load_mask(self, name: str) -> Any:
         """Building mask of `name` (before dilation): torch bool [H, W] (CPU)."""
-        import torch
-
-        from sharpsplat.edges.io import decode_mask
 
         e = self._entry(name)
         path = self.root / "entries" / e["files"]["mask"]

@@ -3,98 +3,51 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import warnings
 from pathlib import Path
 
-# Kept in sync with sharpsplat.edges.sam3.DEFAULT_PROMPTS (not imported: --help stays light).
-_PROMPTS_HELP = (
-    '"building", "concrete structure", "modern architecture", "white building facade", "roof"'
-)
+from sharpsplat.config import SAM3_PROMPTS, EdgeParams, MaskConfig, TrainConfig
+from sharpsplat.options import add_options, apply_options
+from sharpsplat.scene.loader import default_cache_dir
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("data", metavar="DATA", help="dataset folder (images/ + sparse/0/)")
-    p.add_argument(
-        "--masks",
-        choices=("auto", "sam3", "clipseg", "folder", "scene", "none"),
-        default="auto",
-        help="mask source: sam3 (text prompts), clipseg (lighter, ungated, coarser), folder (your PNGs, --mask-dir), scene (DATA/masks/), "
-        "none (whole image); auto = scene when every image has one, else sam3 (default: auto)",
-    )
-    p.add_argument(
-        "--mask-dir",
-        metavar="DIR",
-        help="folder of masks for --masks folder, matched by image stem",
-    )
     p.add_argument(
         "--out",
         metavar="CACHE",
         help="cache folder (default: DATA/edges, or ~/.cache/sharpsplat/... when DATA is read-only)",
     )
     p.add_argument(
-        "--downscale", type=float, default=1, help="training resolution factor (as for train)"
+        "--downscale",
+        type=float,
+        default=TrainConfig.downscale,
+        help=f"training resolution factor, as for train (default {TrainConfig.downscale})",
     )
     p.add_argument(
-        "--test-every", type=int, default=8, help="held-out split, as for train (default: 8)"
+        "--test-every",
+        type=int,
+        default=TrainConfig.test_every,
+        help=f"held-out split, as for train (default {TrainConfig.test_every})",
     )
     p.add_argument(
         "--all-views", action="store_true", help="also the held-out views (for evaluation)"
     )
-    g = p.add_argument_group("SAM 3")
-    g.add_argument(
-        "--sam3-model",
-        metavar="PATH_OR_HUB_ID",
-        default=None,
-        help="local folder or Hub id of the weights (default: $SHARPSPLAT_SAM3_MODEL or facebook/sam3)",
-    )
+    g = p.add_argument_group("masks (SAM 3, CLIPSeg, folder, scene, none)")
+    add_options(g, MaskConfig)
     g.add_argument(
         "--prompt",
         action="append",
         dest="prompts",
         metavar="TEXT",
-        help=f"text prompt, repeat for several (replaces the defaults: {_PROMPTS_HELP})",
+        help="text prompt, repeat for several (replaces the defaults: "
+        + ", ".join(f'"{t}"' for t in SAM3_PROMPTS)
+        + "); SAM 3 also reads $SHARPSPLAT_SAM3_MODEL",
     )
-    g.add_argument(
-        "--score-threshold", type=float, default=0.5, help="keep instances scoring above (0.5)"
-    )
-    g.add_argument(
-        "--mask-threshold", type=float, default=0.5, help="mask probability threshold (0.5)"
-    )
-    g.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N (default: auto)")
-    g.add_argument("--sam3-dtype", default="float32", choices=("float32", "bfloat16", "float16"))
-    g.add_argument("--batch-size", type=int, default=1, help="images per SAM 3 vision batch (1)")
-    c = p.add_argument_group("CLIPSeg (--masks clipseg; --prompt, --device, --batch-size as above)")
-    c.add_argument(
-        "--clipseg-model",
-        metavar="PATH_OR_HUB_ID",
-        default="CIDAS/clipseg-rd64-refined",
-        help="local folder or Hub id (default: CIDAS/clipseg-rd64-refined)",
-    )
-    c.add_argument("--clipseg-threshold", type=float, default=0.4, help="relevance threshold (0.4)")
-    e = p.add_argument_group("edge maps (docs/edges.md)")
-    e.add_argument("--bilateral-kernel", type=int, default=5, help="bilateral window side, px (5)")
-    e.add_argument(
-        "--sigma-color", type=float, default=0.1, help="bilateral range sigma, intensity (0.1)"
-    )
-    e.add_argument(
-        "--sigma-space", type=float, default=1.5, help="bilateral spatial sigma, px (1.5)"
-    )
-    e.add_argument(
-        "--bilateral-on",
-        choices=("gray", "rgb"),
-        default="gray",
-        help="filter gray or colour (gray)",
-    )
-    e.add_argument("--dilate", type=int, default=5, help="mask dilation kernel side, px (5)")
-    e.add_argument(
-        "--normalize", choices=("max", "percentile"), default="max", help="normalisation (max)"
-    )
-    e.add_argument("--percentile", type=float, default=99.0, help="for --normalize percentile (99)")
-    e.add_argument(
-        "--min-scale", type=float, default=0.01, help="normaliser floor, Sobel units (0.01)"
-    )
+    add_options(p.add_argument_group("edge maps (docs/edges.md)"), EdgeParams)
     p.add_argument(
         "--no-previews", action="store_true", help="skip the preview images and contact sheet"
     )
@@ -108,53 +61,34 @@ def default_out(data: Path) -> Path:
     data = Path(data).resolve()
     if os.access(data, os.W_OK):
         return data / "edges"
-    from sharpsplat.scene.loader import default_cache_dir
-
     return default_cache_dir(data) / "edges"
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch, kornia and the cache load only when the verb runs (--help stays fast)
     from sharpsplat.edges.cache import NoBuildingWarning, build_cache
-    from sharpsplat.edges.maps import EdgeParams
-    from sharpsplat.edges.masks import make_mask_source
+    from sharpsplat.edges.sources import make_mask_source
     from sharpsplat.scene import load_scene
 
-    params = EdgeParams(
-        bilateral_kernel=args.bilateral_kernel,
-        sigma_color=args.sigma_color,
-        sigma_space=args.sigma_space,
-        bilateral_on=args.bilateral_on,
-        dilate_kernel=args.dilate,
-        normalize=args.normalize,
-        percentile=args.percentile,
-        min_scale=args.min_scale,
-    )
+    params = apply_options(EdgeParams(), args)
+    masks = apply_options(MaskConfig(), args)
+    if args.prompts:
+        masks = dataclasses.replace(masks, prompts=tuple(args.prompts))
+    if args.sam3_model is None and os.environ.get("SHARPSPLAT_SAM3_MODEL"):
+        masks = dataclasses.replace(masks, sam3_model=os.environ["SHARPSPLAT_SAM3_MODEL"])
     data = Path(args.data)
     with warnings.catch_warnings():
         # The edges stage needs no 3D points; the loader's advice about them is for training.
         warnings.filterwarnings("ignore", message=".*no 3D points.*")
         scene = load_scene(data, downscale=args.downscale, test_every=args.test_every)
     views = scene.views if args.all_views else scene.train
-    kind = args.masks
+    kind = masks.source
     if kind == "auto":
         kind = "scene" if views and all(v.building_mask_path for v in views) else "sam3"
         print(f"masks: {kind} (auto)", file=sys.stderr)
-    if args.mask_dir and kind != "folder":
+    if masks.mask_dir and kind != "folder":
         raise ValueError(f"--mask-dir is only used with --masks folder (masks are {kind})")
-    sam3_model = args.sam3_model or os.environ.get("SHARPSPLAT_SAM3_MODEL") or "facebook/sam3"
-    source = make_mask_source(
-        kind,
-        mask_dir=args.mask_dir,
-        sam3_model=sam3_model,
-        prompts=args.prompts,
-        score_threshold=args.score_threshold,
-        mask_threshold=args.mask_threshold,
-        device=args.device,
-        dtype=args.sam3_dtype,
-        batch_size=args.batch_size,
-        clipseg_model=args.clipseg_model,
-        clipseg_threshold=args.clipseg_threshold,
-    )
+    source = make_mask_source(kind, masks)
     out = Path(args.out) if args.out else default_out(data)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", NoBuildingWarning)

@@ -18,20 +18,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 
-from sharpsplat.edges.masks import MaskSource
-from sharpsplat.edges.sam3 import (
-    DEFAULT_PROMPTS,
-    Preprocess,
-    _check_folder,
-    _first_line,
-    _looks_like_path,
+from sharpsplat.config import SAM3_PROMPTS, MaskConfig
+from sharpsplat.edges.hub import (
+    check_model_folder,
+    first_line,
     folder_identity,
+    looks_like_path,
     resolve_model_folder,
 )
+from sharpsplat.edges.masks import MaskSource
+from sharpsplat.edges.sam3 import Preprocess
 from sharpsplat.scene.types import View
 
-DEFAULT_CLIPSEG_MODEL = "CIDAS/clipseg-rd64-refined"
 # Used only when the folder has no preprocessor_config.json (CIDAS' checkpoints ship one).
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -60,18 +61,18 @@ class ClipSegMasks(MaskSource):
 
     def __init__(
         self,
-        model: str = DEFAULT_CLIPSEG_MODEL,
+        model: str = MaskConfig.clipseg_model,
         *,
-        prompts: Sequence[str] = DEFAULT_PROMPTS,
-        threshold: float = 0.4,
-        device: str = "auto",
-        batch_size: int = 1,
+        prompts: Sequence[str] = SAM3_PROMPTS,
+        threshold: float = MaskConfig.clipseg_threshold,
+        device: str = MaskConfig.device,
+        batch_size: int = MaskConfig.batch_size,
     ) -> None:
         cleaned = [" ".join(p.split()) for p in prompts]
         if not cleaned:
             raise ValueError(
                 "no CLIPSeg prompts given: pass at least one --prompt TEXT "
-                f"(default: {', '.join(DEFAULT_PROMPTS)})"
+                f"(default: {', '.join(SAM3_PROMPTS)})"
             )
         if any(not p for p in cleaned):
             raise ValueError("empty CLIPSeg prompt: every --prompt needs some text")
@@ -86,7 +87,7 @@ class ClipSegMasks(MaskSource):
         self.stats: dict[str, dict[str, Any]] = {}
 
     def key(self) -> dict[str, Any]:
-        if _looks_like_path(self.model_id):
+        if looks_like_path(self.model_id):
             folder = Path(self.model_id).expanduser()
             if not folder.is_dir():
                 raise FileNotFoundError(f"CLIPSeg model folder not found: {folder}")
@@ -101,21 +102,20 @@ class ClipSegMasks(MaskSource):
         }
 
     def validate(self, views: Sequence[View]) -> None:
-        if _looks_like_path(self.model_id):
+        if looks_like_path(self.model_id):
             folder = Path(self.model_id).expanduser()
             if not folder.is_dir():
                 raise FileNotFoundError(f"CLIPSeg model folder not found: {folder}")
-            _check_folder(folder, "CLIPSeg", "CLIPSegForImageSegmentation")
+            check_model_folder(folder, "CLIPSeg", "CLIPSegForImageSegmentation")
 
     def load(self) -> dict[str, Any]:
         """Load model, tokenizer, preprocessing and the prompts' tokens (once)."""
         if self._loaded is not None:
             return self._loaded
-        import torch
         from transformers import AutoTokenizer, CLIPSegForImageSegmentation
 
         folder = resolve_model_folder(self.model_id, "CLIPSeg", _advice(self.model_id))
-        _check_folder(folder, "CLIPSeg", "CLIPSegForImageSegmentation")
+        check_model_folder(folder, "CLIPSeg", "CLIPSegForImageSegmentation")
         device = self.device_name
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -126,7 +126,7 @@ class ClipSegMasks(MaskSource):
             tokenizer = AutoTokenizer.from_pretrained(str(folder))
         except Exception as exc:
             raise RuntimeError(
-                f"cannot load CLIPSeg from {folder} ({type(exc).__name__}: {_first_line(exc)})"
+                f"cannot load CLIPSeg from {folder} ({type(exc).__name__}: {first_line(exc)})"
             ) from None
         model = model.to(device).eval()
         size = int(model.config.vision_config.image_size)
@@ -142,8 +142,6 @@ class ClipSegMasks(MaskSource):
         return self._loaded
 
     def masks(self, images: Sequence[Any], views: Sequence[View]) -> list[np.ndarray]:
-        import torch
-        import torch.nn.functional as F
 
         m = self.load()
         n_prompts = len(self.prompts)

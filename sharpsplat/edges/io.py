@@ -12,6 +12,7 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from sharpsplat.atomic import atomic_save, atomic_write_bytes
 
@@ -51,7 +52,6 @@ def decode_rgb(data: bytes, path: Path) -> np.ndarray:
     16-bit images are reduced to 8 bits. EXIF orientation is not applied (pixels must match
     the camera model's width and height, as in COLMAP).
     """
-    from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(io.BytesIO(data)) as im:
@@ -73,7 +73,6 @@ def decode_mask(data: bytes, path: Path) -> np.ndarray:
     nonzero (0/1 masks saved straight from numpy). A mask with an alpha channel and constant
     colour is read from its alpha.
     """
-    from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(io.BytesIO(data)) as im:
@@ -99,7 +98,6 @@ def decode_mask(data: bytes, path: Path) -> np.ndarray:
 
 def resize_mask(mask: np.ndarray, width: int, height: int) -> np.ndarray:
     """Nearest-neighbour resize of a bool [H, W] mask to [height, width] (keeps it binary)."""
-    from PIL import Image
 
     im = Image.fromarray(mask.astype(np.uint8) * 255)
     return np.asarray(im.resize((width, height), Image.Resampling.NEAREST)) >= 128
@@ -114,8 +112,8 @@ def encode_png16(values: np.ndarray) -> bytes:
     """[H, W] uint16 -> bytes of a 16-bit grayscale PNG (no row filter, zlib level 1, RLE).
 
     Written here rather than with Pillow because Pillow always runs PNG's adaptive row
-    filtering, which at 960x540 costs more than the compression itself (22 ms against 8 ms per
-    map); unfiltered rows with zlib's run-length strategy suit masked edge maps, which are mostly
+    filtering, which costs more than the compression itself (measured in docs/edges.md);
+    unfiltered rows with zlib's run-length strategy suit masked edge maps, which are mostly
     runs of zeros. The output is a plain PNG (any viewer, Pillow, `read_png16` read it).
     """
     if values.ndim != 2 or values.dtype != np.uint16:
@@ -150,7 +148,6 @@ def write_png16(dst: Path, values: np.ndarray) -> None:
 def read_png16_raw(path: Path) -> tuple[np.ndarray, float]:
     """The stored integers of a `write_png16` file and their full scale: ([H, W] uint16,
     65535.0), or (uint8, 255.0) for an 8-bit file (hand-made). Value = integer / scale."""
-    from PIL import Image
 
     with Image.open(path) as im:
         im.load()
@@ -170,7 +167,6 @@ def read_png16(path: Path) -> np.ndarray:
 
 def write_mask_png(dst: Path, mask: np.ndarray) -> None:
     """[H, W] bool -> 8-bit PNG, 255 = building, atomically."""
-    from PIL import Image
 
     im = Image.fromarray(mask.astype(np.uint8) * 255)
     atomic_save(dst, lambda f: im.save(f, format="PNG", compress_level=1))

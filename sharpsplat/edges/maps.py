@@ -12,80 +12,15 @@ Images are float32 [B, 3, H, W] in [0, 1]; edge maps are float32 [B, 1, H, W] in
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Literal
-
 import kornia
 import torch
 import torch.nn.functional as F
 
-NormMode = Literal["max", "percentile"]
+from sharpsplat.config import EdgeParams
 
 # Added under the square root so its gradient stays finite where Gx = Gy = 0 (flat regions of a
 # render); subtracted again (as its root) so a flat image has an edge magnitude of exactly 0.
 _MAG_EPS = 1e-12
-
-
-@dataclass(frozen=True)
-class EdgeParams:
-    """Parameters of the edge maps; every field is part of the edge cache's key.
-
-    Attributes:
-        bilateral_kernel: odd side of the bilateral filter window, in pixels.
-        sigma_color: bilateral range sigma in intensity units ([0, 1] images).
-        sigma_space: bilateral spatial sigma in pixels.
-        bilateral_on: "gray" filters the grayscale image (fast, the default), "rgb" filters the
-            colour photo and converts it to gray afterwards (the literal reading of the paper).
-        dilate_kernel: odd side of the square structuring element used to dilate the building
-            mask, in pixels (the paper: 5).
-        normalize: "max" divides by the per-image maximum over the region; "percentile" divides
-            by that percentile of the region's values and clips to 1 (robust to a few outliers).
-        percentile: the percentile (0, 100] for normalize="percentile".
-        min_scale: floor of the normaliser, in Sobel-magnitude units (intensity per pixel with
-            kornia's normalised Sobel kernel, a 0-to-1 step gives 0.5): a map whose strongest
-            edge is weaker than this is not stretched to full range, and an all-zero map stays
-            all zero instead of dividing 0 by 0.
-    """
-
-    bilateral_kernel: int = 5
-    sigma_color: float = 0.1
-    sigma_space: float = 1.5
-    bilateral_on: Literal["gray", "rgb"] = "gray"
-    dilate_kernel: int = 5
-    normalize: NormMode = "max"
-    percentile: float = 99.0
-    min_scale: float = 0.01
-
-    def __post_init__(self) -> None:
-        if self.bilateral_kernel < 1 or self.bilateral_kernel % 2 == 0:
-            raise ValueError(
-                f"bilateral_kernel must be a positive odd int, got {self.bilateral_kernel}"
-            )
-        if self.dilate_kernel < 1 or self.dilate_kernel % 2 == 0:
-            raise ValueError(f"dilate_kernel must be a positive odd int, got {self.dilate_kernel}")
-        if self.sigma_color <= 0 or self.sigma_space <= 0:
-            raise ValueError("sigma_color and sigma_space must be > 0")
-        if self.bilateral_on not in ("gray", "rgb"):
-            raise ValueError(f"bilateral_on must be 'gray' or 'rgb', got {self.bilateral_on!r}")
-        if self.normalize not in ("max", "percentile"):
-            raise ValueError(f"normalize must be 'max' or 'percentile', got {self.normalize!r}")
-        if not 0.0 < self.percentile <= 100.0:
-            raise ValueError(f"percentile must be in (0, 100], got {self.percentile}")
-        if self.min_scale <= 0:
-            raise ValueError(f"min_scale must be > 0, got {self.min_scale}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict (for the cache manifest and run configs)."""
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> EdgeParams:
-        """Inverse of `to_dict`; unknown keys are an error (a newer cache format)."""
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown edge parameters: {sorted(unknown)}")
-        return cls(**data)
 
 
 def _check_images(images: torch.Tensor, name: str = "images") -> None:
@@ -115,10 +50,9 @@ def _sliced_sobel(gray: torch.Tensor) -> torch.Tensor:
     """The same normalised Sobel pair as `_kornia_sobel`, from shifted slices of the padded image.
 
     Mathematically identical (separable form: [1, 2, 1] smoothing across, central difference
-    along, / 8; replicated border) and used where a gradient is needed: on the CPU (torch 2.13)
-    the backward of kornia's one-channel convolution took 7 ms at 320x240 on 2 cores, which made
-    the edge term cost ~10 % of a training step, and autograd through these slices takes a
-    fraction of that (docs/training.md). tests/edges checks values and gradients against kornia.
+    along, / 8; replicated border) and used where a gradient is needed: on the CPU the backward
+    of kornia's one-channel convolution made the edge term a sizeable part of a training step,
+    and autograd through these slices takes a fraction of that (measured in docs/edges.md). tests/edges checks values and gradients against kornia.
     """
     p = F.pad(gray, (1, 1, 1, 1), mode="replicate")  # [B, 1, H + 2, W + 2]
     smooth_y = p[..., :-2, :] + 2.0 * p[..., 1:-1, :] + p[..., 2:, :]  # [B, 1, H, W + 2]

@@ -29,7 +29,6 @@ from sharpsplat.edges.io import (
 )
 from sharpsplat.scene.types import View
 
-MASK_SOURCES = ("sam3", "clipseg", "folder", "scene", "none")
 MASK_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
@@ -210,56 +209,3 @@ class SceneMasks(_FileMasks):
 
     def path_for(self, view: View) -> Path | None:
         return None if view.building_mask_path is None else Path(view.building_mask_path)
-
-
-def make_mask_source(
-    kind: str,
-    *,
-    mask_dir: Path | str | None = None,
-    sam3_model: str = "facebook/sam3",
-    prompts: Sequence[str] | None = None,
-    score_threshold: float = 0.5,
-    mask_threshold: float = 0.5,
-    device: str = "auto",
-    dtype: str = "float32",
-    batch_size: int = 1,
-    clipseg_model: str = "CIDAS/clipseg-rd64-refined",
-    clipseg_threshold: float = 0.4,
-) -> MaskSource:
-    """Build a mask source by name ("sam3", "clipseg", "folder", "scene", "none").
-
-    Models are loaded lazily, on the first image that needs a mask, so an up-to-date cache never
-    loads them.
-    """
-    if kind == "none":
-        return NoMasks()
-    if kind == "scene":
-        return SceneMasks()
-    if kind == "folder":
-        if mask_dir is None:
-            raise ValueError("--masks folder needs --mask-dir DIR")
-        return FolderMasks(mask_dir)
-    if kind == "sam3":
-        from sharpsplat.edges.sam3 import DEFAULT_PROMPTS, Sam3Masks
-
-        return Sam3Masks(
-            sam3_model,
-            prompts=DEFAULT_PROMPTS if prompts is None else prompts,
-            score_threshold=score_threshold,
-            mask_threshold=mask_threshold,
-            device=device,
-            dtype=dtype,
-            batch_size=batch_size,
-        )
-    if kind == "clipseg":
-        from sharpsplat.edges.clipseg import ClipSegMasks
-        from sharpsplat.edges.sam3 import DEFAULT_PROMPTS
-
-        return ClipSegMasks(
-            clipseg_model,
-            prompts=DEFAULT_PROMPTS if prompts is None else prompts,
-            threshold=clipseg_threshold,
-            device=device,
-            batch_size=batch_size,
-        )
-    raise ValueError(f"unknown mask source {kind!r}; choose one of {', '.join(MASK_SOURCES)}")

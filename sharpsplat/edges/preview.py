@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from PIL import Image, ImageDraw
 
 from sharpsplat.atomic import atomic_save
 
@@ -24,7 +26,7 @@ def mask_outline(mask: np.ndarray, width: int = 2) -> np.ndarray:
     """Inner boundary of a bool [H, W] mask, `width` pixels thick (bool [H, W]).
 
     The mask minus its erosion by a (2 width + 1) square, done separably with boolean ANDs of
-    shifted slices (10x faster than a float max-pool at 960x540). Outside the image counts as
+    shifted slices (much faster than a float max-pool). Outside the image counts as
     building, so a building cut by the image border gets no outline along that border.
     """
     h, w = mask.shape
@@ -49,7 +51,6 @@ def overlay(image: np.ndarray, mask: np.ndarray, edges: np.ndarray) -> np.ndarra
     Returns:
         [H, W, 3] uint8.
     """
-    import torch
 
     img = torch.from_numpy(np.ascontiguousarray(image)).to(torch.float32)
     m = torch.from_numpy(np.ascontiguousarray(mask))
@@ -76,7 +77,6 @@ def write_preview(
     Returns:
         With `thumb`, a THUMB_WIDTH-wide PIL thumbnail of it for the contact sheet, else None.
     """
-    from PIL import Image
 
     im = Image.fromarray(overlay(image, mask, edges))
     atomic_save(dst, lambda f: im.save(f, format="JPEG", quality=90))
@@ -84,7 +84,6 @@ def write_preview(
 
 
 def _thumbnail(im: Any, width: int = THUMB_WIDTH) -> Any:
-    from PIL import Image
 
     h = max(1, round(im.height * width / im.width))
     # reducing_gap: box-reduce by an integer factor first, then a cheap final resample.
@@ -114,7 +113,6 @@ def contact_sheet(
         max_items: more previews than this are sampled evenly (`sheet_sample`; the title says so).
         title: heading line.
     """
-    from PIL import Image, ImageDraw
 
     if not items:
         return

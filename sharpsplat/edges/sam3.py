@@ -21,108 +21,22 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 
-from sharpsplat.edges.io import list_names, sha256_file
+from sharpsplat.config import SAM3_PROMPTS, MaskConfig
+from sharpsplat.edges.hub import (
+    check_model_folder,
+    first_line,
+    folder_identity,
+    looks_like_path,
+    resolve_model_folder,
+)
 from sharpsplat.edges.masks import MaskSource
 from sharpsplat.scene.types import View
 
-# The paper's five prompts.
-DEFAULT_PROMPTS: tuple[str, ...] = (
-    "building",
-    "concrete structure",
-    "modern architecture",
-    "white building facade",
-    "roof",
-)
-DEFAULT_MODEL = "facebook/sam3"
-
-_WEIGHT_PATTERNS = ("*.safetensors", "pytorch_model*.bin")
-_TOKENIZER_FILES = ("tokenizer.json", "vocab.json")
 # PIL resample codes used in preprocessor configs -> torch interpolate modes.
 _RESAMPLE = {0: "nearest", 2: "bilinear", 3: "bicubic"}
-
-
-def _access_help(model: str) -> str:
-    return (
-        f"if {model} is gated (facebook/sam3 is), request access at "
-        f"https://huggingface.co/{model}, then run `huggingface-cli login` (or set HF_TOKEN); "
-        "or copy the model folder (config.json, model.safetensors, tokenizer files, "
-        "preprocessor_config.json) from a machine that has it and pass --sam3-model "
-        "/path/to/folder; without SAM 3: --masks clipseg, folder, scene or none"
-    )
-
-
-def _looks_like_path(model: str) -> bool:
-    return (
-        model.startswith(("/", "./", "../", "~", "."))
-        or "\\" in model
-        or model.count("/") > 1
-        or Path(model).expanduser().exists()
-    )
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
-
-
-def resolve_model_folder(model: str, what: str = "SAM 3", advice: str | None = None) -> Path:
-    """A local folder holding a model's files: `model` itself or a Hub download/cache hit.
-
-    Raises:
-        FileNotFoundError: a path that does not exist.
-        RuntimeError: the Hub id cannot be fetched (gated, offline, unknown); the message says
-            how to get access or how to point at a local copy (`advice`).
-    """
-    if _looks_like_path(model):
-        folder = Path(model).expanduser()
-        if not folder.is_dir():
-            raise FileNotFoundError(f"{what} model folder not found: {folder}")
-        return folder
-    from huggingface_hub import snapshot_download
-
-    try:
-        local = snapshot_download(
-            model,
-            allow_patterns=["*.json", "*.txt", "*.safetensors", "*.model"],
-        )
-    except Exception as exc:  # gated, offline, unknown repo: all end in the same advice
-        raise RuntimeError(
-            f"cannot load {what} weights {model!r} ({type(exc).__name__}: {_first_line(exc)}). "
-            + (advice if advice is not None else _access_help(model))
-        ) from None
-    return Path(local)
-
-
-def _check_folder(folder: Path, what: str = "SAM 3", model_class: str = "Sam3Model") -> None:
-    missing = []
-    if not (folder / "config.json").is_file():
-        missing.append("config.json")
-    if not any(any(folder.glob(p)) for p in _WEIGHT_PATTERNS):
-        missing.append("model.safetensors")
-    if not any((folder / f).is_file() for f in _TOKENIZER_FILES):
-        missing.append("tokenizer.json (or vocab.json + merges.txt)")
-    if missing:
-        raise FileNotFoundError(
-            f"{what} model folder {folder} lacks {list_names(missing)}; "
-            f"it must hold a transformers {model_class} checkpoint and its tokenizer"
-        )
-
-
-def folder_identity(folder: Path) -> dict[str, Any]:
-    """Content identity of a local model folder without hashing gigabytes of weights.
-
-    config.json, preprocessor and tokenizer files are hashed; weight files contribute their
-    names and sizes (a re-trained checkpoint of the same architecture and size would collide:
-    pass a new folder name and `--force` in that rare case).
-    """
-    ident: dict[str, Any] = {}
-    for name in ("config.json", "preprocessor_config.json", "tokenizer.json", "vocab.json"):
-        if (folder / name).is_file():
-            ident[name] = sha256_file(folder / name)[:16]
-    weights = sorted(p for pat in _WEIGHT_PATTERNS for p in folder.glob(pat))
-    ident["weights"] = [[p.name, p.stat().st_size] for p in weights]
-    return ident
 
 
 @dataclass
@@ -176,8 +90,6 @@ class Preprocess:
 
     def __call__(self, images: Sequence[Any], device: Any, dtype: Any) -> Any:
         """[H, W, 3] float tensors in [0, 1] (sizes may differ) -> [B, 3, h, w] model input."""
-        import torch
-        import torch.nn.functional as F
 
         batch = []
         for img in images:
@@ -215,20 +127,20 @@ class Sam3Masks(MaskSource):
 
     def __init__(
         self,
-        model: str = DEFAULT_MODEL,
+        model: str = MaskConfig.sam3_model,
         *,
-        prompts: Sequence[str] = DEFAULT_PROMPTS,
-        score_threshold: float = 0.5,
-        mask_threshold: float = 0.5,
-        device: str = "auto",
-        dtype: str = "float32",
-        batch_size: int = 1,
+        prompts: Sequence[str] = SAM3_PROMPTS,
+        score_threshold: float = MaskConfig.score_threshold,
+        mask_threshold: float = MaskConfig.mask_threshold,
+        device: str = MaskConfig.device,
+        dtype: str = MaskConfig.sam3_dtype,
+        batch_size: int = MaskConfig.batch_size,
     ) -> None:
         cleaned = [" ".join(p.split()) for p in prompts]
         if not cleaned:
             raise ValueError(
                 "no SAM 3 prompts given: pass at least one --prompt TEXT "
-                f"(default: {', '.join(DEFAULT_PROMPTS)})"
+                f"(default: {', '.join(SAM3_PROMPTS)})"
             )
         if any(not p for p in cleaned):
             raise ValueError("empty SAM 3 prompt: every --prompt needs some text")
@@ -252,7 +164,7 @@ class Sam3Masks(MaskSource):
 
     # ---- identity -------------------------------------------------------------------------
     def key(self) -> dict[str, Any]:
-        if _looks_like_path(self.model_id):
+        if looks_like_path(self.model_id):
             folder = Path(self.model_id).expanduser()
             if not folder.is_dir():
                 raise FileNotFoundError(f"SAM 3 model folder not found: {folder}")
@@ -269,21 +181,20 @@ class Sam3Masks(MaskSource):
         }
 
     def validate(self, views: Sequence[View]) -> None:
-        if _looks_like_path(self.model_id):
+        if looks_like_path(self.model_id):
             folder = Path(self.model_id).expanduser()
             if not folder.is_dir():
                 raise FileNotFoundError(f"SAM 3 model folder not found: {folder}")
-            _check_folder(folder)
+            check_model_folder(folder)
 
     # ---- loading --------------------------------------------------------------------------
     def load(self) -> dict[str, Any]:
         """Load model, tokenizer and preprocessing (once). Errors are one line with advice."""
         if self._loaded is not None:
             return self._loaded
-        import torch
 
         folder = resolve_model_folder(self.model_id)
-        _check_folder(folder)
+        check_model_folder(folder)
         device = self.device_name
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -298,14 +209,13 @@ class Sam3Masks(MaskSource):
             model = Sam3Model.from_pretrained(str(folder), dtype=dtype)
         except Exception as exc:
             raise RuntimeError(
-                f"cannot load SAM 3 weights from {folder} ({type(exc).__name__}: "
-                f"{_first_line(exc)})"
+                f"cannot load SAM 3 weights from {folder} ({type(exc).__name__}: {first_line(exc)})"
             ) from None
         try:
             tokenizer = AutoTokenizer.from_pretrained(str(folder))
         except Exception as exc:
             raise RuntimeError(
-                f"cannot load the SAM 3 tokenizer from {folder} ({_first_line(exc)})"
+                f"cannot load the SAM 3 tokenizer from {folder} ({first_line(exc)})"
             ) from None
         model = model.to(device).eval()
         cfg = model.config
@@ -325,8 +235,6 @@ class Sam3Masks(MaskSource):
     def _text_embeds(self) -> tuple[Any, Any]:
         """Prompt features [P, L, D] and attention mask [P, L], computed once per run."""
         if self._text is None:
-            import torch
-
             m = self.load()
             tok = m["tokenizer"](
                 self.prompts,
@@ -344,8 +252,6 @@ class Sam3Masks(MaskSource):
 
     # ---- inference ------------------------------------------------------------------------
     def masks(self, images: Sequence[Any], views: Sequence[View]) -> list[np.ndarray]:
-        import torch
-        import torch.nn.functional as F
         from transformers.modeling_outputs import BaseModelOutputWithPooling
         from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
 

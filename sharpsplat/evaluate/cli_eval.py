@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from sharpsplat.config import BACKENDS, parse_background
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", nargs="?", help="run folder (config.json, point_cloud/...)")
@@ -16,33 +18,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--background", help="R,G,B in [0,1] behind the Gaussians (default: the run's, black)"
     )
-    parser.add_argument("--backend", default="auto", choices=["auto", "cpu", "cuda", "reference"])
+    parser.add_argument("--backend", default="auto", choices=BACKENDS)
     parser.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
     parser.add_argument("--no-renders", action="store_true", help="do not save the renders")
 
 
-def parse_background(text: str | None) -> tuple[float, float, float] | None:
-    """ "1,1,1" / "white" / "black" -> RGB tuple; None stays None."""
-    if text is None:
-        return None
-    named = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
-    if text.lower() in named:
-        return named[text.lower()]
-    parts = [float(p) for p in text.split(",")]
-    if len(parts) != 3 or not all(0 <= p <= 1 for p in parts):
-        raise ValueError(f"--background wants R,G,B in [0, 1], got {text!r}")
-    return (parts[0], parts[1], parts[2])
+def _background(text: str | None) -> tuple[float, float, float] | None:
+    """--background as RGB (None = the run's); "random" is a training switch, not a colour."""
+    rgb = None if text is None else parse_background(text)
+    if rgb == "random":
+        raise ValueError("--background random is for training; give black, white or R,G,B")
+    return rgb  # type: ignore[return-value]
 
 
 def format_means(mean: dict[str, float]) -> str:
     """One line of the mean metrics."""
-    from sharpsplat.evaluate.report import COLUMNS, _fmt
+    from sharpsplat.evaluate.tables import COLUMNS, format_metric  # torch: not for --help
 
-    return "  ".join(f"{h} {_fmt(k, mean.get(k, float('nan')))}" for k, h in COLUMNS)
+    return "  ".join(f"{h} {format_metric(k, mean.get(k, float('nan')))}" for k, h in COLUMNS)
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch and the renderer load only when the verb runs (--help stays fast)
     from sharpsplat.evaluate.evaluate import evaluate_run
+    from sharpsplat.evaluate.tables import format_metric
 
     if args.run is None and (args.ply is None or args.data is None):
         raise ValueError("give a run folder, or --ply together with --data")
@@ -54,16 +53,15 @@ def run(args: argparse.Namespace) -> int:
         out=args.out,
         downscale=args.downscale,
         test_every=args.test_every,
-        background=parse_background(args.background),
+        background=_background(args.background),
         backend=args.backend,
         lpips=not args.no_lpips,
         save_renders=not args.no_renders,
         progress=True,
     )
-    from sharpsplat.evaluate.report import _fmt
-
     for rec in res.per_image:
-        print(f"{rec['name']}: PSNR {_fmt('psnr', rec['psnr'])}  SSIM {_fmt('ssim', rec['ssim'])}")
+        psnr, ssim = format_metric("psnr", rec["psnr"]), format_metric("ssim", rec["ssim"])
+        print(f"{rec['name']}: PSNR {psnr}  SSIM {ssim}")
     print(f"mean over {len(res.per_image)} views: {format_means(res.mean)}")
     out = res.info.get("out")
     if out:

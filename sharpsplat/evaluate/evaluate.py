@@ -12,6 +12,7 @@ Output folder (default ``RUN/eval/iteration_<N>/``): ``metrics.json`` (per image
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -22,10 +23,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from PIL import Image
+from tqdm import tqdm
 
-from sharpsplat.atomic import atomic_write_text
-from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
-from sharpsplat.evaluate.report import _json_safe, write_csv
+from sharpsplat.atomic import atomic_write_bytes, atomic_write_text
+from sharpsplat.config import load_config
+from sharpsplat.evaluate.lpips import get_lpips
+from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER, image_metrics
+from sharpsplat.evaluate.tables import json_safe, write_csv
+from sharpsplat.gaussians.model import GaussianModel
+from sharpsplat.gaussians.render import render_view
+from sharpsplat.scene import load_image, load_mask, load_scene
 
 # A render whose mean alpha is below this sees (almost) nothing of the model.
 _EMPTY_ALPHA = 1e-3
@@ -53,7 +62,7 @@ class EvalResult:
         out.mkdir(parents=True, exist_ok=True)
         payload = {"mean": self.mean, "per_image": self.per_image, "info": self.info}
         jpath, cpath = out / "metrics.json", out / "metrics.csv"
-        atomic_write_text(jpath, json.dumps(_json_safe(payload), indent=2) + "\n")
+        atomic_write_text(jpath, json.dumps(json_safe(payload), indent=2) + "\n")
         keys = ["name", *HIGHER_IS_BETTER, "coverage"]
         recs = [{k: rec.get(k, "") for k in keys} for rec in self.per_image]
         recs.append({"name": "mean", **{k: self.mean.get(k, "") for k in keys[1:]}})
@@ -82,11 +91,6 @@ def _mean(values: list[float]) -> float:
 
 
 def _save_png(path: Path, image: np.ndarray) -> None:
-    import io
-
-    from PIL import Image
-
-    from sharpsplat.atomic import atomic_write_bytes
 
     buf = io.BytesIO()
     Image.fromarray((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)).save(buf, format="PNG")
@@ -115,11 +119,6 @@ def evaluate_views(
     Raises:
         ValueError: no views, or a render whose size differs from its view's photo.
     """
-    import torch
-
-    from sharpsplat.evaluate.lpips import get_lpips
-    from sharpsplat.evaluate.metrics import image_metrics
-    from sharpsplat.scene import load_image, load_mask
 
     if not views:
         raise ValueError("no test views to evaluate (the dataset's split holds none)")
@@ -128,8 +127,6 @@ def evaluate_views(
     per: list[dict[str, Any]] = []
     it = views
     if progress:
-        from tqdm import tqdm
-
         it = tqdm(views, desc="eval", unit="view", leave=False)
     for view in it:
         with torch.no_grad():
@@ -161,7 +158,6 @@ def evaluate_views(
 
 
 def _pick_device(backend: str, device: str) -> str:
-    import torch
 
     if device != "auto":
         return device
@@ -181,9 +177,6 @@ def evaluate_model(
     Raises ValueError when every render is (nearly) empty: the cameras do not see the model,
     which means the model and the dataset do not belong together.
     """
-    import torch
-
-    from sharpsplat.train.render import render_view
 
     bg = torch.tensor(list(background), dtype=torch.float32, device=model.device)
 
@@ -302,14 +295,10 @@ def evaluate_run(
     Raises:
         FileNotFoundError: no run / PLY / dataset; ValueError: cameras do not match.
     """
-    from sharpsplat.gaussians.model import GaussianModel
-    from sharpsplat.scene import load_scene
 
     cfg = None
     run_dir = Path(run) if run is not None else None
     if run_dir is not None:
-        from sharpsplat.config import load_config
-
         if not run_dir.is_dir():
             raise FileNotFoundError(f"run folder {run_dir} does not exist")
         cfg = load_config(run_dir / "config.json")

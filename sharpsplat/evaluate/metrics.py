@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 
+import kornia
 import torch
 import torch.nn.functional as F
 
@@ -96,7 +97,6 @@ def ssim_map(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     Computed only where the window fits inside the image ("valid"), as in Wang et al.'s
     reference code, so no padding values enter the score.
     """
-    import kornia
 
     _check_pair(pred, gt)
     m = kornia.metrics.ssim(
@@ -122,7 +122,6 @@ def detect_edges(
     img: torch.Tensor, low: float = CANNY_LOW, high: float = CANNY_HIGH
 ) -> torch.Tensor:
     """Canny edges of ``img`` [B, 3, H, W] (luma, 5x5 Gaussian sigma 1, hysteresis). -> bool."""
-    import kornia
 
     _, edges = kornia.filters.canny(_gray(img.clamp(0, 1)), low, high)
     return edges > 0.5

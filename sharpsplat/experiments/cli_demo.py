@@ -10,8 +10,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from sharpsplat.atomic import atomic_write_text
+from sharpsplat.config import BACKENDS, STRATEGIES, LossConfig, TrainConfig
+from sharpsplat.options import finite_float, parse_list
+
+_LAMBDAS = parse_list(finite_float, "finite numbers")
+_SEEDS = parse_list(int, "seeds")
 
 
 @dataclass(frozen=True)
@@ -24,7 +32,7 @@ class DemoBudget:
     samples: int  # town supersampling (rays per pixel side)
     iterations: int
     eval_at: tuple[int, ...]
-    edge_weights: tuple[float, ...]
+    lambda_edges: tuple[float, ...]
     max_gaussians: int  # densification cap, keeps CPU time bounded
     sh_degree: int
     test_every: int
@@ -39,6 +47,11 @@ class DemoBudget:
             "densify.start_iter": self.densify_start,
             "densify.stop_iter": self.densify_stop,
             "densify.every": self.densify_every,
+            # the same budget for --strategy mcmc (its cap is the count cap above)
+            "mcmc.cap_max": self.max_gaussians,
+            "mcmc.start_iter": self.densify_start,
+            "mcmc.stop_iter": self.densify_stop,
+            "mcmc.every": self.densify_every,
             "sh_degree": self.sh_degree,
             # One SH band per quarter of the run, instead of every 1000 steps.
             "sh_degree_every": max(1, self.iterations // 4),
@@ -54,7 +67,7 @@ FULL = DemoBudget(
     samples=3,
     iterations=2000,
     eval_at=(1000, 2000),
-    edge_weights=(0.01,),
+    lambda_edges=(LossConfig.lambda_edge,),
     max_gaussians=150000,
     sh_degree=3,
     test_every=8,
@@ -69,7 +82,7 @@ QUICK = DemoBudget(
     samples=1,
     iterations=40,
     eval_at=(20, 40),
-    edge_weights=(0.01,),
+    lambda_edges=(LossConfig.lambda_edge,),
     max_gaussians=5000,
     sh_degree=0,
     test_every=8,
@@ -83,8 +96,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     parser.add_argument("--quick", action="store_true", help="tiny town and budget (CI, <1 min)")
     parser.add_argument("--iterations", type=int, help="override the training iterations")
-    parser.add_argument("--edge-weight", help="override λ_edge, comma-separated for a sweep")
-    parser.add_argument("--backend", default="auto", choices=["auto", "cpu", "cuda", "reference"])
+    parser.add_argument(
+        "--lambda-edge",
+        "--edge-weight",
+        dest="lambda_edges",
+        metavar="L[,L...]",
+        help=f"λ_edge of SharpSplat, comma-separated for a sweep (default {LossConfig.lambda_edge})",
+    )
+    parser.add_argument("--backend", default=TrainConfig.backend, choices=BACKENDS)
+    parser.add_argument(
+        "--strategy",
+        default=TrainConfig.strategy,
+        choices=STRATEGIES,
+        help=f"densification strategy (default {TrainConfig.strategy})",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the town and the training")
     parser.add_argument(
         "--seeds",
@@ -97,7 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def ensure_town(out: Path, b: DemoBudget, seed: int, progress: bool) -> Path:
     """The town dataset in ``out`` (generated once; regenerated when its settings differ)."""
-    from sharpsplat.scene.town import generate_town
+    from sharpsplat.town.generate import generate_town
 
     want = {k: getattr(b, k) for k in ("num_views", "width", "height", "samples")}
     want["seed"] = seed
@@ -105,25 +130,19 @@ def ensure_town(out: Path, b: DemoBudget, seed: int, progress: bool) -> Path:
     if out.is_dir() and stamp.is_file() and json.loads(stamp.read_text()) == want:
         return out
     path = generate_town(out, overwrite=True, progress=progress, **want)
-    from sharpsplat.atomic import atomic_write_text
-
     atomic_write_text(stamp, json.dumps(want) + "\n")
     return Path(path)
 
 
 def run(args: argparse.Namespace) -> int:
-    import time
-
-    from sharpsplat.evaluate.cli_compare import parse_floats, parse_seeds
-    from sharpsplat.evaluate.compare import CompareConfig, compare
+    from sharpsplat.config import CompareConfig
+    from sharpsplat.experiments.compare import compare  # torch and the trainer: not for --help
 
     t0 = time.perf_counter()
     b = QUICK if args.quick else FULL
     iterations = args.iterations or b.iterations
     eval_at = tuple(s for s in b.eval_at if s < iterations) + (iterations,)
-    weights = (
-        parse_floats(args.edge_weight, "--edge-weight") if args.edge_weight else b.edge_weights
-    )
+    lambda_edges = _LAMBDAS(args.lambda_edges) if args.lambda_edges else b.lambda_edges
     out = Path(args.out)
     progress = not args.quick
     print(f"[demo] town: {b.num_views} views at {b.width}x{b.height} -> {out / 'town'}")
@@ -131,11 +150,12 @@ def run(args: argparse.Namespace) -> int:
     cc = CompareConfig(
         iterations=iterations,
         eval_at=eval_at,
-        edge_weights=weights,
-        seeds=parse_seeds(args.seeds) if args.seeds else (args.seed,),
+        lambda_edges=lambda_edges,
+        seeds=_SEEDS(args.seeds) if args.seeds else (args.seed,),
         downscale=1,
         test_every=b.test_every,
         backend=args.backend,
+        strategy=args.strategy,
         overrides=b.overrides(),
         mask_source="scene",
         lpips=not args.no_lpips,
@@ -143,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     )
     settings_note = (
         f"demo budget: {b.num_views} town views at {b.width}x{b.height}, {iterations} iterations, "
-        f"evaluated at {', '.join(map(str, eval_at))}, λ_edge {', '.join(f'{w:g}' for w in weights)}, "
+        f"evaluated at {', '.join(map(str, eval_at))}, λ_edge {', '.join(f'{w:g}' for w in lambda_edges)}, "
         f"at most {b.max_gaussians} Gaussians, SH degree {b.sh_degree} (a CPU-sized budget, far "
         "below the paper's 15K iterations: absolute numbers are low, the comparison is the point)"
     )

@@ -22,48 +22,20 @@ import dataclasses
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sharpsplat.evaluate.report import Report, ReportRow, markdown_table, write_report
-
-
-@dataclass
-class CompareConfig:
-    """Settings shared by every run of a comparison.
-
-    Attributes:
-        iterations: training iterations per run.
-        eval_at: iterations evaluated (the last is always added).
-        edge_weights: λ_edge of the SharpSplat runs (the baseline, λ = 0, always runs).
-        seeds: training seeds; each method is trained once per seed (the same seeds for all).
-        downscale, test_every, backend, device: passed to every run unchanged.
-        overrides: extra TrainConfig fields for every run, dotted keys allowed
-            (e.g. {"densify.max_gaussians": 100000, "sh_degree": 1}).
-        mask_source: where the edge cache's building masks come from when no cache is given:
-            "scene" (the dataset's masks/), "folder" (``mask_dir``), "sam3", or "none".
-        mask_dir: folder of masks for ``mask_source="folder"``.
-        lpips: compute LPIPS in the evaluations.
-        progress: progress bars.
-    """
-
-    iterations: int = 15000
-    eval_at: tuple[int, ...] = (7000, 15000)
-    edge_weights: tuple[float, ...] = (0.01,)
-    seeds: tuple[int, ...] = (0,)
-    downscale: float = 1
-    test_every: int = 8
-    backend: str = "auto"
-    device: str = "auto"
-    overrides: dict[str, Any] = field(default_factory=dict)
-    mask_source: str = "scene"
-    mask_dir: str | None = None
-    lpips: bool = True
-    progress: bool = True
-
-    def eval_steps(self) -> list[int]:
-        return sorted({s for s in self.eval_at if 0 < s <= self.iterations} | {self.iterations})
+from sharpsplat.config import CompareConfig, TrainConfig, load_config
+from sharpsplat.edges.cache import EdgeCache, build_cache
+from sharpsplat.edges.sources import make_mask_source
+from sharpsplat.evaluate.evaluate import EvalResult, evaluate_run, list_iterations
+from sharpsplat.experiments.report import Report, markdown_table, write_report
+from sharpsplat.experiments.rows import ReportRow
+from sharpsplat.options import with_values
+from sharpsplat.scene import load_scene
+from sharpsplat.train.checkpoint import list_checkpoints
+from sharpsplat.train.loop import train
 
 
 def method_label(lambda_edge: float) -> str:
@@ -77,19 +49,6 @@ def run_name(lambda_edge: float, seed: int | None = None) -> str:
     return name if seed is None else f"{name}_seed{seed}"
 
 
-def _set_dotted(cfg: Any, key: str, value: Any) -> None:
-    obj = cfg
-    parts = key.split(".")
-    for p in parts[:-1]:
-        obj = getattr(obj, p)
-    if not hasattr(obj, parts[-1]):
-        raise ValueError(f"unknown training setting {key!r}")
-    current = getattr(obj, parts[-1])
-    if isinstance(current, tuple) and isinstance(value, list):
-        value = tuple(value)
-    setattr(obj, parts[-1], value)
-
-
 def train_config(
     data: Path,
     out: Path,
@@ -100,24 +59,25 @@ def train_config(
 ) -> Any:
     """The TrainConfig of one run: everything from ``cc``, only λ_edge and the cache differ
     (and the seed, ``cc.seeds[0]`` unless given)."""
-    from sharpsplat.config import TrainConfig
-
-    cfg = TrainConfig()
-    cfg.data = str(data)
-    cfg.out = str(out)
-    cfg.edges = str(edges) if (edges is not None and lambda_edge > 0) else None
-    cfg.iterations = int(cc.iterations)
-    cfg.eval_at = tuple(cc.eval_steps())
-    cfg.seed = int(cc.seeds[0] if seed is None else seed)
-    cfg.downscale = cc.downscale
-    cfg.test_every = int(cc.test_every)
-    cfg.backend = cc.backend
-    cfg.device = cc.device
-    cfg.progress = cc.progress
-    for k, v in cc.overrides.items():
-        _set_dotted(cfg, k, v)
-    cfg.loss.lambda_edge = float(lambda_edge)
-    return cfg
+    cfg = TrainConfig(
+        data=str(data),
+        out=str(out),
+        edges=str(edges) if (edges is not None and lambda_edge > 0) else None,
+        iterations=int(cc.iterations),
+        eval_at=tuple(cc.eval_steps()),
+        seed=int(cc.seeds[0] if seed is None else seed),
+        downscale=cc.downscale,
+        test_every=int(cc.test_every),
+        backend=cc.backend,
+        device=cc.device,
+        strategy=cc.strategy,
+        progress=cc.progress,
+    )
+    try:
+        cfg = with_values(cfg, cc.overrides)
+    except ValueError as exc:
+        raise ValueError(f"--set: {exc}") from None
+    return with_values(cfg, {"loss.lambda_edge": float(lambda_edge)})
 
 
 def _comparable(d: dict[str, Any]) -> dict[str, Any]:
@@ -133,10 +93,6 @@ def ensure_run(cfg: Any, scene: Any) -> Path:
 
     Raises ValueError when the folder holds a run with other settings (never overwritten).
     """
-    from sharpsplat.config import load_config
-    from sharpsplat.evaluate.evaluate import list_iterations
-    from sharpsplat.train.loop import train
-
     run = Path(cfg.out)
     if (run / "config.json").is_file():
         old = load_config(run / "config.json")
@@ -147,8 +103,6 @@ def ensure_run(cfg: Any, scene: Any) -> Path:
         its = list_iterations(run)
         if all(s in its for s in cfg.eval_at):
             return run
-        from sharpsplat.train.checkpoint import list_checkpoints
-
         if list_checkpoints(run):
             cfg = dataclasses.replace(cfg, resume=str(run))
             return Path(train(cfg, scene=scene))
@@ -158,8 +112,6 @@ def ensure_run(cfg: Any, scene: Any) -> Path:
 
 def ensure_eval(run: Path, iteration: int, scene: Any, cc: CompareConfig) -> Any:
     """Evaluates ``run`` at ``iteration`` unless ``eval/iteration_<N>/metrics.json`` is newer."""
-    from sharpsplat.evaluate.evaluate import EvalResult, evaluate_run, list_iterations
-
     out = run / "eval" / f"iteration_{iteration}"
     ply = list_iterations(run).get(iteration)
     if ply is None:
@@ -187,9 +139,6 @@ def ensure_edges(scene: Any, out: Path, cc: CompareConfig) -> Path:
     Covers the test views too: training reads only its own views' maps, and the report zooms
     into the test views where their edge maps are strongest.
     """
-    from sharpsplat.edges.cache import build_cache
-    from sharpsplat.edges.masks import make_mask_source
-
     source = make_mask_source(cc.mask_source, mask_dir=cc.mask_dir, device=cc.device)
     build_cache(scene.views, source, out, previews=False, progress=cc.progress)
     return out
@@ -199,8 +148,6 @@ def test_edge_maps(cache: Path | None, views: Sequence[Any]) -> dict[str, Any]:
     """{test image name -> [H, W] edge map} from ``cache`` for the views it holds."""
     if cache is None:
         return {}
-    from sharpsplat.edges.cache import EdgeCache
-
     try:
         c = EdgeCache.open(cache)
     except (FileNotFoundError, ValueError):
@@ -244,8 +191,6 @@ def compare(
         labels: dataset labels in the tables (default the folder names).
         log: where progress lines go (``print``, or a no-op).
     """
-    from sharpsplat.scene import load_scene
-
     cc = config or CompareConfig()
     out = Path(out)
     datasets = [Path(d) for d in datasets]
@@ -254,12 +199,10 @@ def compare(
     edges = list(edges) if edges is not None else [None] * len(datasets)
     if len(edges) != len(datasets):
         raise ValueError(f"{len(edges)} edge caches for {len(datasets)} datasets")
-    labels = list(labels) if labels is not None else [_label(d) for d in datasets]
+    labels = list(labels) if labels is not None else [dataset_label(d) for d in datasets]
     if len(set(labels)) != len(labels):
         raise ValueError(f"dataset labels must differ, got {labels}")
-    lambdas = [0.0] + sorted({float(w) for w in cc.edge_weights if float(w) > 0})
-    if any(float(w) < 0 for w in cc.edge_weights):
-        raise ValueError(f"edge weights must be >= 0, got {list(cc.edge_weights)}")
+    lambdas = [0.0] + sorted({float(w) for w in cc.lambda_edges if float(w) > 0})
     seeds = list(dict.fromkeys(int(s) for s in cc.seeds))
     if not seeds:
         raise ValueError("compare needs at least one seed")
@@ -272,6 +215,12 @@ def compare(
     edge_maps: dict[str, dict[str, Any]] = {}
     curves: dict[str, Path] = {}
     notes = list(notes)
+    if cc.mask_source == "auto":
+        source, auto_notes = resolve_mask_source(datasets, edges)
+        cc = dataclasses.replace(cc, mask_source=source)
+        for n in auto_notes:
+            log(f"note: {n}")
+        notes += auto_notes
     for data, cache, label in zip(datasets, edges, labels, strict=True):
         if not data.exists():
             raise FileNotFoundError(f"dataset {data} does not exist")
@@ -340,7 +289,24 @@ def compare(
     return CompareResult(html_path, rows, markdown_table(rows), runs)
 
 
-def _label(path: Path) -> str:
+def resolve_mask_source(
+    datasets: Sequence[Path], edges: Sequence[Path | str | None]
+) -> tuple[str, list[str]]:
+    """What mask source "auto" means: "scene" when every dataset ships masks/, else "none"
+    (with a note for the report, unless every dataset came with its own edge cache)."""
+    if all((Path(d) / "masks").is_dir() for d in datasets):
+        return "scene", []
+    if all(e is not None for e in edges):
+        return "none", []
+    note = (
+        "no building masks shipped with the data: edge maps use the whole image as the "
+        "building mask (--masks none)"
+    )
+    return "none", [note]
+
+
+def dataset_label(path: Path) -> str:
+    """A dataset's short name for tables: its folder (above sparse/0 for a COLMAP model)."""
     p = path.resolve()
     return p.name if p.name not in ("", "sparse", "0") else p.parent.name
 

@@ -16,7 +16,6 @@ plain-language verdicts), ``results.csv``, ``results.json``, ``curves.png``, ``s
 from __future__ import annotations
 
 import base64
-import csv
 import html
 import io
 import json
@@ -27,60 +26,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+from scipy import ndimage
 
 from sharpsplat.atomic import atomic_write_bytes, atomic_write_text
-from sharpsplat.evaluate import across_seeds
-from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
-
-# Table columns: (metric key, header). Arrows say which way is better.
-COLUMNS: list[tuple[str, str]] = [
-    ("psnr", "PSNR↑"),
-    ("ssim", "SSIM↑"),
-    ("lpips", "LPIPS↓"),
-    ("edge_psnr", "Edge PSNR↑"),
-    ("edge_ssim", "Edge SSIM↑"),
-    ("edge_f1", "Edge F1↑"),
-    ("gmsd", "GMSD↓"),
-]
-_DECIMALS = {"psnr": 2, "edge_psnr": 2}
-# Differences smaller than this count as a tie in the verdicts (metric units).
-_TIE = {"psnr": 0.01, "edge_psnr": 0.01}
-_TIE_DEFAULT = 1e-4
-
-
-@dataclass
-class ReportRow:
-    """One evaluated model: a method at one checkpoint on one dataset.
-
-    Attributes:
-        dataset: dataset label, e.g. "entry-P10".
-        method: method label, e.g. "3DGS" or "SharpSplat λ=0.01".
-        lambda_edge: the edge-loss weight (0 = the baseline).
-        iteration: training iteration of the evaluated checkpoint.
-        metrics: mean metrics over the test views (keys of ``HIGHER_IS_BETTER``).
-        renders: folder holding this evaluation's renders, ``<image stem>.png``; optional.
-        per_image: optional list of {"name": ..., metric: value} rows.
-        run: optional run folder (for the record).
-        seed: the training seed; rows of several seeds make the report show means over seeds
-            and the differences paired by seed (``sharpsplat.evaluate.across_seeds``).
-        spread, n_seeds: set on rows that are means over seeds (std per metric, count).
-    """
-
-    dataset: str
-    method: str
-    lambda_edge: float
-    iteration: int
-    metrics: dict[str, float]
-    renders: Path | None = None
-    per_image: list[dict[str, Any]] = field(default_factory=list)
-    run: Path | None = None
-    seed: int | None = None
-    spread: dict[str, float] = field(default_factory=dict)
-    n_seeds: int = 1
-
-    @property
-    def is_baseline(self) -> bool:
-        return self.lambda_edge == 0
+from sharpsplat.evaluate.tables import COLUMNS, format_metric, is_better, json_safe, write_csv
+from sharpsplat.experiments import seed_stats
+from sharpsplat.experiments.rows import (
+    ReportRow,
+    best_in_group,
+    group_rows,
+    results_records,
+    sorted_rows,
+)
 
 
 @dataclass
@@ -110,46 +68,6 @@ class Report:
 
 
 # --------------------------------------------------------------------------------------------
-# Small helpers
-
-
-def _fmt(key: str, value: float | None) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "–"
-    if math.isinf(value):
-        return "∞"
-    return f"{value:.{_DECIMALS.get(key, 4)}f}"
-
-
-def _better(key: str, a: float, b: float) -> bool:
-    """True when ``a`` is strictly better than ``b`` beyond the tie tolerance."""
-    tie = _TIE.get(key, _TIE_DEFAULT)
-    return a > b + tie if HIGHER_IS_BETTER[key] else a < b - tie
-
-
-def _sorted_rows(rows: list[ReportRow]) -> list[ReportRow]:
-    def key(r: ReportRow) -> tuple:
-        return (r.dataset, r.iteration, r.lambda_edge, r.method, -1 if r.seed is None else r.seed)
-
-    return sorted(rows, key=key)
-
-
-def _groups(rows: list[ReportRow]) -> dict[tuple[str, int], list[ReportRow]]:
-    out: dict[tuple[str, int], list[ReportRow]] = {}
-    for r in _sorted_rows(rows):
-        out.setdefault((r.dataset, r.iteration), []).append(r)
-    return out
-
-
-def _best_in_group(group: list[ReportRow], key: str) -> float | None:
-    vals = [r.metrics.get(key, math.nan) for r in group]
-    vals = [v for v in vals if not math.isnan(v)]
-    if len(group) < 2 or not vals:
-        return None
-    return max(vals) if HIGHER_IS_BETTER[key] else min(vals)
-
-
-# --------------------------------------------------------------------------------------------
 # Tables and verdicts
 
 
@@ -160,19 +78,19 @@ def markdown_table(rows: list[ReportRow]) -> str:
     (within the verdicts' tie tolerance), so a difference the table cannot show is not bold.
     Rows of several seeds are shown as "mean ± std" over the seeds (bold by the mean).
     """
-    multi = across_seeds.is_multi_seed(rows)
+    multi = seed_stats.is_multi_seed(rows)
     if multi:
-        rows = across_seeds.aggregate_seeds(rows)
+        rows = seed_stats.aggregate_seeds(rows)
     header = ["Dataset", "Method", "Iter"] + (["Seeds"] if multi else []) + [h for _, h in COLUMNS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for (_, _), group in _groups(rows).items():
-        best = {k: _best_in_group(group, k) for k, _ in COLUMNS}
+    for (_, _), group in group_rows(rows).items():
+        best = {k: best_in_group(group, k) for k, _ in COLUMNS}
         for r in group:
             cells = [r.dataset, r.method, str(r.iteration)] + ([str(r.n_seeds)] if multi else [])
             for k, _ in COLUMNS:
                 v = r.metrics.get(k, math.nan)
-                s = _fmt(k, v)
-                if best[k] is not None and not math.isnan(v) and not _better(k, best[k], v):
+                s = format_metric(k, v)
+                if best[k] is not None and not math.isnan(v) and not is_better(k, best[k], v):
                     s = f"**{s}**"
                 cells.append(s + _spread_suffix(r, k))
             lines.append("| " + " | ".join(cells) + " |")
@@ -181,7 +99,7 @@ def markdown_table(rows: list[ReportRow]) -> str:
 
 def _spread_suffix(r: ReportRow, key: str) -> str:
     sd = r.spread.get(key, math.nan)
-    return "" if math.isnan(sd) else f" ± {_fmt(key, sd)}"
+    return "" if math.isnan(sd) else f" ± {format_metric(key, sd)}"
 
 
 def verdicts(rows: list[ReportRow]) -> list[str]:
@@ -189,13 +107,13 @@ def verdicts(rows: list[ReportRow]) -> list[str]:
 
     Compares against the baseline row of the same dataset and iteration; says so plainly when
     there is none, and when SharpSplat is worse on a metric, with both numbers. With several
-    seeds: the sign of each difference across seeds (:func:`across_seeds.seed_verdicts`).
+    seeds: the sign of each difference across seeds (:func:`seed_stats.seed_verdicts`).
     """
-    if across_seeds.is_multi_seed(rows):
-        diffs = across_seeds.seed_differences(rows, [k for k, _ in COLUMNS])
-        return across_seeds.seed_verdicts(diffs, COLUMNS)
+    if seed_stats.is_multi_seed(rows):
+        diffs = seed_stats.seed_differences(rows, [k for k, _ in COLUMNS])
+        return seed_stats.seed_verdicts(diffs, COLUMNS)
     out: list[str] = []
-    for (dataset, it), group in _groups(rows).items():
+    for (dataset, it), group in group_rows(rows).items():
         base = [r for r in group if r.is_baseline]
         others = [r for r in group if not r.is_baseline]
         if not others:
@@ -211,10 +129,10 @@ def verdicts(rows: list[ReportRow]) -> list[str]:
                 if math.isnan(va) or math.isnan(vb):
                     continue
                 name = h.rstrip("↑↓")
-                if _better(k, va, vb):
+                if is_better(k, va, vb):
                     wins.append(name)
-                elif _better(k, vb, va):
-                    losses.append(f"{name} ({_fmt(k, va)} vs {_fmt(k, vb)})")
+                elif is_better(k, vb, va):
+                    losses.append(f"{name} ({format_metric(k, va)} vs {format_metric(k, vb)})")
                 else:
                     ties.append(name)
             s = f"{dataset} @ {it}: {r.method} vs {b.method}: better on {len(wins)}"
@@ -228,52 +146,12 @@ def verdicts(rows: list[ReportRow]) -> list[str]:
     return out
 
 
-def results_records(rows: list[ReportRow]) -> list[dict[str, Any]]:
-    """Rows as flat JSON-able dicts (dataset, method, lambda_edge, iteration, metrics...)."""
-    recs = []
-    for r in _sorted_rows(rows):
-        rec: dict[str, Any] = {
-            "dataset": r.dataset,
-            "method": r.method,
-            "lambda_edge": r.lambda_edge,
-            "iteration": r.iteration,
-            "seed": r.seed,
-        }
-        rec.update({k: r.metrics.get(k, math.nan) for k in HIGHER_IS_BETTER})
-        recs.append(rec)
-    return recs
-
-
-def _json_safe(x: Any) -> Any:
-    if isinstance(x, float) and (math.isnan(x) or math.isinf(x)):
-        return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
-def write_csv(path: Path, records: list[dict[str, Any]]) -> None:
-    """Writes ``records`` (same keys) as CSV, atomically."""
-    buf = io.StringIO()
-    if records:
-        w = csv.DictWriter(buf, fieldnames=list(records[0]))
-        w.writeheader()
-        for rec in records:
-            w.writerow(rec)
-    atomic_write_text(path, buf.getvalue())
-
-
 # --------------------------------------------------------------------------------------------
 # Images: loading, crops, figures
 
 
 def _load_rgb(path: Path) -> np.ndarray:
     """[H, W, 3] float32 in [0, 1]."""
-    from PIL import Image
 
     with Image.open(path) as im:
         return np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
@@ -281,7 +159,6 @@ def _load_rgb(path: Path) -> np.ndarray:
 
 def _load_gray(path: Path | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """[H, W] float32: an edge map or mask (array, PNG or NPY), resized to ``shape`` if needed."""
-    from PIL import Image
 
     if isinstance(path, np.ndarray):
         a = path.astype(np.float32).squeeze()
@@ -299,7 +176,6 @@ def _load_gray(path: Path | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 def edge_strength(gt: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """Sobel gradient magnitude [H, W] of the photo's luma ``gt`` [H, W, 3], zero off-mask."""
-    from scipy import ndimage
 
     y = gt @ np.array([0.299, 0.587, 0.114], np.float32)
     mag = np.hypot(ndimage.sobel(y, 1), ndimage.sobel(y, 0))
@@ -314,7 +190,6 @@ def pick_crops(strength: np.ndarray, size: int, count: int = 2) -> list[tuple[in
     Greedy: the square with the largest summed ``strength`` [H, W], then the best square that
     does not overlap the ones already taken.
     """
-    from scipy import ndimage
 
     h, w = strength.shape
     size = min(size, h, w)
@@ -348,7 +223,6 @@ def side_by_side(
     Top row: the whole image, downscaled to ``panel_width`` px wide, with each crop outlined;
     below: each crop enlarged (nearest neighbour, so pixels stay visible) to the same width.
     """
-    from PIL import Image, ImageDraw
 
     zoom_width = zoom_width or panel_width
     h, w = panels[0][1].shape[:2]
@@ -384,7 +258,6 @@ def side_by_side(
 
 def _label_font():
     """DejaVu Sans from matplotlib's data (has λ); PIL's bitmap default otherwise."""
-    from PIL import ImageFont
 
     try:
         import matplotlib
@@ -396,7 +269,6 @@ def _label_font():
 
 
 def _save_png(path: Path, arr: np.ndarray) -> None:
-    from PIL import Image
 
     buf = io.BytesIO()
     Image.fromarray(arr).save(buf, format="PNG")
@@ -414,7 +286,7 @@ def make_figures(
     paths = []
     for dataset, gts in sorted(report.ground_truth.items()):
         rows = [r for r in report.rows if r.dataset == dataset and r.renders is not None]
-        seeds = across_seeds.seeds_of(rows)
+        seeds = seed_stats.seeds_of(rows)
         if len(seeds) > 1:  # one panel per method: the lowest seed's renders
             rows = [r for r in rows if r.seed == seeds[0]]
         if not rows:
@@ -525,8 +397,8 @@ def plot_sweep(rows: list[ReportRow], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if across_seeds.is_multi_seed(rows):
-        rows = across_seeds.aggregate_seeds(rows)
+    if seed_stats.is_multi_seed(rows):
+        rows = seed_stats.aggregate_seeds(rows)
     data = {}
     for dataset in sorted({r.dataset for r in rows}):
         rs = [r for r in rows if r.dataset == dataset]
@@ -575,23 +447,23 @@ def _img_tag(path: Path, alt: str) -> str:
 
 
 def _html_table(rows: list[ReportRow]) -> str:
-    multi = across_seeds.is_multi_seed(rows)
+    multi = seed_stats.is_multi_seed(rows)
     if multi:
-        rows = across_seeds.aggregate_seeds(rows)
+        rows = seed_stats.aggregate_seeds(rows)
     first = ["Dataset", "Method", "Iter"] + (["Seeds"] if multi else [])
     head = "".join(f"<th>{html.escape(h)}</th>" for h in first)
     head += "".join(f"<th>{html.escape(h)}</th>" for _, h in COLUMNS)
     body = []
-    for (_, _), group in _groups(rows).items():
-        best = {k: _best_in_group(group, k) for k, _ in COLUMNS}
+    for (_, _), group in group_rows(rows).items():
+        best = {k: best_in_group(group, k) for k, _ in COLUMNS}
         for r in group:
             cls = ' class="base"' if r.is_baseline else ""
             cells = [html.escape(r.dataset), html.escape(r.method), str(r.iteration)]
             cells += [str(r.n_seeds)] if multi else []
             for k, _ in COLUMNS:
                 v = r.metrics.get(k, math.nan)
-                s = html.escape(_fmt(k, v))
-                if best[k] is not None and not math.isnan(v) and not _better(k, best[k], v):
+                s = html.escape(format_metric(k, v))
+                if best[k] is not None and not math.isnan(v) and not is_better(k, best[k], v):
                     s = f"<b>{s}</b>"
                 cells.append(s + html.escape(_spread_suffix(r, k)))
             body.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
@@ -600,14 +472,14 @@ def _html_table(rows: list[ReportRow]) -> str:
 
 def _per_image_html(rows: list[ReportRow]) -> str:
     parts = []
-    for r in _sorted_rows(rows):
+    for r in sorted_rows(rows):
         if not r.per_image:
             continue
         head = "<th>image</th>" + "".join(f"<th>{html.escape(h)}</th>" for _, h in COLUMNS)
         body = ""
         for rec in r.per_image:
             cells = [html.escape(str(rec.get("name", "")))]
-            cells += [html.escape(_fmt(k, rec.get(k, math.nan))) for k, _ in COLUMNS]
+            cells += [html.escape(format_metric(k, rec.get(k, math.nan))) for k, _ in COLUMNS]
             body += "<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
         seed = "" if r.seed is None else f" · seed {r.seed}"
         summary = html.escape(f"{r.dataset} · {r.method} · iteration {r.iteration}{seed}")
@@ -653,8 +525,8 @@ def _seed_rows(rows: list[ReportRow], seed: int) -> list[ReportRow]:
     return [r for r in rows if r.seed == seed]
 
 
-def _html_difference_table(diffs: list[across_seeds.SeedDifference]) -> str:
-    header, rows = across_seeds.difference_rows(diffs, COLUMNS)
+def _html_difference_table(diffs: list[seed_stats.SeedDifference]) -> str:
+    header, rows = seed_stats.difference_rows(diffs, COLUMNS)
     head = "".join(f"<th>{html.escape(c)}</th>" for c in header)
     body = "".join(
         "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows
@@ -670,10 +542,10 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     said = verdicts(report.rows)
     records = results_records(report.rows)
     write_csv(out / "results.csv", records)
-    seeds = across_seeds.seeds_of(report.rows)
+    seeds = seed_stats.seeds_of(report.rows)
     multi = len(seeds) > 1
-    diffs = across_seeds.seed_differences(report.rows, [k for k, _ in COLUMNS]) if multi else []
-    diff_table = across_seeds.difference_table(diffs, COLUMNS) if multi else ""
+    diffs = seed_stats.seed_differences(report.rows, [k for k, _ in COLUMNS]) if multi else []
+    diff_table = seed_stats.difference_table(diffs, COLUMNS) if multi else ""
     if multi:
         write_csv(
             out / "differences.csv",
@@ -690,7 +562,7 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
                 "seed": r.seed,
                 "images": r.per_image,
             }
-            for r in _sorted_rows(report.rows)
+            for r in sorted_rows(report.rows)
         ],
         "verdicts": said,
         "settings": report.settings,
@@ -699,7 +571,7 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     if multi:
         payload["seeds"] = seeds
         payload["differences"] = [d.record() for d in diffs]
-    atomic_write_text(out / "results.json", json.dumps(_json_safe(payload), indent=2) + "\n")
+    atomic_write_text(out / "results.json", json.dumps(json_safe(payload), indent=2) + "\n")
 
     curves = plot_curves(report.curves, out / "curves.png") if report.curves else None
     sweep = plot_sweep(report.rows, out / "sweep.png")
@@ -732,7 +604,7 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
             "## Settings",
             "",
             "```json",
-            json.dumps(_json_safe(report.settings), indent=2),
+            json.dumps(json_safe(report.settings), indent=2),
             "```",
         ]
     atomic_write_text(out / "report.md", "\n".join(md) + "\n")
@@ -772,7 +644,7 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     if per_image:
         h += ["<h2>Per image</h2>", per_image]
     if report.settings:
-        settings = html.escape(json.dumps(_json_safe(report.settings), indent=2))
+        settings = html.escape(json.dumps(json_safe(report.settings), indent=2))
         h += ["<h2>Settings</h2>", f"<pre>{settings}</pre>"]
     h.append("</body></html>")
     path = out / "report.html"

@@ -7,7 +7,7 @@ both), the questions become: how large is the mean difference, and does its sign
 seed? The two runs of a seed start alike but drift apart within a few steps, so the test here
 treats the methods' seeds as independent samples (Welch), not as matched pairs.
 
-Everything here works on :class:`~sharpsplat.evaluate.report.ReportRow` lists whose ``seed``
+Everything here works on :class:`~sharpsplat.experiments.rows.ReportRow` lists whose ``seed``
 is set; rows without a seed count as one seed.
 """
 
@@ -17,12 +17,13 @@ import math
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
+
+from scipy.stats import ttest_ind
 
 from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
-
-if TYPE_CHECKING:  # report.py imports this module; the type is only for annotations
-    from sharpsplat.evaluate.report import ReportRow
+from sharpsplat.evaluate.tables import DECIMALS, is_better
+from sharpsplat.experiments.rows import ReportRow
 
 
 def seeds_of(rows: Sequence[ReportRow]) -> list[int]:
@@ -125,7 +126,6 @@ class SeedDifference:
 def _welch_p(a: list[float], b: list[float]) -> float:
     if len(a) < 2 or len(b) < 2 or (statistics.pstdev(a) == 0 and statistics.pstdev(b) == 0):
         return math.nan
-    from scipy.stats import ttest_ind
 
     return float(ttest_ind(a, b, equal_var=False).pvalue)
 
@@ -136,8 +136,6 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
     Seeds without a baseline row (or with the metric undefined on either side) are skipped.
     Sorted by dataset, iteration, λ, then the order of ``metrics``.
     """
-    from sharpsplat.evaluate.report import _better
-
     base = {(r.dataset, r.iteration, r.seed): r for r in rows if r.is_baseline}
     groups: dict[tuple[str, int, float, str], list[ReportRow]] = {}
     for r in rows:
@@ -169,8 +167,8 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
                     metric=k,
                     seeds=seeds,
                     diffs=[x - y for x, y in zip(a, b, strict=True)],
-                    better=sum(_better(k, x, y) for x, y in zip(a, b, strict=True)),
-                    worse=sum(_better(k, y, x) for x, y in zip(a, b, strict=True)),
+                    better=sum(is_better(k, x, y) for x, y in zip(a, b, strict=True)),
+                    worse=sum(is_better(k, y, x) for x, y in zip(a, b, strict=True)),
                     p_value=_welch_p(a, b),
                 )
             )
@@ -178,11 +176,9 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
 
 
 def _signed(key: str, v: float) -> str:
-    from sharpsplat.evaluate.report import _DECIMALS
-
     if math.isnan(v):
         return "–"
-    return f"{v:+.{_DECIMALS.get(key, 4)}f}".replace("-", "−")
+    return f"{v:+.{DECIMALS.get(key, 4)}f}".replace("-", "−")
 
 
 def difference_cell(d: SeedDifference) -> str:

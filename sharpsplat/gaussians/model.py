@@ -25,6 +25,7 @@ import warnings
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from sharpsplat.gaussians.ply import read_gaussian_ply, write_gaussian_ply
 from sharpsplat.gaussians.sh import num_sh_bases, rgb_to_sh_dc
@@ -82,7 +83,6 @@ class GaussianModel:
         Scales are sqrt(mean squared distance to the 3 nearest other points) (Inria's
         ``distCUDA2``), via a scipy cKDTree; rotations identity; higher SH zero.
         """
-        from scipy.spatial import cKDTree
 
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         cols = np.asarray(colors, dtype=np.float32).reshape(-1, 3)

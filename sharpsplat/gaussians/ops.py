@@ -125,3 +125,90 @@ def reset_opacity(params: Params, optimizers: Optimizers, value: float) -> None:
         lambda _n, _k, v: torch.zeros_like(v),
         names=["opacity_logits"],
     )
+
+
+def _check_rows(name: str, rows: torch.Tensor, n: int) -> None:
+    if rows.dtype != torch.long or rows.dim() != 1:
+        raise ValueError(f"{name} must be a 1-D long tensor of row indices")
+    if len(rows) and (int(rows.min()) < 0 or int(rows.max()) >= n):
+        raise ValueError(f"{name} holds a row outside [0, {n})")
+
+
+def relocate(
+    params: Params,
+    optimizers: Optimizers,
+    dst: torch.Tensor,
+    src: torch.Tensor,
+    updates: dict[str, torch.Tensor],
+) -> None:
+    """Move the Gaussians of rows ``dst`` onto those of rows ``src`` (MCMC relocation).
+
+    First ``params[name][src] = updates[name]`` for each name in ``updates`` (the sources'
+    new raw values, e.g. opacity logits and log-scales after the split), then every row
+    ``dst[i]`` becomes a copy of row ``src[i]``. Both ends are new Gaussians, so their Adam
+    moments are zeroed; every other row keeps its own. The count does not change.
+
+    Args:
+        dst: [M] long, distinct rows to overwrite. src: [M] long rows to copy; may repeat
+            (one Gaussian split into several) but must not meet ``dst``.
+        updates: name -> [M, ...] raw values for the ``src`` rows; repeated sources must get
+            equal values (the scatter keeps an arbitrary one of them).
+    """
+    n = int(params["means"].shape[0])
+    _check_rows("dst", dst, n)
+    _check_rows("src", src, n)
+    if len(dst) != len(src):
+        raise ValueError(f"{len(dst)} destinations but {len(src)} sources")
+    if len(dst) == 0:
+        return
+    if len(torch.unique(dst)) != len(dst) or bool(torch.isin(dst, src).any()):
+        raise ValueError("dst rows must be distinct and disjoint from src rows")
+    touched = torch.cat([src, dst])
+
+    def param_fn(name: str, p: torch.Tensor) -> torch.Tensor:
+        q = p.clone()
+        if name in updates:
+            q[src] = updates[name].to(q)
+        q[dst] = q[src]
+        return q
+
+    def state_fn(_n: str, _k: str, v: torch.Tensor) -> torch.Tensor:
+        w = v.clone()
+        w[touched] = 0
+        return w
+
+    update_params_and_optimizers(params, optimizers, param_fn, state_fn)
+
+
+def append_copies(
+    params: Params,
+    optimizers: Optimizers,
+    src: torch.Tensor,
+    updates: dict[str, torch.Tensor],
+) -> None:
+    """Append one copy of each row in ``src`` (MCMC growth).
+
+    As :func:`relocate`, but the copies are new rows at the end instead of overwriting others:
+    ``params[name][src] = updates[name]``, then the rows ``src`` are appended. The sources'
+    and the copies' Adam moments are zero; the other rows keep theirs.
+
+    Args:
+        src: [M] long rows to copy; may repeat. updates: name -> [M, ...] raw values for them.
+    """
+    n = int(params["means"].shape[0])
+    _check_rows("src", src, n)
+    if len(src) == 0:
+        return
+
+    def param_fn(name: str, p: torch.Tensor) -> torch.Tensor:
+        q = p.clone()
+        if name in updates:
+            q[src] = updates[name].to(q)
+        return torch.cat([q, q[src]])
+
+    def state_fn(_n: str, _k: str, v: torch.Tensor) -> torch.Tensor:
+        w = v.clone()
+        w[src] = 0
+        return torch.cat([w, _zeros_rows(w, len(src))])
+
+    update_params_and_optimizers(params, optimizers, param_fn, state_fn)

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+from plyfile import PlyData, PlyElement
 
 from sharpsplat.atomic import atomic_save
 
@@ -34,7 +35,6 @@ def write_gaussian_ply(
         means: [N, 3]; sh_dc: [N, 1, 3] or [N, 3]; sh_rest: [N, K, 3] (K may be 0);
         opacity_logits: [N]; log_scales: [N, 3]; quats: [N, 4] w x y z.
     """
-    from plyfile import PlyData, PlyElement
 
     n = means.shape[0]
     sh_dc = sh_dc.reshape(n, 3)
@@ -78,7 +78,6 @@ def read_gaussian_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
     Raises:
         FileNotFoundError: no such file. ValueError: not a 3DGS PLY (names the missing field).
     """
-    from plyfile import PlyData
 
     path = Path(path)
     if not path.is_file():

@@ -1,15 +1,18 @@
-"""Render a GaussianModel from a View (the one place that maps a model onto `rasterize`)."""
+"""Render a GaussianModel from a View: where the model meets the renderer (the one place that
+maps a model's parameters onto `rasterize`), used by training and evaluation alike."""
 
 from __future__ import annotations
 
 import torch
 
+from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.render import RenderOutput, rasterize
+from sharpsplat.scene.types import View
 
 
 def render_view(
-    model,  # sharpsplat.gaussians.model.GaussianModel
-    view,  # sharpsplat.scene.types.View
+    model: GaussianModel,
+    view: View,
     *,
     background: torch.Tensor | None = None,
     backend: str = "auto",

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import torch
 
+from sharpsplat.render.types import num_sh_bases
+
+__all__ = ["SH_C0", "num_sh_bases", "rgb_to_sh_dc", "sh_dc_to_rgb"]
+
 SH_C0 = 0.28209479177387814  # the degree-0 basis, 1 / (2 sqrt(pi))
-
-
-def num_sh_bases(degree: int) -> int:
-    """Coefficients per channel for an SH degree: (degree + 1)^2."""
-    return (degree + 1) ** 2
 
 
 def rgb_to_sh_dc(rgb: torch.Tensor) -> torch.Tensor:

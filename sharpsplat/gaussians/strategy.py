@@ -9,8 +9,10 @@ The loop knows only this interface (as gsplat's ``Strategy``)::
     model.optimizer_step()
     report = strategy.step_post_backward(model, step, info)
 
-plus ``state_dict()`` / ``load_state_dict()`` for checkpoints. Another strategy (e.g. MCMC)
-implements the same four methods; all row changes go through gaussians/ops.py.
+plus ``regularization(model)`` (a loss term the strategy wants, or None) before the backward,
+and ``state_dict()`` / ``load_state_dict()`` for checkpoints. :class:`DefaultStrategy` is
+Inria's; `gaussians/mcmc.py` holds the MCMC one; :func:`make_strategy` picks by name. All row
+changes go through gaussians/ops.py.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import Any, Protocol
 import torch
 
 from sharpsplat.gaussians import ops
+from sharpsplat.gaussians.mcmc import MCMCStrategy
 
 
 class Strategy(Protocol):
@@ -29,9 +32,32 @@ class Strategy(Protocol):
         """Returns counts of what changed (empty when nothing did)."""
         ...
 
+    def regularization(self, model: Any) -> torch.Tensor | None:
+        """A term for the loss (differentiable scalar), or None."""
+        ...
+
     def state_dict(self) -> dict[str, Any]: ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+def make_strategy(
+    name: str,
+    cfg: Any,
+    extent: float,
+    iterations: int,
+    generator: torch.Generator | None = None,
+) -> Strategy:
+    """The strategy called ``name`` ("default" or "mcmc") for a run.
+
+    Args:
+        cfg: the run's TrainConfig (its ``densify`` or ``mcmc`` settings are used).
+    """
+    if name == "default":
+        return DefaultStrategy(cfg.densify, extent, iterations, generator=generator)
+    if name == "mcmc":
+        return MCMCStrategy(cfg.mcmc, extent, iterations, generator=generator)
+    raise ValueError(f"unknown densification strategy {name!r}; choose default or mcmc")
 
 
 class DefaultStrategy:
@@ -60,6 +86,10 @@ class DefaultStrategy:
         self.generator = generator
         self.grad2d: torch.Tensor | None = None  # [N] summed NDC gradient norms
         self.count: torch.Tensor | None = None  # [N] steps visible
+
+    def regularization(self, model: Any) -> torch.Tensor | None:
+        """Inria's densification adds nothing to the loss."""
+        return None
 
     def step_pre_backward(self, model: Any, step: int, info: dict[str, Any]) -> None:
         if step < self.stop_iter and info["means2d"].requires_grad:

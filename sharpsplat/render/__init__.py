@@ -8,6 +8,7 @@ Conventions: docs/rendering.md.
 """
 
 # OMP_WAIT_POLICY=PASSIVE is set by the package import (sharpsplat/__init__.py).
-from sharpsplat.render.api import RenderOutput, available_backends, rasterize
+from sharpsplat.render.api import available_backends, rasterize
+from sharpsplat.render.types import RenderOutput, num_sh_bases
 
-__all__ = ["RenderOutput", "available_backends", "rasterize"]
+__all__ = ["RenderOutput", "available_backends", "num_sh_bases", "rasterize"]

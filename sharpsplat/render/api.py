@@ -8,48 +8,14 @@ Conventions are documented in docs/rendering.md.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
 
 import torch
 
+from sharpsplat import extensions
+from sharpsplat.render import cpu, reference
+from sharpsplat.render.types import RenderOutput, num_sh_bases
+
 BACKENDS = ("auto", "cpu", "reference", "cuda")
-TILE_SIZE = 16  # pixels per tile side, as in the Inria rasterizer and gsplat
-
-
-@dataclass
-class RenderOutput:
-    """What `rasterize` returns. All tensors float32 unless said, on the inputs' device.
-
-    Attributes:
-        image: [H, W, 3] composited colour, background included.
-        alpha: [H, W, 1] accumulated opacity, 1 - final transmittance.
-        depth: [H, W, 1] expected camera-space depth sum(w z) / sum(w) with w = alpha_i T_i;
-            0 where no Gaussian contributes.
-        radii: [N] int32 screen radius in pixels (3 sigma of the largest eigenvalue);
-            0 = culled (behind the near plane, beyond the far plane, degenerate, off-image).
-        visible: [N] bool, radii > 0.
-        means2d: [N, 2] projected means in pixels (K's coordinates, pixel centres at i + 0.5).
-            A non-leaf tensor with ``retain_grad()`` already called: after ``backward()`` its
-            ``.grad`` holds dL/d(means2d) in pixels (what 3DGS densification thresholds).
-        depths: [N] camera-space z of every Gaussian's mean.
-        n_intersections: number of (tile, Gaussian) pairs that were rasterized.
-        backend: the backend that produced this output.
-    """
-
-    image: torch.Tensor
-    alpha: torch.Tensor
-    depth: torch.Tensor
-    radii: torch.Tensor
-    visible: torch.Tensor
-    means2d: torch.Tensor
-    depths: torch.Tensor
-    n_intersections: int
-    backend: str
-
-
-def num_sh_bases(degree: int) -> int:
-    """Number of SH coefficients per channel for a degree (0..3): (degree + 1)^2."""
-    return (degree + 1) ** 2
 
 
 @functools.cache
@@ -67,12 +33,10 @@ def available_backends() -> list[str]:
     ``cpu`` is listed when a C++ compiler is found (the extension itself is compiled on first
     use); ``cuda`` when a CUDA GPU is visible and gsplat imports; ``reference`` always.
     """
-    from sharpsplat.render import _build
-
     out: list[str] = []
     if torch.cuda.is_available() and _gsplat_importable():
         out.append("cuda")
-    if _build.find_compiler() is not None:
+    if extensions.find_compiler() is not None:
         out.append("cpu")
     out.append("reference")
     return out
@@ -120,9 +84,7 @@ def _value_flags(tensors: list[torch.Tensor], fast: bool) -> int:
     """Bit i: tensors[i] holds NaN/inf; plus the _BAD_* bits. ``fast``: one C++ pass over
     float32 CPU tensors instead of ~15 torch reductions (each a thread-pool round trip)."""
     if fast:
-        from sharpsplat.render import _build
-
-        return int(_build.load_extension().check_values(tensors))
+        return int(cpu.load_extension().check_values(tensors))
     flags = 0
     for i, t in enumerate(tensors):
         if not bool(torch.isfinite(t).all()):
@@ -290,9 +252,9 @@ def rasterize(
         eps2d=float(eps2d),
     )
     if name == "reference":
-        from sharpsplat.render.reference import rasterize_reference as fn
-    elif name == "cpu":
-        from sharpsplat.render.cpu import rasterize_cpu as fn
-    else:
-        from sharpsplat.render.cuda import rasterize_cuda as fn
-    return fn(*args, **kwargs)
+        return reference.rasterize_reference(*args, **kwargs)
+    if name == "cpu":
+        return cpu.rasterize_cpu(*args, **kwargs)
+    from sharpsplat.render.cuda import rasterize_cuda  # imports gsplat: only when used
+
+    return rasterize_cuda(*args, **kwargs)

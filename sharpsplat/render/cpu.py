@@ -8,22 +8,31 @@ dL/d(means2d) as 3DGS densification expects.
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+from types import ModuleType
+
 import torch
 
-from sharpsplat.render import _build
-from sharpsplat.render.api import RenderOutput
+from sharpsplat import extensions
+from sharpsplat.render.types import RenderOutput
+
+CSRC = Path(__file__).resolve().parent / "csrc"
+SOURCES = ("rasterizer.cpp",)
 
 
-def _ext():
-    import os
-
-    return _build.load_extension(verbose=bool(os.environ.get("SHARPSPLAT_BUILD_VERBOSE")))
+@functools.cache
+def load_extension() -> ModuleType:
+    """Compile (first time or after a source change) and import the rasterizer extension."""
+    return extensions.build_extension(
+        "sharpsplat_rasterizer", CSRC, SOURCES, "the 'cpu' rasterizer"
+    )
 
 
 class _Project(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, viewmat, K, width, height, eps2d, near, far):
-        means2d, conics, depths, radii, rects, visible = _ext().project_forward(
+        means2d, conics, depths, radii, rects, visible = load_extension().project_forward(
             means, quats, scales, viewmat, K, width, height, eps2d, near, far
         )
         ctx.save_for_backward(means, quats, scales, viewmat, K)
@@ -34,7 +43,7 @@ class _Project(torch.autograd.Function):
     @staticmethod
     def backward(ctx, v_means2d, v_conics, v_depths, _v_radii, _v_rects, _v_visible):
         means, quats, scales, viewmat, K = ctx.saved_tensors
-        v_means, v_quats, v_scales = _ext().project_backward(
+        v_means, v_quats, v_scales = load_extension().project_backward(
             means, quats, scales, viewmat, K, *ctx.cfg,
             _dense(v_means2d), _dense(v_conics), _dense(v_depths),
         )  # fmt: skip
@@ -46,12 +55,12 @@ class _SH(torch.autograd.Function):
     def forward(ctx, coeffs, means, campos, degree):
         ctx.save_for_backward(coeffs, means, campos)
         ctx.degree = degree
-        return _ext().sh_forward(degree, coeffs, means, campos)
+        return load_extension().sh_forward(degree, coeffs, means, campos)
 
     @staticmethod
     def backward(ctx, v_colors):
         coeffs, means, campos = ctx.saved_tensors
-        v_coeffs, v_means = _ext().sh_backward(
+        v_coeffs, v_means = load_extension().sh_backward(
             ctx.degree, coeffs, means, campos, v_colors.contiguous()
         )
         return v_coeffs, v_means, None, None
@@ -62,7 +71,7 @@ class _Rasterize(torch.autograd.Function):
     def forward(
         ctx, means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
     ):
-        image, alpha, depth, offsets, ids, last, tfinal, order = _ext().rasterize_forward(
+        image, alpha, depth, offsets, ids, last, tfinal, order = load_extension().rasterize_forward(
             means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
         )
         ctx.save_for_backward(
@@ -77,7 +86,7 @@ class _Rasterize(torch.autograd.Function):
     def backward(ctx, v_image, v_alpha, v_depth, _v_ids):
         m2, con, col, op, dep, bg, offsets, ids, order, last, tfinal, depth = ctx.saved_tensors
         width, height, amax = ctx.cfg
-        v_m2, v_con, v_col, v_op, v_dep = _ext().rasterize_backward(
+        v_m2, v_con, v_col, v_op, v_dep = load_extension().rasterize_backward(
             m2, con, col, op, dep, width, height, bg, amax, offsets, ids, order, last, tfinal,
             depth,
             _dense(v_image), _dense(v_alpha), _dense(v_depth),

@@ -18,7 +18,7 @@ import warnings
 
 import torch
 
-from sharpsplat.render.api import RenderOutput
+from sharpsplat.render.types import RenderOutput
 
 GSPLAT_ALPHA_MAX = 0.999
 

@@ -14,7 +14,7 @@ import math
 
 import torch
 
-from sharpsplat.render.api import TILE_SIZE, RenderOutput, num_sh_bases
+from sharpsplat.render.types import TILE_SIZE, RenderOutput, num_sh_bases
 
 ALPHA_MIN = 1.0 / 255.0  # a Gaussian whose alpha at a pixel is below this is skipped there
 T_MIN = 1e-4  # compositing stops before transmittance would drop below this

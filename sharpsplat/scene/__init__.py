@@ -1,5 +1,5 @@
 """Input data: cameras and conventions, COLMAP and nerfstudio loading, SfM and triangulation,
-the train/test split, the working resolution (and the procedural UAV town, in ``town``).
+the train/test split, the working resolution (the procedural town is `sharpsplat.town`).
 
 Heavy dependencies (pycolmap) are imported inside functions, so importing this is cheap.
 """

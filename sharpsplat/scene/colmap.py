@@ -14,6 +14,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
+
+from sharpsplat.atomic import atomic_save
 
 # Used as they are.
 PINHOLE_MODELS = frozenset({"PINHOLE", "SIMPLE_PINHOLE"})
@@ -256,8 +259,6 @@ def undistort_mask(mask_path: Path, distorted_cam, out_path: Path) -> Path:
     """
     import pycolmap
 
-    from sharpsplat.atomic import atomic_save
-
     from .io import read_mask
 
     mask = read_mask(mask_path, (distorted_cam.height, distorted_cam.width))
@@ -267,8 +268,6 @@ def undistort_mask(mask_path: Path, distorted_cam, out_path: Path) -> Path:
     arr = np.asarray(out.to_array())
     arr = arr[..., 0] if arr.ndim == 3 else arr
     on = ((arr >= 128) * 255).astype(np.uint8)
-
-    from PIL import Image
 
     atomic_save(out_path, lambda f: Image.fromarray(on, mode="L").save(f, format="PNG"))
     return out_path

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from plyfile import PlyData
 
 from .io import IMAGE_EXTENSIONS, image_size
 
@@ -171,7 +172,6 @@ def read_transforms(path: Path) -> TransformsModel:
 
 def _read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Vertices of a point-cloud PLY: ([P, 3] float64, [P, 3] uint8 colours, grey if absent)."""
-    from plyfile import PlyData
 
     if not path.is_file():
         raise FileNotFoundError(f"point cloud not found: {path}")

@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sharpsplat.scene.town import generate_town
+    from sharpsplat.town.generate import generate_town
 
     for flag in ("views", "buildings", "trees", "cars", "samples"):
         if getattr(args, flag) < (1 if flag in ("views", "samples") else 0):

@@ -1,8 +1,8 @@
 """The procedural UAV town: SharpSplat's built-in example scene, written as a COLMAP dataset.
 
-``generate_town(out_dir, seed=0)`` lays out a small town (``town_layout``), flies a survey over
+``generate_town(out_dir, seed=0)`` lays out a small town (``layout``), flies a survey over
 it (two oblique orbits plus an oblique lawn-mower grid), ray-casts each view with supersampling
-(``town_render``), and writes::
+(``raycast``), and writes::
 
     OUT/images/0000.png ...         RGB, 8 bit
     OUT/masks/0000.png ...          ground-truth building masks, 255 building / 0 other
@@ -22,14 +22,20 @@ sky are never building.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import shutil
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from sharpsplat.town import layout, raycast
 
 FORMAT_VERSION = 1
 MATCH_ANGLE_DEG = 50.0  # a feature is tracked only in views within this angle of its own
@@ -112,7 +118,6 @@ def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
 
 
 def _save_png(path: Path, array: np.ndarray) -> None:
-    from PIL import Image
 
     Image.fromarray(array).save(path, optimize=False, compress_level=6)
 
@@ -151,7 +156,6 @@ _JOB: dict | None = None  # the render job, inherited by forked workers
 
 
 def _resolve_workers(workers: int | None, n_views: int) -> int:
-    import multiprocessing as mp
 
     if workers is None:
         workers = min(os.cpu_count() or 1, 8)
@@ -163,7 +167,6 @@ def _resolve_workers(workers: int | None, n_views: int) -> int:
 def _progress(it, total: int, show: bool):
     if not show:
         return it
-    from tqdm import tqdm
 
     return tqdm(it, total=total, desc="town: rendering", unit="view")
 
@@ -171,12 +174,10 @@ def _progress(it, total: int, show: bool):
 def _render_one(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render view i of the current job, write its image and mask; return its depth buffer
     ([H, W] min z over the pixel's samples) and the picked SfM-like points (xyz [k, 3], rgb)."""
-    from sharpsplat.scene import town_render
-
     job = _JOB
     assert job is not None
     p = job["params"]
-    vr = town_render.render_view(
+    vr = raycast.render_view(
         job["town"], job["tables"], job["smap"], job["plan"][i]["viewmat"], job["K"], p.width,
         p.height, p.samples, job["cam"],
     )  # fmt: skip
@@ -282,23 +283,21 @@ def _write_dataset(tmp: Path, params: TownParams, workers: int | None, progress:
     """Render and write the whole dataset into ``tmp``; returns a few statistics."""
     import pycolmap
 
-    from sharpsplat.scene import town_layout, town_render
-
     (tmp / "images").mkdir(parents=True)
     (tmp / "masks").mkdir()
     (tmp / "sparse" / "0").mkdir(parents=True)
 
     t0 = time.perf_counter()
-    town = town_layout.build_town(
+    town = layout.build_town(
         params.seed, num_buildings=params.num_buildings, num_trees=params.num_trees,
         num_cars=params.num_cars,
     )  # fmt: skip
-    tables = town_render.Tables(town)
-    smap = town_render.shadow_map(town) if params.shadows and town.solids else None
+    tables = raycast.Tables(town)
+    smap = raycast.shadow_map(town) if params.shadows and town.solids else None
     rng = np.random.default_rng([params.seed, 1])
     plan = flight_plan(params.num_views, town.half_size, rng)
     K = intrinsics(params.width, params.height, params.hfov_deg)
-    cam = town_render.camera_dirs(
+    cam = raycast.camera_dirs(
         K, params.width, params.height, params.samples, np.random.default_rng([params.seed, 2])
     )
 
@@ -311,9 +310,6 @@ def _write_dataset(tmp: Path, params: TownParams, workers: int | None, progress:
     workers = _resolve_workers(workers, len(plan))
     try:
         if workers > 1:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
             # fork: workers inherit the town (no pickling); each view is seeded by its index,
             # so the output does not depend on the number of workers.
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as ex:
@@ -397,7 +393,7 @@ def _write_dataset(tmp: Path, params: TownParams, workers: int | None, progress:
 
     info = {
         "format_version": FORMAT_VERSION,
-        "generator": "sharpsplat.scene.town",
+        "generator": "sharpsplat.town.generate",
         "params": asdict(params),
         "mask_rule": (
             "building = strictly more than half of a pixel's samples x samples rays hit a "

@@ -4,7 +4,7 @@ World frame: metres, z up, ground plane z = 0, town centred on the origin. Two r
 the origin (one along x, one along y); buildings stand in the four quadrants between them.
 
 Every solid is convex (an oriented box, a gabled-roof prism) or an ellipsoid (tree crowns), so
-a ray hits it at most once from outside; the renderer (``town_render``) casts rays against them.
+a ray hits it at most once from outside; the renderer (``raycast``) casts rays against them.
 All randomness comes from one ``numpy.random.Generator`` seeded by the town seed, so a seed fixes
 the whole layout.
 """

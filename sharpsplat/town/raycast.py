@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sharpsplat.scene import town_layout as tl
+from sharpsplat.town import layout as tl
 
 _HORIZON = np.array([0.80, 0.86, 0.93], np.float32)
 _ZENITH = np.array([0.36, 0.56, 0.86], np.float32)

@@ -1,9 +1,9 @@
 """The edge-alignment loss fused into two C++ passes (forward, backward) for CPU training.
 
-Same definition as `losses.edge_loss` with the default normalisation (``normalize="max"``):
+Same definition as `edge_term.edge_loss` with the default normalisation (``normalize="max"``):
 L_edge = masked mean |image_edges(render) - E_SAM|. On the CPU the tensor version is ~40 small
-ops whose per-op overhead, not arithmetic, cost ~7 ms of a 320x240 training step (docs/
-training.md); fused, the loss reads the render once forward and once backward. The tensor
+ops whose per-op overhead, not arithmetic, dominates its cost (measured in docs/training.md);
+fused, the loss reads the render once forward and once backward. The tensor
 version stays the definition (and the path for CUDA, the percentile mode and float64), and
 tests/train/test_fused_edge_loss.py checks values and gradients against it.
 """
@@ -19,16 +19,16 @@ from typing import Any
 import torch
 from torch.autograd.function import once_differentiable
 
+from sharpsplat import extensions
+
 _CSRC = Path(__file__).resolve().parent / "csrc"
 
 
 @functools.cache
 def _ext() -> ModuleType | None:
     """The compiled extension, or None when it cannot be built (no compiler, failed build)."""
-    from sharpsplat.render import _build
-
     try:
-        return _build.build_extension(
+        return extensions.build_extension(
             "sharpsplat_edge_loss", _CSRC, ("edge_loss.cpp",), "the fused edge loss"
         )
     except RuntimeError as exc:  # training still runs, on the slower tensor version
@@ -37,7 +37,7 @@ def _ext() -> ModuleType | None:
 
 
 def supported(render: torch.Tensor, params: Any, mask: torch.Tensor | None) -> bool:
-    """True when the fused kernel computes exactly what `losses.edge_loss` would."""
+    """True when the fused kernel computes exactly what `edge_term.edge_loss` would."""
     return (
         render.device.type == "cpu"
         and render.dtype == torch.float32
@@ -71,7 +71,7 @@ def fused_edge_loss(
     min_scale: float,
     mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """L_edge of `losses.edge_loss` for ``normalize="max"``; check `supported` first.
+    """L_edge of `edge_term.edge_loss` for ``normalize="max"``; check `supported` first.
 
     Args:
         render: [B, 3, H, W] float32 RGB in [0, 1] (any strides).

@@ -1,9 +1,9 @@
 """D-SSIM (1 - masked mean SSIM) fused into C++ forward and backward passes for CPU training.
 
 Same definition as `losses.ssim` / `losses.dssim_loss` (Gaussian window, sigma 1.5, reflect
-padding, C1 = 0.01^2, C2 = 0.03^2). On the CPU the tensor version, with autograd, takes 21 ms
-forward + backward at 320x240 and 445 ms at 960x720 (2 threads; benchmarks/bench_losses.py):
-five blurred moment images and their gradients through generic ops; fused, 5.5 and 34 ms. Here each blur is a 1D pass
+padding, C1 = 0.01^2, C2 = 0.03^2). On the CPU the tensor version, with autograd, pushes five
+blurred moment images and their gradients through generic ops; fused it is several times
+faster (measured in docs/training.md, benchmarks/bench_losses.py). Here each blur is a 1D pass
 along rows and columns, the SSIM map and its gradient are one pass each, and rows are shared
 among threads. The tensor version stays the definition (and the path on CUDA, for float64,
 for images narrower than the window's radius, and without a compiler);
@@ -19,7 +19,10 @@ from types import ModuleType
 from typing import Any
 
 import torch
+from kornia.filters import get_gaussian_kernel1d
 from torch.autograd.function import once_differentiable
+
+from sharpsplat import extensions
 
 _CSRC = Path(__file__).resolve().parent / "csrc"
 
@@ -27,10 +30,10 @@ _CSRC = Path(__file__).resolve().parent / "csrc"
 @functools.cache
 def _ext() -> ModuleType | None:
     """The compiled extension, or None when it cannot be built (no compiler, failed build)."""
-    from sharpsplat.render import _build
-
     try:
-        return _build.build_extension("sharpsplat_ssim", _CSRC, ("ssim.cpp",), "the fused D-SSIM")
+        return extensions.build_extension(
+            "sharpsplat_ssim", _CSRC, ("ssim.cpp",), "the fused D-SSIM"
+        )
     except RuntimeError as exc:  # training still runs, on the slower tensor version
         warnings.warn(f"{exc}; D-SSIM falls back to tensor operations", stacklevel=2)
         return None
@@ -39,7 +42,6 @@ def _ext() -> ModuleType | None:
 @functools.lru_cache(maxsize=8)
 def gaussian_window(window: int) -> torch.Tensor:
     """[window] float32 1D Gaussian (sigma 1.5), the taps `losses.ssim` blurs with."""
-    from kornia.filters import get_gaussian_kernel1d
 
     return get_gaussian_kernel1d(window, 1.5)[0].to(torch.float32).contiguous()
 

@@ -1,14 +1,16 @@
-"""The training loop: standard 3DGS plus the edge-alignment term.
+"""The training loop of standard 3DGS, with plug-in loss terms (the paper's edge term).
 
 ``train(config)`` builds a :class:`Trainer` and runs it; benchmarks drive ``Trainer.step``
 directly to time its phases. One step (iteration ``i``, 1-based)::
 
     view  <- next of a shuffled pass over the training views
     out   <- render_view(model, view, background)                       # render
-    loss  <- (1 - l_ssim) L1 + l_ssim (1 - SSIM) + l_edge L_edge         # loss
+    loss  <- (1 - l_ssim) L1 + l_ssim (1 - SSIM)                         # loss
+    loss  += term.weight * term.loss(...) for each plug-in term          #   (edge_term.py)
     loss.backward()                                                      # backward
     Adam step on every parameter; means lr follows its schedule          # optimizer
-    strategy.step_post_backward(...)  (clone / split / prune / reset)   # densify
+    strategy.step_post_backward(...)  (clone / split / prune / reset,   # densify
+                                       or MCMC relocation / growth / noise)
 
 Run folder: config.json, metrics.jsonl, eval.jsonl, checkpoints/step_<N>.pt,
 point_cloud/iteration_<N>/point_cloud.ply.
@@ -27,13 +29,19 @@ from typing import Any
 
 import numpy as np
 import torch
+from PIL import Image
+from tqdm import tqdm
 
-from sharpsplat.config import TrainConfig, atomic_write_text
+from sharpsplat.atomic import atomic_write_text
+from sharpsplat.config import TrainConfig
 from sharpsplat.gaussians.model import GaussianModel
-from sharpsplat.gaussians.strategy import DefaultStrategy
+from sharpsplat.gaussians.render import render_view
+from sharpsplat.gaussians.strategy import make_strategy
+from sharpsplat.render import available_backends
+from sharpsplat.scene import load_scene
 from sharpsplat.train import checkpoint as ckpt
-from sharpsplat.train.losses import dssim_loss, edge_loss, l1_loss, psnr
-from sharpsplat.train.render import render_view
+from sharpsplat.train.edge_term import loss_terms
+from sharpsplat.train.losses import dssim_loss, l1_loss, psnr
 from sharpsplat.train.schedules import active_sh_degree, exponential_lr
 from sharpsplat.train.view_data import CompactViews
 
@@ -71,8 +79,6 @@ def _pick_device(cfg: TrainConfig) -> torch.device:
     if cfg.backend == "cuda":
         return torch.device("cuda")
     if cfg.backend == "auto":
-        from sharpsplat.render import available_backends
-
         # "cuda" is listed only when a GPU is visible and gsplat imports.
         if "cuda" in available_backends():
             return torch.device("cuda")
@@ -86,8 +92,6 @@ def _load_rgb(path: Path, width: int, height: int) -> torch.Tensor:
 
 def _load_rgb_u8(path: Path, width: int, height: int) -> torch.Tensor:
     """[1, 3, H, W] uint8 as stored (value = integer / 255); size checked as `_load_rgb`."""
-    from PIL import Image
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"training image not found: {path}")
@@ -102,8 +106,6 @@ def _load_rgb_u8(path: Path, width: int, height: int) -> torch.Tensor:
 
 def _load_mask(path: Path, width: int, height: int) -> torch.Tensor:
     """[1, 1, H, W] bool (nonzero pixel in the file = pixel used by the loss)."""
-    from PIL import Image
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"loss mask not found: {path}")
@@ -115,10 +117,11 @@ def _load_mask(path: Path, width: int, height: int) -> torch.Tensor:
 
 
 class Trainer:
-    """Holds everything a run needs in memory: images, edge maps, model, strategy, RNG.
+    """Holds everything a run needs in memory: images, loss terms, model, strategy, RNG.
 
     Construction loads the scene, the images (once, as tensors on the training device), the
-    edge maps when lambda_edge > 0, initialises or restores the model, and writes config.json.
+    plug-in loss terms (the edge term when lambda_edge > 0, with its maps), initialises or
+    restores the model, and writes config.json.
     """
 
     def __init__(self, config: TrainConfig, scene=None) -> None:
@@ -136,8 +139,6 @@ class Trainer:
             raise ValueError(f"iterations must be >= 1, got {cfg.iterations}")
 
         if scene is None:
-            from sharpsplat.scene import load_scene
-
             if not cfg.data:
                 raise ValueError("no dataset given (config.data is empty)")
             scene = load_scene(cfg.data, downscale=cfg.downscale, test_every=cfg.test_every)
@@ -162,10 +163,7 @@ class Trainer:
             ],
             [1.0] * n,
         )
-        self.edge_params = None
-        self.edge_maps: CompactViews | None = None
-        if cfg.loss.lambda_edge > 0:
-            self._load_edges()
+        self.terms = loss_terms(cfg, self.views, self.device)
 
         self.generator = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
@@ -182,8 +180,8 @@ class Trainer:
             )
         self.model.to(self.device)
         self.model.create_optimizers(cfg.optim, self.extent)
-        self.strategy = DefaultStrategy(
-            cfg.densify, self.extent, cfg.iterations, generator=self.generator
+        self.strategy = make_strategy(
+            cfg.strategy, cfg, self.extent, cfg.iterations, generator=self.generator
         )
         self.background = torch.tensor(cfg.background, dtype=torch.float32, device=self.device)
         self.view_stack: list[int] = []
@@ -199,31 +197,6 @@ class Trainer:
         cfg.save(self.run_dir / "config.json")
 
     # ------------------------------------------------------------------ setup helpers
-    def _load_edges(self) -> None:
-        cfg = self.cfg
-        if not cfg.edges:
-            raise ValueError(
-                f"edge weight is {cfg.loss.lambda_edge} but no edge cache was given; pass "
-                "--edges CACHE (from `sharpsplat edges`) or --edge-weight 0 for plain 3DGS"
-            )
-        from sharpsplat.edges.cache import EdgeCache
-
-        cache = EdgeCache.open(cfg.edges)
-        cache.check(self.views)  # clear error on missing images / wrong resolution
-        self.edge_params = getattr(cache, "params", None)
-        maps, scales = [], []
-        for v in self.views:
-            e, scale = cache.load_raw(v.name)  # uint16, half of float32's memory
-            if tuple(e.shape) != (v.height, v.width):
-                raise ValueError(
-                    f"edge cache {cfg.edges}: map of {v.name} is {tuple(e.shape)} (H, W) but "
-                    f"the training image is ({v.height}, {v.width}); rebuild the cache at "
-                    "this --downscale"
-                )
-            maps.append(e[None, None].to(self.device))
-            scales.append(scale)
-        self.edge_maps = CompactViews(maps, scales)
-
     def _restore(self, path: Path) -> None:
         state = ckpt.load_checkpoint(path)
         self.model.load_state_dict(state["model"], self.cfg.optim, self.extent)
@@ -309,10 +282,15 @@ class Trainer:
         l1 = l1_loss(img, gt, mask)
         dssim = dssim_loss(img, gt, mask, cfg.loss.ssim_window)
         loss = (1.0 - lam) * l1 + lam * dssim
-        le = None
-        if self.edge_maps is not None and step >= cfg.loss.edge_start_iter:
-            le = edge_loss(img, self.edge_maps.get(idx), self.edge_params, mask)
-            loss = loss + cfg.loss.lambda_edge * le
+        reg = self.strategy.regularization(model)  # MCMC's L1 terms; None for Inria's
+        if reg is not None:
+            loss = loss + reg
+        terms: dict[str, torch.Tensor] = {}
+        for term in self.terms:  # the plug-in point: the edge term, when lambda_edge > 0
+            value = term.loss(step, idx, img, mask)
+            if value is not None:
+                loss = loss + term.weight * value
+                terms[term.name] = value.detach()
         loss_value = float(loss.detach())
         if not math.isfinite(loss_value):
             raise RuntimeError(self._diverged_message(step, f"the loss is {loss_value}", view))
@@ -340,7 +318,7 @@ class Trainer:
             "loss": loss_value,
             "l1": l1.detach(),
             "dssim": dssim.detach(),
-            "edge": None if le is None else le.detach(),
+            "terms": terms,
             "img": img.detach(),
             "gt": gt,
             "mask": mask,
@@ -420,8 +398,6 @@ class Trainer:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 handlers[sig] = signal.signal(sig, self._on_signal)
         writer = self._tensorboard()
-        from tqdm import tqdm
-
         bar = tqdm(
             total=cfg.iterations,
             initial=self.start_step,
@@ -449,8 +425,9 @@ class Trainer:
                         n=rec["num_gaussians"],
                     )
                     if writer is not None:
-                        for k in ("loss", "l1", "ssim", "edge", "psnr", "num_gaussians"):
-                            if rec[k] is not None:
+                        keys = ("loss", "l1", "ssim", *self.term_names, "psnr", "num_gaussians")
+                        for k in keys:
+                            if rec.get(k) is not None:
                                 writer.add_scalar(f"train/{k}", rec[k], step)
                     bad = self.model.check_finite()
                     if bad is not None:
@@ -489,14 +466,22 @@ class Trainer:
                 signal.signal(sig, h)
         return self.run_dir
 
+    @property
+    def term_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.terms)
+
     def _log(self, step: int, res: dict[str, Any], it_per_s: float) -> dict[str, Any]:
         ssim_value = 1.0 - float(res["dssim"])
+        terms = {
+            name: float(res["terms"][name]) if name in res["terms"] else None
+            for name in self.term_names
+        }
         return {
             "step": step,
             "loss": res["loss"],
             "l1": float(res["l1"]),
             "ssim": ssim_value,
-            "edge": None if res["edge"] is None else float(res["edge"]),
+            **terms,
             "psnr": psnr(res["img"].clamp(0, 1), res["gt"], res["mask"]),
             "num_gaussians": self.model.num_gaussians,
             "it_per_s": it_per_s,

@@ -1,4 +1,4 @@
-"""Training losses: L1, D-SSIM, and the paper's edge-alignment term.
+"""Photometric training losses: L1, D-SSIM, PSNR (the edge term is train/edge_term.py).
 
 All images here are float32 [B, C, H, W] in [0, 1]; an optional ``mask`` is [B, 1, H, W] with
 1 = pixel counts (a loss mask), broadcast over channels. Each function returns a scalar.
@@ -8,14 +8,18 @@ from __future__ import annotations
 
 import functools
 
+import kornia
 import torch
 from kornia.filters import get_gaussian_kernel1d
+
+from sharpsplat.train import fused_ssim as fused
 
 # Above this side length the dense banded blur matrices below cost more than a convolution.
 _MATMUL_MAX_SIDE = 1024
 
 
-def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean of ``x`` over the pixels where ``mask`` ([B, 1, H, W], broadcast) is set."""
     if mask is None:
         return x.mean()
     m = mask.expand_as(x)
@@ -24,7 +28,7 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
 
 def l1_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None):
     """Mean absolute error over (masked) pixels and channels."""
-    return _masked_mean((pred - target).abs(), mask)
+    return masked_mean((pred - target).abs(), mask)
 
 
 @functools.lru_cache(maxsize=16)
@@ -51,8 +55,6 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, window: int = 11) -> torch.Te
     """
     b, c, h, w = pred.shape
     if max(h, w) > _MATMUL_MAX_SIDE or min(h, w) <= window // 2:
-        import kornia
-
         return kornia.metrics.ssim(pred, target, window, eps=0.0)
     gy = _blur_matrix(h, window, str(pred.device), pred.dtype)
     gx = _blur_matrix(w, window, str(pred.device), pred.dtype)
@@ -77,8 +79,6 @@ def dssim_loss(
     fused C++ kernel of `sharpsplat.train.fused_ssim` where it applies; the same value and
     gradient as ``dssim_loss_reference``, its definition.
     """
-    from sharpsplat.train import fused_ssim as fused
-
     if pred.requires_grad and not target.requires_grad and fused.supported(pred, mask, window):
         return fused.fused_dssim(pred, target, mask, window)
     return dssim_loss_reference(pred, target, mask, window)
@@ -88,52 +88,10 @@ def dssim_loss_reference(
     pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, window: int = 11
 ) -> torch.Tensor:
     """`dssim_loss` as tensor operations (autograd through both inputs); same arguments."""
-    return 1.0 - _masked_mean(ssim(pred, target, window), mask)
-
-
-def edge_loss(
-    render: torch.Tensor,
-    target_edges: torch.Tensor,
-    params=None,
-    mask: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """L_edge = mean |E_render - E_SAM|, E_render = sharpsplat.edges.maps.image_edges(render).
-
-    Args:
-        render: [B, 3, H, W] rendered RGB in [0, 1] (differentiable).
-        target_edges: [B, 1, H, W] E_SAM from the edge cache, in [0, 1].
-        params: the cache's EdgeParams, so both sides normalise alike (default EdgeParams()).
-        mask: optional [B, 1, H, W] loss mask.
-    """
-    from sharpsplat.edges.maps import EdgeParams
-
-    if target_edges.shape[-2:] != render.shape[-2:]:
-        raise ValueError(
-            f"edge map is {tuple(target_edges.shape[-2:])} but the render is "
-            f"{tuple(render.shape[-2:])} (H, W)"
-        )
-    from sharpsplat.train import fused_edge_loss as fused
-
-    if render.requires_grad and fused.supported(render, params, mask):
-        min_scale = params.min_scale if params is not None else EdgeParams().min_scale
-        return fused.fused_edge_loss(render, target_edges, min_scale, mask)
-    return edge_loss_reference(render, target_edges, params, mask)
-
-
-def edge_loss_reference(
-    render: torch.Tensor,
-    target_edges: torch.Tensor,
-    params=None,
-    mask: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """`edge_loss` as tensor operations: its definition, and the path on CUDA, for the
-    percentile normalisation and without gradients. Same arguments as `edge_loss`."""
-    from sharpsplat.edges.maps import image_edges
-
-    return _masked_mean((image_edges(render, params) - target_edges).abs(), mask)
+    return 1.0 - masked_mean(ssim(pred, target, window), mask)
 
 
 def psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
     """PSNR in dB for images in [0, 1] (over masked pixels)."""
-    mse = float(_masked_mean((pred.detach() - target) ** 2, mask))
+    mse = float(masked_mean((pred.detach() - target) ** 2, mask))
     return float("inf") if mse == 0 else -10.0 * torch.log10(torch.tensor(mse)).item()

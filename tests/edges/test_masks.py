@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sharpsplat.edges.masks import FolderMasks, NoMasks, SceneMasks, make_mask_source
+from sharpsplat.edges.masks import FolderMasks, NoMasks, SceneMasks
+from sharpsplat.edges.sources import make_mask_source
 
 
 def _save(path: Path, arr: np.ndarray) -> None:

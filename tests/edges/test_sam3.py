@@ -12,7 +12,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from sharpsplat.edges.sam3 import DEFAULT_PROMPTS, Preprocess, Sam3Masks
+from sharpsplat.config import SAM3_PROMPTS
+from sharpsplat.edges.sam3 import Preprocess, Sam3Masks
 from sharpsplat.scene.types import View
 
 
@@ -100,7 +101,7 @@ def test_vision_features_shared_and_text_encoded_once(tiny_sam3: Path) -> None:
     assert [m.shape for m in out] == [(40, 50), (40, 50)]
     assert calls["vision"] == 2 and calls["vision_batch"] == [2, 1]  # once per batch
     assert calls["text"] == 1  # five prompts encoded once for the whole run
-    assert len(src.prompts) == len(DEFAULT_PROMPTS)
+    assert len(src.prompts) == len(SAM3_PROMPTS)
 
 
 def test_cache_with_sam3_skips_loading_when_up_to_date(tiny_sam3: Path, make_views, tmp_path):

@@ -123,7 +123,7 @@ def test_check_inria_cameras(tmp_path):
 def test_evaluate_model_through_the_rasterizer(tmp_path):
     """A real GaussianModel via render_view; cameras that look away are a clear error."""
     model_mod = pytest.importorskip("sharpsplat.gaussians.model")
-    pytest.importorskip("sharpsplat.train.render")
+    pytest.importorskip("sharpsplat.gaussians.render")
     g = torch.Generator().manual_seed(0)
     pts = (torch.rand(200, 3, generator=g) - 0.5) * torch.tensor([2.0, 1.5, 0.2])
     model = model_mod.GaussianModel.from_points(pts.numpy(), np.full((200, 3), 0.5), sh_degree=0)

@@ -7,15 +7,16 @@ from pathlib import Path
 
 import pytest
 
-from sharpsplat.evaluate import cli_compare
-from sharpsplat.evaluate import compare as C
+from sharpsplat.experiments import cli_compare
+from sharpsplat.experiments import compare as C
+from sharpsplat.options import apply_options
 
 
 def test_runs_differ_only_in_lambda_and_edges(tmp_path):
     cc = C.CompareConfig(
         iterations=300,
         eval_at=(100, 9999),
-        edge_weights=(0.1, 0.01),
+        lambda_edges=(0.1, 0.01),
         seeds=(7, 8),
         overrides={"densify.max_gaussians": 1234, "sh_degree": 1},
     )
@@ -32,7 +33,7 @@ def test_runs_differ_only_in_lambda_and_edges(tmp_path):
     la, lb = dict(a["loss"]), dict(b["loss"])
     la.pop("lambda_edge"), lb.pop("lambda_edge")
     assert la == lb
-    with pytest.raises(ValueError, match="unknown training setting"):
+    with pytest.raises(ValueError, match="unknown TrainConfig setting"):
         C.train_config(
             tmp_path, tmp_path, 0.0, None, dataclasses.replace(cc, overrides={"nope": 1})
         )
@@ -42,7 +43,7 @@ def test_labels_and_names():
     assert C.method_label(0) == "3DGS" and C.method_label(0.01) == "SharpSplat λ=0.01"
     assert C.run_name(0.0) == "3dgs" and C.run_name(0.001) == "sharpsplat_l0.001"
     assert C.run_name(0.01, seed=2) == "sharpsplat_l0.01_seed2"
-    assert C._label(Path("/x/strecha/entry-P10")) == "entry-P10"
+    assert C.dataset_label(Path("/x/strecha/entry-P10")) == "entry-P10"
 
 
 def test_ensure_run_reuses_finished_and_refuses_other_settings(tmp_path, monkeypatch):
@@ -58,9 +59,7 @@ def test_ensure_run_reuses_finished_and_refuses_other_settings(tmp_path, monkeyp
         cfg.save(run / "config.json")
         return run
 
-    import sharpsplat.train.loop as loop
-
-    monkeypatch.setattr(loop, "train", fake_train)
+    monkeypatch.setattr(C, "train", fake_train)
     cc = C.CompareConfig(iterations=20, eval_at=(10,))
     cfg = C.train_config(tmp_path / "d", tmp_path / "run", 0.0, None, cc)
     C.ensure_run(cfg, scene=None)
@@ -73,21 +72,31 @@ def test_ensure_run_reuses_finished_and_refuses_other_settings(tmp_path, monkeyp
         C.ensure_run(other, scene=None)
 
 
-def test_option_parsing():
-    assert cli_compare.parse_floats("0.001,0.01,0.1", "x") == (0.001, 0.01, 0.1)
-    assert cli_compare.parse_ints("7000,15000", "x") == (7000, 15000)
-    with pytest.raises(ValueError, match="--eval-at"):
-        cli_compare.parse_ints("7000,abc", "--eval-at")
-    with pytest.raises(ValueError, match="positive integers"):
-        cli_compare.parse_ints("0.5", "--eval-at")
+def _compare_args(argv: list[str]):
+    from sharpsplat.cli import build_parser
+
+    return build_parser().parse_args(["compare", "DATA", *argv])
+
+
+def test_option_parsing(capsys):
+    args = _compare_args(["--lambda-edge", "0.001,0.01,0.1", "--eval-at", "7000,15000"])
+    cc = apply_options(C.CompareConfig(), args)
+    assert cc.lambda_edges == (0.001, 0.01, 0.1) and cc.eval_at == (7000, 15000)
+    assert apply_options(
+        C.CompareConfig(), _compare_args(["--edge-weight", "0.1"])
+    ).lambda_edges == (0.1,)  # the old flag name still works
+    for bad in (["--eval-at", "7000,abc"], ["--lambda-edge", "nan"], ["--seed", "x"]):
+        with pytest.raises(SystemExit):
+            _compare_args(bad)
+        assert "error" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="eval_at must be >= 1"):
+        apply_options(C.CompareConfig(), _compare_args(["--eval-at", "0"]))
+    with pytest.raises(ValueError, match="seeds must be >= 0"):
+        apply_options(C.CompareConfig(), _compare_args(["--seed", "1,-2"]))
     assert cli_compare.parse_overrides(["densify.max_gaussians=5", "backend=cpu"]) == {
         "densify.max_gaussians": 5,
         "backend": "cpu",
     }
-    assert cli_compare.parse_seeds("0") == (0,)
-    assert cli_compare.parse_seeds("3,1,3") == (3, 1)
-    with pytest.raises(ValueError, match="non-negative"):
-        cli_compare.parse_seeds("1,-2")
     with pytest.raises(ValueError, match="KEY=VALUE"):
         cli_compare.parse_overrides(["oops"])
 
@@ -95,7 +104,7 @@ def test_option_parsing():
 def test_mask_source_auto(tmp_path):
     (tmp_path / "a" / "masks").mkdir(parents=True)
     (tmp_path / "b").mkdir()
-    assert cli_compare.resolve_mask_source("auto", [str(tmp_path / "a")]) == ("scene", [])
-    src, notes = cli_compare.resolve_mask_source("auto", [str(tmp_path / "b")])
+    assert C.resolve_mask_source([tmp_path / "a"], [None]) == ("scene", [])
+    src, notes = C.resolve_mask_source([tmp_path / "b"], [None])
     assert src == "none" and "whole image" in notes[0]
-    assert cli_compare.resolve_mask_source("sam3", [str(tmp_path / "b")]) == ("sam3", [])
+    assert C.resolve_mask_source([tmp_path / "b"], [tmp_path / "cache"]) == ("none", [])

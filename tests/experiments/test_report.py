@@ -13,7 +13,7 @@ import numpy as np
 from PIL import Image
 from scipy.ndimage import gaussian_filter
 
-from sharpsplat.evaluate import report as R
+from sharpsplat.experiments import report as R
 
 
 def _facade(h: int = 72, w: int = 96) -> np.ndarray:

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sharpsplat.evaluate import across_seeds as S
-from sharpsplat.evaluate import report as R
+from sharpsplat.experiments import report as R
+from sharpsplat.experiments import seed_stats as S
 
 # Per seed: (3DGS PSNR, SharpSplat PSNR, 3DGS GMSD, SharpSplat GMSD). PSNR: SharpSplat loses on
 # seeds 1 and 3, wins on 2 (mixed); GMSD (lower is better): SharpSplat better on every seed.

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sharpsplat.render import _build, available_backends, rasterize
+from sharpsplat import extensions
+from sharpsplat.render import available_backends, cpu, rasterize
 from sharpsplat.render.synthetic import random_scene
 
 
@@ -83,26 +84,26 @@ def test_available_backends():
 
 def test_build_dir_and_source_hash(tmp_path, monkeypatch):
     monkeypatch.setenv("SHARPSPLAT_BUILD_DIR", str(tmp_path / "ext"))
-    assert _build.build_dir() == (tmp_path / "ext").resolve()
+    assert extensions.build_dir() == (tmp_path / "ext").resolve()
     monkeypatch.delenv("SHARPSPLAT_BUILD_DIR")
-    assert _build.build_dir().parts[-2:] == ("build", "torch_extensions")
+    assert extensions.build_dir().parts[-2:] == ("build", "torch_extensions")
     # The extension's name follows its source: a change in the C++ gives a new build.
     src = tmp_path / "csrc"
     src.mkdir()
     (src / "rasterizer.cpp").write_text("int x;\n")
-    h1 = _build._source_hash(src)
+    h1 = extensions.source_hash(src)
     (src / "rasterizer.cpp").write_text("int y;\n")
-    assert _build._source_hash(src) != h1
+    assert extensions.source_hash(src) != h1
     # Per extension: a neighbour's source does not count, a header does.
     (src / "other.cpp").write_text("int z;\n")
-    h2 = _build._source_hash(src, ("rasterizer.cpp",))
+    h2 = extensions.source_hash(src, ("rasterizer.cpp",))
     (src / "other.cpp").write_text("int w;\n")
-    assert _build._source_hash(src, ("rasterizer.cpp",)) == h2
+    assert extensions.source_hash(src, ("rasterizer.cpp",)) == h2
     (src / "common.h").write_text("#pragma once\n")
-    assert _build._source_hash(src, ("rasterizer.cpp",)) != h2
+    assert extensions.source_hash(src, ("rasterizer.cpp",)) != h2
 
 
 def test_missing_compiler_is_a_clear_error(monkeypatch):
-    monkeypatch.setattr(_build, "find_compiler", lambda: None)
+    monkeypatch.setattr(extensions, "find_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="needs a C\\+\\+ compiler"):
-        _build.load_extension.__wrapped__()
+        cpu.load_extension.__wrapped__()

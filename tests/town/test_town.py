@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sharpsplat.scene import town_layout as tl
-from sharpsplat.scene.town import generate_town
+from sharpsplat.town import layout as tl
+from sharpsplat.town.generate import generate_town
 
 SMALL = dict(num_views=8, width=96, height=72)
 
@@ -248,12 +248,12 @@ def test_loads_through_load_scene(town_dir: Path):
 
 
 def test_crash_leaves_nothing_and_existing_output_is_kept(tmp_path: Path, monkeypatch):
-    from sharpsplat.scene import town_render
+    from sharpsplat.town import raycast
 
     out = generate_town(tmp_path / "t", seed=0, num_views=2, width=32, height=24, workers=1)
     before = _files(out)
     calls = {"n": 0}
-    real = town_render.render_view
+    real = raycast.render_view
 
     def flaky(*args, **kwargs):
         calls["n"] += 1
@@ -261,7 +261,7 @@ def test_crash_leaves_nothing_and_existing_output_is_kept(tmp_path: Path, monkey
             raise RuntimeError("simulated crash")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(town_render, "render_view", flaky)
+    monkeypatch.setattr(raycast, "render_view", flaky)
     with pytest.raises(RuntimeError, match="simulated"):
         generate_town(out, seed=5, num_views=3, width=32, height=24, workers=1, overwrite=True)
     assert _files(out) == before
@@ -290,8 +290,8 @@ def test_cli_town_verb(tmp_path: Path, capsys):
 
 def test_banded_rendering_is_identical(monkeypatch):
     """Large views are rendered in row bands to bound memory; banding must not change a bit."""
-    from sharpsplat.scene import town_render as tr
-    from sharpsplat.scene.town import flight_plan, intrinsics
+    from sharpsplat.town import raycast as tr
+    from sharpsplat.town.generate import flight_plan, intrinsics
 
     town = tl.build_town(0)
     tb, sm = tr.Tables(town), tr.shadow_map(town)
@@ -307,7 +307,7 @@ def test_banded_rendering_is_identical(monkeypatch):
 
 
 def test_flight_plan_is_an_oblique_survey():
-    from sharpsplat.scene.town import flight_plan
+    from sharpsplat.town.generate import flight_plan
 
     plan = flight_plan(48, 34.0, np.random.default_rng(0))
     legs = [p["leg"] for p in plan]

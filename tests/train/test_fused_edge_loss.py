@@ -7,7 +7,7 @@ import torch
 
 from sharpsplat.edges.maps import EdgeParams
 from sharpsplat.train import fused_edge_loss as fused
-from sharpsplat.train.losses import edge_loss, edge_loss_reference
+from sharpsplat.train.edge_term import edge_loss, edge_loss_reference
 
 pytestmark = pytest.mark.skipif(fused._ext() is None, reason="no C++ compiler for the extension")
 
@@ -101,12 +101,12 @@ def test_edge_loss_dispatches_to_the_fused_path_only_where_it_is_exact(monkeypat
 
 
 def test_a_failed_build_warns_and_falls_back_to_the_tensor_version(monkeypatch) -> None:
-    from sharpsplat.render import _build
+    from sharpsplat import extensions
 
     def fail(*args, **kwargs):
         raise RuntimeError("building the C++ extension of the fused edge loss failed")
 
-    monkeypatch.setattr(_build, "build_extension", fail)
+    monkeypatch.setattr(extensions, "build_extension", fail)
     fused._ext.cache_clear()
     try:
         with pytest.warns(UserWarning, match="falls back to tensor operations"):

@@ -101,12 +101,12 @@ def test_dssim_loss_dispatches_to_the_fused_path_only_where_it_is_exact(monkeypa
 
 
 def test_a_failed_build_warns_and_falls_back_to_the_tensor_version(monkeypatch) -> None:
-    from sharpsplat.render import _build
+    from sharpsplat import extensions
 
     def fail(*args, **kwargs):
         raise RuntimeError("building the C++ extension of the fused D-SSIM failed")
 
-    monkeypatch.setattr(_build, "build_extension", fail)
+    monkeypatch.setattr(extensions, "build_extension", fail)
     fused._ext.cache_clear()
     try:
         with pytest.warns(UserWarning, match="falls back to tensor operations"):

@@ -54,8 +54,9 @@ def test_training_fits_and_writes_the_run_folder(tiny_scene, tmp_path):
     run = train(cfg, tiny_scene)
     metrics = read_jsonl(run / "metrics.jsonl")
     assert [m["step"] for m in metrics] == list(range(5, 41, 5))
-    keys = {"step", "loss", "l1", "ssim", "edge", "psnr", "num_gaussians", "it_per_s"}
-    assert keys <= set(metrics[0]) and metrics[0]["edge"] is None
+    keys = {"step", "loss", "l1", "ssim", "psnr", "num_gaussians", "it_per_s"}
+    # Plain 3DGS (lambda_edge = 0) runs no edge term and logs none.
+    assert keys <= set(metrics[0]) and "edge" not in metrics[0]
     assert metrics[-1]["psnr"] > metrics[0]["psnr"] + 1.0
     assert metrics[-1]["loss"] < 0.85 * metrics[0]["loss"]
     assert metrics[-1]["num_gaussians"] != 60  # densification acted
@@ -72,13 +73,18 @@ def test_training_fits_and_writes_the_run_folder(tiny_scene, tmp_path):
     assert torch.equal(model.params["means"], final_params(run)["means"])
 
 
-@pytest.mark.parametrize("backend", ["reference", "cpu"])
-def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path, backend):
+@pytest.mark.parametrize(
+    ("backend", "strategy"), [("reference", "default"), ("cpu", "default"), ("cpu", "mcmc")]
+)
+def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path, backend, strategy):
     def config(out):
         cfg = small_config(out, iterations=30, random_background=True, seed=3)
         cfg.backend = backend
-        cfg.densify.start_iter = 5
-        cfg.densify.stop_iter = 25  # refinements at 10 (before the stop) and 20 (after it)
+        cfg.strategy = strategy
+        cfg.densify.start_iter = cfg.mcmc.start_iter = 5
+        # refinements at 10 (before the stop) and 20 (after it)
+        cfg.densify.stop_iter = cfg.mcmc.stop_iter = 25
+        cfg.mcmc.every, cfg.mcmc.growth_factor = 10, 1.1  # MCMC: relocation, growth, noise
         return cfg
 
     full = train(config(tmp_path / "full"), tiny_scene)
@@ -191,7 +197,7 @@ def test_cli_train_and_resume(tmp_path, capsys):
     write_colmap_text(make_scene(data), data)
     run = tmp_path / "run"
     common = ["--backend", "auto", "--no-progress", "--log-every", "2"]
-    args = ["train", str(data), "--out", str(run), "--edge-weight", "0", "--iterations", "6"]
+    args = ["train", str(data), "--out", str(run), "--lambda-edge", "0", "--iterations", "6"]
     assert main([*args, "--eval-at", "4", *common]) == 0
     assert "test PSNR" in capsys.readouterr().out
     assert (run / "point_cloud" / "iteration_4" / "point_cloud.ply").is_file()
@@ -202,7 +208,7 @@ def test_cli_train_and_resume(tmp_path, capsys):
     assert "needs an edge cache" in capsys.readouterr().err
     # Fine-tune from a PLY (e.g. one trained elsewhere).
     ply = run / "point_cloud" / "iteration_8" / "point_cloud.ply"
-    args = ["train", str(data), "--out", str(tmp_path / "ft"), "--edge-weight", "0"]
+    args = ["train", str(data), "--out", str(tmp_path / "ft"), "--edge-weight", "0"]  # old name
     assert main([*args, "--iterations", "2", "--init-ply", str(ply), *common]) == 0
     assert read_jsonl(tmp_path / "ft" / "metrics.jsonl")[0]["num_gaussians"] == (
         GaussianModel.from_ply(ply).num_gaussians

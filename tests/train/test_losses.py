@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from sharpsplat.edges.maps import EdgeParams, image_edges
-from sharpsplat.train.losses import dssim_loss, edge_loss, l1_loss, psnr, ssim
+from sharpsplat.train.edge_term import edge_loss
+from sharpsplat.train.losses import dssim_loss, l1_loss, psnr, ssim
 from sharpsplat.train.schedules import active_sh_degree, exponential_lr
 
 

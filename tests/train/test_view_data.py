@@ -48,15 +48,16 @@ def test_trainer_holds_integers_and_hands_out_the_old_floats(tiny_scene, tmp_pat
     from sharpsplat.edges.cache import EdgeCache
 
     c = EdgeCache.open(cache)
+    (edge_term,) = tr.terms
     for i, v in enumerate(tr.views):
         assert tr.images.stored(i).dtype == torch.uint8
         assert torch.equal(tr.images.get(i), _load_rgb(v.image_path, v.width, v.height))
-        assert tr.edge_maps.stored(i).dtype == torch.uint16
-        assert torch.equal(tr.edge_maps.get(i), c.load(v.name)[None, None])
+        assert edge_term.maps.stored(i).dtype == torch.uint16
+        assert torch.equal(edge_term.maps.get(i), c.load(v.name)[None, None])
     assert tr.loss_masks.stored(0).dtype == torch.bool
     want = torch.zeros(1, 1, v0.height, v0.width)
     want[..., : v0.width // 2] = 1.0
     assert torch.equal(tr.loss_masks.get(0), want) and tr.loss_masks.get(1) is None
     n_pix = sum(v.width * v.height for v in tr.views)
-    assert tr.images.nbytes == 3 * n_pix and tr.edge_maps.nbytes == 2 * n_pix
+    assert tr.images.nbytes == 3 * n_pix and edge_term.maps.nbytes == 2 * n_pix
     tr.run()  # and the loop trains from them

@@ -1,0 +1,45 @@
+"""Types shared by `rasterize()` and its backends (kept apart so no backend imports the API)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+TILE_SIZE = 16  # pixels per tile side, as in the Inria rasterizer and gsplat
+
+
+@dataclass
+class RenderOutput:
+    """What `rasterize` returns. All tensors float32 unless said, on the inputs' device.
+
+    Attributes:
+        image: [H, W, 3] composited colour, background included.
+        alpha: [H, W, 1] accumulated opacity, 1 - final transmittance.
+        depth: [H, W, 1] expected camera-space depth sum(w z) / sum(w) with w = alpha_i T_i;
+            0 where no Gaussian contributes.
+        radii: [N] int32 screen radius in pixels (3 sigma of the largest eigenvalue);
+            0 = culled (behind the near plane, beyond the far plane, degenerate, off-image).
+        visible: [N] bool, radii > 0.
+        means2d: [N, 2] projected means in pixels (K's coordinates, pixel centres at i + 0.5).
+            A non-leaf tensor with ``retain_grad()`` already called: after ``backward()`` its
+            ``.grad`` holds dL/d(means2d) in pixels (what 3DGS densification thresholds).
+        depths: [N] camera-space z of every Gaussian's mean.
+        n_intersections: number of (tile, Gaussian) pairs that were rasterized.
+        backend: the backend that produced this output.
+    """
+
+    image: torch.Tensor
+    alpha: torch.Tensor
+    depth: torch.Tensor
+    radii: torch.Tensor
+    visible: torch.Tensor
+    means2d: torch.Tensor
+    depths: torch.Tensor
+    n_intersections: int
+    backend: str
+
+
+def num_sh_bases(degree: int) -> int:
+    """Number of SH coefficients per channel for a degree (0..3): (degree + 1)^2."""
+    return (degree + 1) ** 2

@@ -1,0 +1,152 @@
+"""The paper, part 2: the edge-alignment term, as one plug-in of the training loop.
+
+Everything SharpSplat adds to a 3DGS training step lives here: loading and checking the edge
+cache (E_SAM of every training view, from `sharpsplat edges`), the loss
+
+    L_edge = mean |normalise(Sobel(gray(render))) - E_SAM|,
+
+and what it logs. The loop builds its terms once with :func:`loss_terms` -- an empty list when
+λ_edge = 0, so plain 3DGS runs no edge code at all -- and calls each term at one fixed point of
+every step, after the photometric loss::
+
+    value = term.loss(step, view_index, render, loss_mask)   # None = not this step
+    loss = loss + term.weight * value                         # logged as term.name
+
+New options for the edge supervision (a building-only term, edge-aware densification) plug in
+here, not in the loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import torch
+
+from sharpsplat.config import TrainConfig
+from sharpsplat.edges.cache import EdgeCache
+from sharpsplat.edges.maps import EdgeParams, image_edges
+from sharpsplat.scene.types import View
+from sharpsplat.train import fused_edge_loss as fused
+from sharpsplat.train.losses import masked_mean
+from sharpsplat.train.view_data import CompactViews
+
+
+class LossTerm(Protocol):
+    """A term added to the photometric loss: ``weight * loss(...)``, logged as ``name``."""
+
+    name: str
+    weight: float
+
+    def loss(
+        self, step: int, index: int, render: torch.Tensor, mask: torch.Tensor | None
+    ) -> torch.Tensor | None: ...
+
+
+def edge_loss(
+    render: torch.Tensor,
+    target_edges: torch.Tensor,
+    params: EdgeParams | None = None,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """L_edge = mean |E_render - E_SAM|, E_render = sharpsplat.edges.maps.image_edges(render).
+
+    Args:
+        render: [B, 3, H, W] rendered RGB in [0, 1] (differentiable).
+        target_edges: [B, 1, H, W] E_SAM from the edge cache, in [0, 1].
+        params: the cache's EdgeParams, so both sides normalise alike (default EdgeParams()).
+        mask: optional [B, 1, H, W] loss mask.
+
+    In CPU training this runs the fused C++ kernel of `sharpsplat.train.fused_edge_loss` where
+    it applies: the same value and gradient as :func:`edge_loss_reference`, its definition.
+    """
+    if target_edges.shape[-2:] != render.shape[-2:]:
+        raise ValueError(
+            f"edge map is {tuple(target_edges.shape[-2:])} but the render is "
+            f"{tuple(render.shape[-2:])} (H, W)"
+        )
+    if render.requires_grad and fused.supported(render, params, mask):
+        min_scale = (params or EdgeParams()).min_scale
+        return fused.fused_edge_loss(render, target_edges, min_scale, mask)
+    return edge_loss_reference(render, target_edges, params, mask)
+
+
+def edge_loss_reference(
+    render: torch.Tensor,
+    target_edges: torch.Tensor,
+    params: EdgeParams | None = None,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """`edge_loss` as tensor operations: its definition, and the path on CUDA, for the
+    percentile normalisation and without gradients. Same arguments as `edge_loss`."""
+    return masked_mean((image_edges(render, params) - target_edges).abs(), mask)
+
+
+class EdgeTerm:
+    """λ_edge · L_edge against the cached building edge maps of the training views.
+
+    Args:
+        cache_dir: the edge cache (`sharpsplat edges`); it must hold every training view at
+            the training resolution.
+        views: the training views, in the loop's order (``index`` in :meth:`loss`).
+        weight: λ_edge (> 0).
+        start_iter: the term is added from this iteration on.
+        device: where the maps are kept (as uint16, half of float32's memory).
+    """
+
+    name = "edge"
+
+    def __init__(
+        self,
+        cache_dir: str,
+        views: Sequence[View],
+        *,
+        weight: float,
+        start_iter: int = 0,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        cache = EdgeCache.open(cache_dir)
+        cache.check(list(views))  # clear error on missing images / wrong resolution
+        self.weight = float(weight)
+        self.start_iter = int(start_iter)
+        self.params: EdgeParams | None = cache.params
+        maps, scales = [], []
+        for v in views:
+            e, scale = cache.load_raw(v.name)
+            if tuple(e.shape) != (v.height, v.width):
+                raise ValueError(
+                    f"edge cache {cache_dir}: map of {v.name} is {tuple(e.shape)} (H, W) but "
+                    f"the training image is ({v.height}, {v.width}); rebuild the cache at "
+                    "this --downscale"
+                )
+            maps.append(e[None, None].to(device))
+            scales.append(scale)
+        self.maps = CompactViews(maps, scales)
+
+    def loss(
+        self, step: int, index: int, render: torch.Tensor, mask: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        """L_edge of ``render`` ([1, 3, H, W]) against view ``index``'s map; None before
+        ``start_iter``."""
+        if step < self.start_iter:
+            return None
+        return edge_loss(render, self.maps.get(index), self.params, mask)
+
+
+def loss_terms(cfg: TrainConfig, views: Sequence[View], device: torch.device) -> list[Any]:
+    """The terms a run adds to the photometric loss: none for plain 3DGS (λ_edge = 0)."""
+    if cfg.loss.lambda_edge <= 0:
+        return []
+    if not cfg.edges:
+        raise ValueError(
+            f"edge weight is {cfg.loss.lambda_edge} but no edge cache was given; pass "
+            "--edges CACHE (from `sharpsplat edges`) or --lambda-edge 0 for plain 3DGS"
+        )
+    term = EdgeTerm(
+        cfg.edges,
+        views,
+        weight=cfg.loss.lambda_edge,
+        start_iter=cfg.loss.edge_start_iter,
+        device=device,
+    )
+    return [term]

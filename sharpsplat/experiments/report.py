@@ -509,11 +509,12 @@ _METRIC_HELP = (
 
 _DIFF_HELP = (
     "Each cell: the mean over seeds of (SharpSplat − 3DGS) for runs with the same seed, ± its "
-    "standard deviation, and in brackets on how many seeds SharpSplat was better (for LPIPS "
-    "and GMSD lower is better, so better means a negative difference). A sign that changes "
-    "across seeds is not settled by these runs. differences.csv adds the range and a Welch "
-    "t-test p-value (the runs of a seed drift apart within a few steps, so seeds are treated "
-    "as independent samples)."
+    "standard deviation, in square brackets the 95 % confidence interval of the difference of "
+    "the means (Welch's t-test: the runs of a seed drift apart within a few steps, so seeds "
+    "are treated as independent samples), and in parentheses on how many seeds SharpSplat "
+    "was better (for LPIPS and GMSD lower is better, so better means a negative difference). "
+    "An interval that contains 0 does not tell the methods apart. differences.csv adds the "
+    "range and the p-value."
 )
 
 

@@ -78,6 +78,9 @@ class SeedDifference:
         p_value: two-sided Welch t-test (scipy ``ttest_ind``, unequal variances) of the
             method's values against the baseline's over these seeds; nan with fewer than 2
             seeds or no spread. With 3 seeds it detects only large effects.
+        ci_low, ci_high: the 95 % confidence interval of mean(method) − mean(baseline) from the
+            same Welch test; nan where the p-value is. An interval that contains 0 does not
+            tell the methods apart.
     """
 
     dataset: str
@@ -90,6 +93,8 @@ class SeedDifference:
     better: int
     worse: int
     p_value: float
+    ci_low: float = math.nan
+    ci_high: float = math.nan
 
     @property
     def n(self) -> int:
@@ -118,16 +123,21 @@ class SeedDifference:
             "better_seeds": self.better,
             "worse_seeds": self.worse,
             "p_value": self.p_value,
+            "ci95_low": self.ci_low,
+            "ci95_high": self.ci_high,
             "seeds": self.seeds,
             "diffs": self.diffs,
         }
 
 
-def _welch_p(a: list[float], b: list[float]) -> float:
+def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    """(p-value, 95 % CI low, high) of Welch's t-test of mean(a) − mean(b); nans when it is
+    undefined (fewer than 2 values a side, or no spread at all)."""
     if len(a) < 2 or len(b) < 2 or (statistics.pstdev(a) == 0 and statistics.pstdev(b) == 0):
-        return math.nan
-
-    return float(ttest_ind(a, b, equal_var=False).pvalue)
+        return math.nan, math.nan, math.nan
+    res = ttest_ind(a, b, equal_var=False)
+    ci = res.confidence_interval(0.95)
+    return float(res.pvalue), float(ci.low), float(ci.high)
 
 
 def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[SeedDifference]:
@@ -158,6 +168,7 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
                 b.append(vb)
             if not seeds:
                 continue
+            p, lo, hi = welch(a, b)
             out.append(
                 SeedDifference(
                     dataset=dataset,
@@ -169,7 +180,9 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
                     diffs=[x - y for x, y in zip(a, b, strict=True)],
                     better=sum(is_better(k, x, y) for x, y in zip(a, b, strict=True)),
                     worse=sum(is_better(k, y, x) for x, y in zip(a, b, strict=True)),
-                    p_value=_welch_p(a, b),
+                    p_value=p,
+                    ci_low=lo,
+                    ci_high=hi,
                 )
             )
     return out
@@ -182,10 +195,13 @@ def _signed(key: str, v: float) -> str:
 
 
 def difference_cell(d: SeedDifference) -> str:
-    """ "−0.44 ± 0.17 (0/3)": mean difference ± its std over seeds (better on k of n seeds)."""
+    """ "−0.44 ± 0.17 [−0.86, −0.02] (0/3)": mean difference ± its std over seeds, its 95 %
+    confidence interval, better on k of n seeds."""
     s = _signed(d.metric, d.mean)
     if d.n > 1:
         s += f" ± {_signed(d.metric, d.std).lstrip('+')}"
+    if not math.isnan(d.ci_low):
+        s += f" [{_signed(d.metric, d.ci_low)}, {_signed(d.metric, d.ci_high)}]"
     return f"{s} ({d.better}/{d.n})"
 
 

@@ -67,6 +67,15 @@ def test_differences_are_paired_by_seed_and_direction_aware():
     sharp = [v[1] for v in TABLE.values()]
     base = [v[0] for v in TABLE.values()]
     assert d.p_value == pytest.approx(ttest_ind(sharp, base, equal_var=False).pvalue)
+    # The 95 % interval of mean(sharp) - mean(base), Welch's, written out by hand.
+    va, vb = statistics.variance(sharp) / 3, statistics.variance(base) / 3
+    dof = (va + vb) ** 2 / (va**2 / 2 + vb**2 / 2)
+    from scipy.stats import t
+
+    half = t.ppf(0.975, dof) * math.sqrt(va + vb)
+    mean = statistics.fmean(sharp) - statistics.fmean(base)
+    assert (d.ci_low, d.ci_high) == pytest.approx((mean - half, mean + half))
+    assert d.ci_low < 0 < d.ci_high  # these three seeds do not tell the methods apart
     g = diffs["gmsd"]
     assert (g.better, g.worse) == (3, 0) and g.mean < 0  # lower GMSD is better
     # A seed without its baseline is left out, not paired with another seed's.
@@ -77,7 +86,7 @@ def test_differences_are_paired_by_seed_and_direction_aware():
 def test_cells_tables_and_verdicts():
     diffs = S.seed_differences(_rows(), [k for k, _ in R.COLUMNS])
     cell = S.difference_cell(next(d for d in diffs if d.metric == "psnr"))
-    assert cell.startswith("−0.31 ± 0.38") and cell.endswith("(1/3)")
+    assert cell.startswith("−0.31 ± 0.38 [−") and cell.endswith("] (1/3)")
     table = S.difference_table(diffs, R.COLUMNS).splitlines()
     assert table[0].startswith("| Dataset | Method − 3DGS | Iter | Seeds | PSNR↑")
     assert len(table) == 3 and "| 3 |" in table[2]

@@ -1,0 +1,275 @@
+"""The comparison protocol: training runs on fixed scenes, one JSON per finished run.
+
+Each run (scene × engine configuration × method × seed × iterations) is trained and scored on
+the scene's held-out views, and its result written to
+``benchmarks/results/protocol/<scene>/<config>/<method>/it<N>_seed<S>.json`` (committed), so a
+later session -- on any machine -- adds seeds or configurations and re-aggregates without
+retraining. Runs that already have a result are skipped; the run folders themselves live under
+``build/protocol/`` (not committed).
+
+    python benchmarks/protocol.py run --scene town96 --config default --method 3dgs \\
+        --seeds 1,2,3,4,5 --iterations 2000
+    python benchmarks/protocol.py report [--scene town96]
+
+``report`` prints, per scene / configuration / method / iteration: seeds, mean test PSNR ± its
+standard deviation over seeds, the worst run's gap between its mean and its worst test view
+(a veil shows as a gap of many dB), SSIM and LPIPS; then every method and configuration against
+its reference (3DGS of the same configuration; the `default` configuration) with the 95 %
+confidence interval of the difference of means (Welch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+RESULTS = REPO / "benchmarks" / "results" / "protocol"
+BUILD = REPO / "build" / "protocol"
+SHARED = REPO.parent / "shared" / "data"
+
+# Scene name -> how to get it. "town*": generated; "strecha:*": triangulated from known poses.
+SCENES = {
+    "town96": {"kind": "town", "views": 96, "width": 320, "height": 240, "downscale": 1},
+    "entry-P10": {"kind": "strecha", "name": "entry-P10", "downscale": 2},
+    "fountain-P11": {"kind": "strecha", "name": "fountain-P11", "downscale": 2},
+}
+# Engine configurations: dotted TrainConfig overrides on top of the defaults.
+CONFIGS: dict[str, dict[str, object]] = {
+    "default": {},
+    "mcmc": {"strategy": "mcmc"},
+}
+METHODS = {"3dgs": 0.0, "sharpsplat": None}  # None = the config default lambda_edge
+
+
+def scene_dir(name: str) -> Path:
+    """The dataset folder of a scene, prepared once under build/protocol/scenes/."""
+    spec = SCENES[name]
+    out = BUILD / "scenes" / name
+    if (out / "sparse" / "0").is_dir():
+        return out
+    if spec["kind"] == "town":
+        from sharpsplat.town.generate import generate_town
+
+        generate_town(
+            out,
+            num_views=spec["views"],
+            width=spec["width"],
+            height=spec["height"],
+            overwrite=True,
+        )
+    else:
+        src = SHARED / "strecha" / spec["name"]
+        cmd = [sys.executable, "-m", "sharpsplat.cli", "prepare", str(src / "images"), str(out)]
+        subprocess.run([*cmd, "--known-poses", str(src)], check=True)
+    return out
+
+
+def edge_cache(name: str, data: Path) -> Path:
+    """The scene's edge cache (its own masks where it has them, else the whole image)."""
+    from sharpsplat.edges.cache import build_cache
+    from sharpsplat.edges.sources import make_mask_source
+    from sharpsplat.scene import load_scene
+
+    out = BUILD / "edges" / name
+    scene = load_scene(data, downscale=SCENES[name]["downscale"])
+    kind = "scene" if (data / "masks").is_dir() else "none"
+    build_cache(scene.views, make_mask_source(kind), out, previews=False, progress=False)
+    return out
+
+
+def result_path(scene: str, config: str, method: str, iteration: int, seed: int) -> Path:
+    return RESULTS / scene / config / method / f"it{iteration}_seed{seed}.json"
+
+
+def run_one(scene: str, config: str, method: str, seed: int, iterations: int) -> list[Path]:
+    """Train one run and write one result per evaluated iteration; returns the files."""
+    from sharpsplat.config import TrainConfig
+    from sharpsplat.evaluate.evaluate import evaluate_run
+    from sharpsplat.options import with_values
+    from sharpsplat.scene import load_scene
+    from sharpsplat.train.loop import train
+
+    data = scene_dir(scene)
+    spec = SCENES[scene]
+    eval_at = tuple(s for s in (2000, 7000, 15000) if s < iterations) + (iterations,)
+    cfg = with_values(
+        TrainConfig(
+            data=str(data),
+            out=str(BUILD / "runs" / scene / config / method / f"it{iterations}_seed{seed}"),
+            downscale=spec["downscale"],
+            iterations=iterations,
+            eval_at=eval_at,
+            seed=seed,
+            progress=False,
+        ),
+        CONFIGS[config],
+    )
+    lam = METHODS[method]
+    if lam is not None:
+        cfg = with_values(cfg, {"loss.lambda_edge": lam})
+    if cfg.loss.lambda_edge > 0:
+        cfg = with_values(cfg, {"edges": str(edge_cache(scene, data))})
+    run = Path(cfg.out)
+    if (run / "config.json").exists():  # an interrupted run: start it again, cleanly
+        import shutil
+
+        shutil.rmtree(run)
+    scene_obj = load_scene(data, downscale=spec["downscale"], test_every=cfg.test_every)
+    t0 = time.perf_counter()
+    train(cfg, scene_obj)
+    wall = time.perf_counter() - t0
+    written = []
+    for it in eval_at:
+        res = evaluate_run(run, iteration=it, scene=scene_obj, save_renders=False, progress=False)
+        per_view = {r["name"]: {k: r.get(k) for k in ("psnr", "ssim", "lpips")} for r in res.per_image}
+        record = {
+            "scene": scene,
+            "config": config,
+            "overrides": CONFIGS[config],
+            "method": method,
+            "lambda_edge": cfg.loss.lambda_edge,
+            "seed": seed,
+            "iterations": iterations,
+            "iteration": it,
+            "downscale": spec["downscale"],
+            "train_views": len(scene_obj.train),
+            "test_views": len(scene_obj.test),
+            "num_gaussians": res.info.get("num_gaussians"),
+            "mean": {k: res.mean.get(k) for k in ("psnr", "ssim", "lpips", "edge_psnr", "edge_f1")},
+            "per_view": per_view,
+            "train_wall_s": wall,
+            "git": _git_rev(),
+            "machine": platform.processor() or platform.machine(),
+        }
+        path = result_path(scene, config, method, it, seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=1, default=_json_default) + "\n")
+        tmp.replace(path)
+        written.append(path)
+    return written
+
+
+def _json_default(x):
+    return None if isinstance(x, float) and math.isnan(x) else str(x)
+
+
+def _git_rev() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def load_results(scene: str | None = None) -> list[dict]:
+    pattern = f"{scene}/*/*/*.json" if scene else "*/*/*/*.json"
+    return [json.loads(p.read_text()) for p in sorted(RESULTS.glob(pattern))]
+
+
+def _stats(records: list[dict]) -> dict[str, float]:
+    psnr = [r["mean"]["psnr"] for r in records]
+    gaps = [r["mean"]["psnr"] - min(v["psnr"] for v in r["per_view"].values()) for r in records]
+    out = {
+        "n": len(records),
+        "psnr": statistics.fmean(psnr),
+        "psnr_sd": statistics.stdev(psnr) if len(psnr) > 1 else math.nan,
+        "worst_gap": max(gaps),
+    }
+    for k in ("ssim", "lpips"):
+        vals = [r["mean"][k] for r in records if r["mean"].get(k) is not None]
+        out[k] = statistics.fmean(vals) if vals else math.nan
+    return out
+
+
+def _welch_ci(a: list[float], b: list[float]) -> tuple[float, float]:
+    from sharpsplat.experiments.seed_stats import welch
+
+    _, lo, hi = welch(a, b)
+    return lo, hi
+
+
+def report(scene: str | None) -> str:
+    recs = load_results(scene)
+    groups: dict[tuple, list[dict]] = {}
+    for r in recs:
+        groups.setdefault((r["scene"], r["config"], r["method"], r["iteration"]), []).append(r)
+    lines = [
+        "| scene | config | method | iter | seeds | test PSNR | sd | worst gap | SSIM | LPIPS |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key in sorted(groups):
+        s = _stats(groups[key])
+        lines.append(
+            f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {s['n']} | {s['psnr']:.2f} | "
+            f"{s['psnr_sd']:.2f} | {s['worst_gap']:.1f} | {s['ssim']:.4f} | {s['lpips']:.4f} |"
+        )
+    lines += ["", "| scene | iter | A − B | seeds | Δ PSNR | 95 % CI |", "|---|---|---|---|---|---|"]
+    for (sc, config, method, it), group in sorted(groups.items()):
+        refs = []
+        if method != "3dgs":
+            refs.append((sc, config, "3dgs", it))
+        if config != "default":
+            refs.append((sc, "default", method, it))
+        for ref in refs:
+            if ref not in groups:
+                continue
+            a = [r["mean"]["psnr"] for r in group]
+            b = [r["mean"]["psnr"] for r in groups[ref]]
+            lo, hi = _welch_ci(a, b)
+            d = statistics.fmean(a) - statistics.fmean(b)
+            lines.append(
+                f"| {sc} | {it} | {config}/{method} − {ref[1]}/{ref[2]} | {len(a)}/{len(b)} | "
+                f"{d:+.2f} | [{lo:+.2f}, {hi:+.2f}] |"
+            )
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="train and score runs that have no result yet")
+    r.add_argument("--scene", choices=sorted(SCENES), required=True)
+    r.add_argument("--config", choices=sorted(CONFIGS), default="default")
+    r.add_argument("--method", choices=sorted(METHODS), default="3dgs")
+    r.add_argument("--seeds", default="1,2,3,4,5")
+    r.add_argument("--iterations", type=int, default=2000)
+    p = sub.add_parser("report", help="aggregate the stored results")
+    p.add_argument("--scene", choices=sorted(SCENES))
+    args = ap.parse_args()
+    if args.cmd == "report":
+        print(report(args.scene))
+        return 0
+    for seed in (int(s) for s in args.seeds.split(",")):
+        if result_path(args.scene, args.config, args.method, args.iterations, seed).is_file():
+            print(f"seed {seed}: done already", file=sys.stderr)
+            continue
+        t0 = time.perf_counter()
+        files = run_one(args.scene, args.config, args.method, seed, args.iterations)
+        rec = json.loads(files[-1].read_text())
+        print(
+            f"{args.scene} {args.config} {args.method} seed {seed}: test PSNR "
+            f"{rec['mean']['psnr']:.2f} dB at {rec['iteration']} "
+            f"({time.perf_counter() - t0:.0f} s)",
+            file=sys.stderr,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -139,6 +139,12 @@ class LossConfig(Validated):
         0, "add the edge term from this iteration on", aliases=("edge-start",), ge=0
     )
     ssim_window: int = option(11, "SSIM Gaussian window side (sigma 1.5)", ge=3)
+    # "image" is the paper's formula: every pixel, so roads, trees and cars are pushed toward
+    # the flat E_SAM there; "building" averages L_edge inside the dilated building mask only.
+    edge_region: str = option(
+        "image", "where L_edge is averaged: image (the paper) or building (the dilated mask)",
+        choices=("image", "building"),
+    )  # fmt: skip
 
 
 @dataclass

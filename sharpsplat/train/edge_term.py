@@ -25,7 +25,7 @@ import torch
 
 from sharpsplat.config import TrainConfig
 from sharpsplat.edges.cache import EdgeCache
-from sharpsplat.edges.maps import EdgeParams, image_edges
+from sharpsplat.edges.maps import EdgeParams, dilate_mask, image_edges
 from sharpsplat.scene.types import View
 from sharpsplat.train import fused_edge_loss as fused
 from sharpsplat.train.losses import masked_mean
@@ -91,6 +91,8 @@ class EdgeTerm:
         views: the training views, in the loop's order (``index`` in :meth:`loss`).
         weight: λ_edge (> 0).
         start_iter: the term is added from this iteration on.
+        region: "image" (the paper: L_edge over every pixel) or "building" (over the building
+            mask dilated as for E_SAM only; views without building then add nothing).
         device: where the maps are kept (as uint16, half of float32's memory).
     """
 
@@ -103,8 +105,11 @@ class EdgeTerm:
         *,
         weight: float,
         start_iter: int = 0,
+        region: str = "image",
         device: torch.device | str = "cpu",
     ) -> None:
+        if region not in ("image", "building"):
+            raise ValueError(f"edge region must be 'image' or 'building', got {region!r}")
         cache = EdgeCache.open(cache_dir)
         cache.check(list(views))  # clear error on missing images / wrong resolution
         self.weight = float(weight)
@@ -122,6 +127,14 @@ class EdgeTerm:
             maps.append(e[None, None].to(device))
             scales.append(scale)
         self.maps = CompactViews(maps, scales)
+        self.regions: CompactViews | None = None
+        if region == "building":  # the same dilation that cut E_SAM out of the photo's edges
+            kernel = (self.params or EdgeParams()).dilate_kernel
+            masks = [
+                dilate_mask(cache.load_mask(v.name)[None, None].float(), kernel).bool().to(device)
+                for v in views
+            ]
+            self.regions = CompactViews(masks, [1.0] * len(masks))
 
     def loss(
         self, step: int, index: int, render: torch.Tensor, mask: torch.Tensor | None
@@ -130,6 +143,9 @@ class EdgeTerm:
         ``start_iter``."""
         if step < self.start_iter:
             return None
+        if self.regions is not None:
+            region = self.regions.get(index)
+            mask = region if mask is None else region * mask
         return edge_loss(render, self.maps.get(index), self.params, mask)
 
 
@@ -147,6 +163,7 @@ def loss_terms(cfg: TrainConfig, views: Sequence[View], device: torch.device) ->
         views,
         weight=cfg.loss.lambda_edge,
         start_iter=cfg.loss.edge_start_iter,
+        region=cfg.loss.edge_region,
         device=device,
     )
     return [term]

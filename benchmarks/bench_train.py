@@ -43,9 +43,10 @@ PHASES = ("render", "loss", "backward", "optimizer", "densify")
 
 
 def ensure_town(width: int, height: int) -> Path:
-    from sharpsplat.town.generate import generate_town
+    from sharpsplat.town.generate import TownParams, generate_town
 
-    out = REPO / "build" / "bench" / f"town_{width}x{height}"  # build/ is git-ignored
+    views = TownParams.num_views
+    out = REPO / "build" / "bench" / f"town_{width}x{height}_{views}v"  # build/ is git-ignored
     if not (out / "sparse").is_dir():
         print(f"generating the town into {out} ...", file=sys.stderr)
         generate_town(out, width=width, height=height, overwrite=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 from sharpsplat.tools import layers
@@ -16,6 +18,16 @@ def test_the_package_has_no_cycles_upward_or_private_imports():
     assert "sharpsplat.experiments" not in units["sharpsplat.evaluate"]
     assert "sharpsplat.train" not in units["sharpsplat.evaluate"]
     assert "sharpsplat.edges" not in units["sharpsplat.gaussians"]
+
+
+def test_the_cli_help_imports_no_torch():
+    # `sharpsplat --help` (and every verb's parser) must stay fast: no torch, no kornia.
+    code = (
+        "import sys; from sharpsplat.cli import build_parser; build_parser(); "
+        "print(sorted(m for m in ('torch', 'kornia', 'pycolmap', 'transformers') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
 
 
 def _write(root: Path, files: dict[str, str]) -> Path:

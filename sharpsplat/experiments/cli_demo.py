@@ -61,7 +61,7 @@ class DemoBudget:
 # Full demo: the town at its default size with the trainer's own densification schedule
 # (500 to half the run), sized to finish within 15 minutes on 2 idle CPU cores.
 FULL = DemoBudget(
-    num_views=48,
+    num_views=96,  # 12 held out at every 8th: one bad view moves the mean less
     width=320,
     height=240,
     samples=3,

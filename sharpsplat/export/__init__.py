@@ -4,22 +4,10 @@ format), .las (GIS point clouds of the centres) and the standard 3DGS .ply.
 Every writer takes the dict read_gaussian_ply returns (means [N, 3], sh_dc [N, 1, 3],
 sh_rest [N, K, 3], opacity_logits [N], log_scales [N, 3], quats [N, 4] w x y z) and writes
 atomically; the readers give the same dict back.
+
+Modules (imported directly; this package imports nothing, so `sharpsplat --help` stays light):
+    formats     FORMATS: format name -> file extension
+    dispatch    export_model, find_run_ply
+    splat, spz, las   the writers and readers
+    cli_export  the `sharpsplat export` verb
 """
-
-from __future__ import annotations
-
-from sharpsplat.export.dispatch import FORMATS, export_model, find_run_ply
-from sharpsplat.export.las import write_las
-from sharpsplat.export.splat import read_splat, write_splat
-from sharpsplat.export.spz import read_spz, write_spz
-
-__all__ = [
-    "FORMATS",
-    "export_model",
-    "find_run_ply",
-    "read_splat",
-    "read_spz",
-    "write_las",
-    "write_splat",
-    "write_spz",
-]

@@ -6,15 +6,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-# Kept in step with dispatch.FORMATS; repeated so that building the parser imports nothing heavy.
-_FORMATS = ("ply", "splat", "spz", "las")
+from sharpsplat.export.formats import FORMATS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", help="run folder (point_cloud/iteration_<N>/...) or a .ply file")
     parser.add_argument(
         "--format",
-        choices=_FORMATS,
+        choices=tuple(FORMATS),
         help="output format (default: from --out's extension)",
     )
     parser.add_argument(
@@ -42,12 +41,12 @@ def resolve_output(run: Path, ply: Path, fmt: str | None, out: str | None) -> tu
     if fmt is None:
         if out is None:
             raise ValueError(
-                f"give --format ({'|'.join(_FORMATS)}) or an --out file to infer it from"
+                f"give --format ({'|'.join(tuple(FORMATS))}) or an --out file to infer it from"
             )
         fmt = Path(out).suffix.lower().lstrip(".")
         if fmt == "laz":
             fmt = "las"
-        if fmt not in _FORMATS:
+        if fmt not in tuple(FORMATS):
             raise ValueError(f"cannot tell the format from --out {out!r}; give --format")
     if out is not None:
         return fmt, Path(out)

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from sharpsplat.export._common import as_gaussians
+from sharpsplat.export.formats import FORMATS
 from sharpsplat.export.las import write_las
 from sharpsplat.export.splat import write_splat
 from sharpsplat.export.spz import encode_spz, write_spz
@@ -20,7 +21,6 @@ from sharpsplat.gaussians.ply import read_gaussian_ply, write_gaussian_ply
 __all__ = ["FORMATS", "export_model", "find_run_ply"]
 
 # format -> file extension of its output.
-FORMATS = {"ply": ".ply", "splat": ".splat", "spz": ".spz", "las": ".las"}
 
 
 def find_run_ply(run: str | os.PathLike, iteration: int | None = None) -> Path:

@@ -1,25 +1,20 @@
-"""`sharpsplat town OUT_DIR`: generate the procedural UAV town (the built-in example dataset)."""
+"""`sharpsplat town OUT_DIR`: generate the procedural UAV town (the built-in example dataset).
+
+The town's flags are generated from `TownParams` (sharpsplat/town/generate.py), its defaults.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+
+from sharpsplat.options import add_options, apply_options
+from sharpsplat.town.generate import TownParams, generate_town
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out_dir", metavar="OUT_DIR", help="dataset folder to create")
-    parser.add_argument("--seed", type=int, default=0, help="layout/flight/texture seed (0)")
-    parser.add_argument("--views", type=int, default=48, help="number of drone views (48)")
-    parser.add_argument("--width", type=int, default=320, help="image width in pixels (320)")
-    parser.add_argument("--height", type=int, default=240, help="image height in pixels (240)")
-    parser.add_argument("--buildings", type=int, default=10, help="buildings to place (10)")
-    parser.add_argument("--trees", type=int, default=26, help="trees (26)")
-    parser.add_argument("--cars", type=int, default=10, help="cars on the roads (10)")
-    parser.add_argument(
-        "--samples", type=int, default=3, help="anti-aliasing: N x N rays per pixel (3)"
-    )
-    parser.add_argument(
-        "--fov", type=float, default=65.0, help="horizontal field of view, degrees (65)"
-    )
+    add_options(parser, TownParams)
     parser.add_argument(
         "--workers", type=int, default=None, help="render processes (default: one per core)"
     )
@@ -28,24 +23,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sharpsplat.town.generate import generate_town
-
-    for flag in ("views", "buildings", "trees", "cars", "samples"):
-        if getattr(args, flag) < (1 if flag in ("views", "samples") else 0):
-            raise ValueError(f"--{flag} must be >= {1 if flag in ('views', 'samples') else 0}")
+    params = apply_options(TownParams(), args)
     generate_town(
         args.out_dir,
-        seed=args.seed,
-        num_views=args.views,
-        width=args.width,
-        height=args.height,
-        num_buildings=args.buildings,
-        num_trees=args.trees,
-        num_cars=args.cars,
-        samples=args.samples,
-        hfov_deg=args.fov,
+        **{f.name: getattr(params, f.name) for f in dataclasses.fields(TownParams)
+           if f.name in _ARGS},
         overwrite=args.force,
         progress=not args.quiet,
         workers=args.workers,
-    )
+    )  # fmt: skip
     return 0
+
+
+# The TownParams fields generate_town takes (the rest are fixed properties of the generator).
+_ARGS = ("seed", "num_views", "width", "height", "num_buildings", "num_trees", "num_cars",
+         "samples", "hfov_deg")  # fmt: skip

@@ -35,6 +35,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from sharpsplat.options import check_fields, option
 from sharpsplat.town import layout, raycast
 
 FORMAT_VERSION = 1
@@ -43,17 +44,21 @@ MATCH_ANGLE_DEG = 50.0  # a feature is tracked only in views within this angle o
 
 @dataclass
 class TownParams:
-    """Everything that defines a generated town (saved in town.json)."""
+    """Everything that defines a generated town (saved in town.json); the fields declared with
+    `option` are also the flags of `sharpsplat town`."""
 
-    seed: int = 0
-    num_views: int = 48
-    width: int = 320
-    height: int = 240
-    num_buildings: int = 10
-    num_trees: int = 26
-    num_cars: int = 10
-    samples: int = 3  # supersampling: samples x samples stratified rays per pixel
-    hfov_deg: float = 65.0
+    seed: int = option(0, "layout/flight/texture seed", ge=0)
+    # 96 views hold out 12 at every 8th: enough test views that one bad view moves the mean
+    # little (the comparison protocol's town, docs/evaluation.md)
+    num_views: int = option(96, "number of drone views", flag="views", ge=1)
+    width: int = option(320, "image width in pixels", ge=8)
+    height: int = option(240, "image height in pixels", ge=8)
+    num_buildings: int = option(10, "buildings to place", flag="buildings", ge=0)
+    num_trees: int = option(26, "trees", flag="trees", ge=0)
+    num_cars: int = option(10, "cars on the roads", flag="cars", ge=0)
+    # supersampling: samples x samples stratified rays per pixel
+    samples: int = option(3, "anti-aliasing: N x N rays per pixel", ge=1)
+    hfov_deg: float = option(65.0, "horizontal field of view, degrees", flag="fov", gt=0, le=170)
     points_per_view: int = 160
     point_noise_m: float = 0.03
     keypoint_noise_px: float = 0.3  # feature localisation error, like SIFT's
@@ -192,15 +197,15 @@ def _render_one(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def generate_town(
     out_dir: str | os.PathLike,
     *,
-    seed: int = 0,
-    num_views: int = 48,
-    width: int = 320,
-    height: int = 240,
-    num_buildings: int = 10,
-    num_trees: int = 26,
-    num_cars: int = 10,
-    samples: int = 3,
-    hfov_deg: float = 65.0,
+    seed: int = TownParams.seed,
+    num_views: int = TownParams.num_views,
+    width: int = TownParams.width,
+    height: int = TownParams.height,
+    num_buildings: int = TownParams.num_buildings,
+    num_trees: int = TownParams.num_trees,
+    num_cars: int = TownParams.num_cars,
+    samples: int = TownParams.samples,
+    hfov_deg: float = TownParams.hfov_deg,
     overwrite: bool = False,
     progress: bool = False,
     workers: int | None = None,
@@ -238,6 +243,7 @@ def generate_town(
         raise ValueError(f"town: image size {params.width}x{params.height} is too small (min 8x8)")
     if params.samples < 1:
         raise ValueError("town: samples must be >= 1")
+    check_fields(params)
     if not 10.0 <= params.hfov_deg <= 150.0:
         raise ValueError(f"town: field of view {params.hfov_deg} deg is outside [10, 150]")
     if params.num_views < 1:

@@ -10,16 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sharpsplat.export import (
-    cli_export,
-    export_model,
-    read_splat,
-    read_spz,
-    write_las,
-    write_splat,
-    write_spz,
-)
-from sharpsplat.export.spz import HEADER, SPZ_MAGIC, decode_spz, encode_spz
+from sharpsplat.export import cli_export
+from sharpsplat.export.dispatch import export_model
+from sharpsplat.export.las import write_las
+from sharpsplat.export.splat import read_splat, write_splat
+from sharpsplat.export.spz import HEADER, SPZ_MAGIC, decode_spz, encode_spz, read_spz, write_spz
 from sharpsplat.gaussians.ply import read_gaussian_ply, write_gaussian_ply
 from sharpsplat.gaussians.sh import SH_C0
 

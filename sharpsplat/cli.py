@@ -6,6 +6,7 @@ A verb module exposes ``add_arguments(parser)`` and ``run(args) -> int``.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -54,7 +55,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    try:
+        return _run(sys.argv[1:] if argv is None else argv)
+    except BrokenPipeError:
+        # Output piped into `head` and the like: stop quietly, as a shell tool does.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout
+        return 141  # 128 + SIGPIPE
+
+
+def _run(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "verb", None):
@@ -66,12 +76,31 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (FileNotFoundError, ValueError, RuntimeError) as exc:
+    except BrokenPipeError:
+        raise  # main() handles it, also while the parser prints --help
+    except (FileNotFoundError, ValueError, RuntimeError, OSError) as exc:
         # User-facing errors are one line; tracebacks only with SHARPSPLAT_DEBUG=1.
         if os.environ.get("SHARPSPLAT_DEBUG"):
             raise
-        print(f"sharpsplat {args.verb}: error: {exc}", file=sys.stderr)
+        print(f"sharpsplat {args.verb}: error: {_describe(exc)}", file=sys.stderr)
         return 1
+
+
+def _describe(exc: BaseException) -> str:
+    """One sentence for an error; file-system errors name the path and what to do."""
+    if isinstance(exc, OSError) and not isinstance(exc, FileNotFoundError) and exc.strerror:
+        where = f" {exc.filename}" if exc.filename else ""
+        hints = {
+            errno.EACCES: "check its permissions, or choose another output folder",
+            errno.EPERM: "check its permissions, or choose another output folder",
+            errno.EROFS: "the file system is read-only: choose another output folder",
+            errno.ENOSPC: "free some space, then run the same command again (it resumes)",
+            errno.ENOTDIR: "a part of that path is a file, not a folder",
+            errno.EISDIR: "that is a folder, not a file",
+        }
+        hint = hints.get(exc.errno or 0)
+        return f"{exc.strerror.lower()}:{where}" + (f" ({hint})" if hint else "")
+    return str(exc)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -47,3 +48,27 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise RuntimeError(f"cannot read checkpoint {path}: {exc}") from exc
+
+
+def load_latest_checkpoint(run_dir: Path) -> tuple[Path, dict[str, Any]]:
+    """The newest checkpoint of a run that loads, and its state.
+
+    A checkpoint that does not load (cut short by a power loss on a file system that lost the
+    write) is skipped with a warning for the one before it, so a run resumes from the last
+    good state instead of stopping. Raises FileNotFoundError when there is none at all and
+    RuntimeError when none loads.
+    """
+    ckpts = list_checkpoints(run_dir)
+    if not ckpts:
+        raise FileNotFoundError(f"no checkpoint in {Path(run_dir) / 'checkpoints'} to resume from")
+    errors = []
+    for _, path in reversed(ckpts):
+        try:
+            state = load_checkpoint(path)
+        except RuntimeError as exc:
+            errors.append(str(exc))
+            continue
+        for msg in errors:
+            warnings.warn(f"{msg}; resuming from the previous one, {path.name}", stacklevel=2)
+        return path, state
+    raise RuntimeError(f"no checkpoint of {run_dir} can be read ({errors[0]})")

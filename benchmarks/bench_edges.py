@@ -83,24 +83,25 @@ def bench_build(views: list[View], root: Path, workers: int, repeats: int) -> di
 def bench_stages(views: list[View], root: Path, repeats: int = 9) -> dict[str, float]:
     import torch
 
-    from sharpsplat.edges.io import decode_mask, decode_rgb, write_mask_png, write_png16
+    from sharpsplat.edges.io import write_mask_png, write_png16
     from sharpsplat.edges.maps import EdgeParams, building_edges
     from sharpsplat.edges.preview import write_preview
+    from sharpsplat.scene.io import read_mask, read_rgb_u8
 
     old = torch_threads(1)
     try:
         data = views[0].image_path.read_bytes()
         mdata = (root / "masks" / "0000.png").read_bytes()
-        image = decode_rgb(data, views[0].image_path)
-        mask = decode_mask(mdata, Path("m.png"))
+        image = read_rgb_u8(views[0].image_path, data)
+        mask = read_mask(Path("m.png"), data=mdata)
         x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
         m = torch.from_numpy(mask)[None, None]
         with torch.no_grad():
             edges = building_edges(x, m)[0, 0].numpy()
         tmp = root / "stage"
         stages = {
-            "decode jpeg": lambda: decode_rgb(data, views[0].image_path),
-            "decode mask": lambda: decode_mask(mdata, Path("m.png")),
+            "decode jpeg": lambda: read_rgb_u8(views[0].image_path, data),
+            "decode mask": lambda: read_mask(Path("m.png"), data=mdata),
             "edge map (bilateral+sobel+dilate+norm)": lambda: building_edges(x, m, EdgeParams()),
             "write 16-bit png": lambda: write_png16(tmp / "e.png", edges),
             "write mask png": lambda: write_mask_png(tmp / "m.png", mask),

@@ -47,8 +47,15 @@ SCENES = {
 CONFIGS: dict[str, dict[str, object]] = {
     "default": {},
     "mcmc": {"strategy": "mcmc"},
+    # the veil's cure (docs/evaluation.md): prune Gaussians a training camera sits inside
+    "nearcam": {"densify.prune_near_camera": 5.0},
 }
-METHODS = {"3dgs": 0.0, "sharpsplat": None}  # None = the config default lambda_edge
+# Methods: overrides of the paper's layer on top of a configuration (3DGS: no edge term).
+METHODS: dict[str, dict[str, object]] = {
+    "3dgs": {"loss.lambda_edge": 0.0},
+    "sharpsplat": {},  # the config default lambda_edge, the paper's image-wide term
+    "sharpsplat-building": {"loss.edge_region": "building"},
+}
 
 
 def scene_dir(name: str) -> Path:
@@ -114,9 +121,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
         ),
         CONFIGS[config],
     )
-    lam = METHODS[method]
-    if lam is not None:
-        cfg = with_values(cfg, {"loss.lambda_edge": lam})
+    cfg = with_values(cfg, METHODS[method])
     if cfg.loss.lambda_edge > 0:
         cfg = with_values(cfg, {"edges": str(edge_cache(scene, data))})
     run = Path(cfg.out)
@@ -131,11 +136,13 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
     written = []
     for it in eval_at:
         res = evaluate_run(run, iteration=it, scene=scene_obj, save_renders=False, progress=False)
-        per_view = {r["name"]: {k: r.get(k) for k in ("psnr", "ssim", "lpips")} for r in res.per_image}
+        per_view = {
+            r["name"]: {k: r.get(k) for k in ("psnr", "ssim", "lpips")} for r in res.per_image
+        }
         record = {
             "scene": scene,
             "config": config,
-            "overrides": CONFIGS[config],
+            "overrides": {**CONFIGS[config], **METHODS[method]},
             "method": method,
             "lambda_edge": cfg.loss.lambda_edge,
             "seed": seed,
@@ -219,7 +226,11 @@ def report(scene: str | None) -> str:
             f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {s['n']} | {s['psnr']:.2f} | "
             f"{s['psnr_sd']:.2f} | {s['worst_gap']:.1f} | {s['ssim']:.4f} | {s['lpips']:.4f} |"
         )
-    lines += ["", "| scene | iter | A − B | seeds | Δ PSNR | 95 % CI |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| scene | iter | A − B | seeds | Δ PSNR | 95 % CI |",
+        "|---|---|---|---|---|---|",
+    ]
     for (sc, config, method, it), group in sorted(groups.items()):
         refs = []
         if method != "3dgs":

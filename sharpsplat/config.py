@@ -22,6 +22,8 @@ from sharpsplat.options import Validated, check_fields, finite_float, option, pa
 
 BACKENDS = ("auto", "cpu", "cuda", "reference")
 STRATEGIES = ("default", "mcmc")
+ANTIALIAS = ("none", "mip")  # Mip-Splatting's filters (gaussians/filter3d.py)
+APPEARANCES = ("none", "affine")  # per-image colour compensation (train/appearance.py)
 
 
 def _positive_int(text: str) -> int:
@@ -75,8 +77,48 @@ class DensifyConfig(Validated):
     opacity_reset_every: int = option(3000, "opacity reset interval (0 = never)", ge=0)
     reset_opacity_value: float = option(0.01, "opacity after a reset", gt=0, le=1)  # 2 x prune
     prune_opacity: float = option(0.005, "prune below this opacity", ge=0, le=1)
-    # prune max scale > this * extent, after the first reset
+    # prune max scale > this * extent, from prune_large_after (default: after the first reset)
     prune_world_size: float = option(0.1, "prune larger than this x extent", gt=0)
+    # Inria's screen-size prune (its 20 px), on the largest radius of the refinement window,
+    # from prune_large_after. 0 = off, as gsplat's default (Inria's own never fires, a bug:
+    # its radii are zeroed before the test); 20 px is 6 % of our 320 px views, so pick it per
+    # resolution. On the town it does not target the veil (docs/evaluation.md).
+    prune_screen_size: float = option(
+        0.0, "prune wider on screen than this many px (0 = off; Inria 20)", ge=0
+    )
+    # None = after the first opacity reset (Inria, gsplat); a 2000-step run never gets there
+    # with the reset every 3000, hence the key. 0 = from the first refinement.
+    prune_large_after: int | None = option(
+        None, "world/screen-size prunes after this iteration (none = after the first reset)",
+        parse=int, ge=0,
+    )  # fmt: skip
+    # gsplat's grow_scale2d / refine_scale2d_stop_iter: before that iteration a Gaussian with
+    # a large gradient is split (not cloned) when its radius exceeded this fraction of
+    # max(W, H) in the window. Off (0) as in gsplat: the split is by world size only.
+    split_screen_size: float = option(0.05, "split if wider on screen than this x max(W, H)", gt=0)
+    split_screen_stop_iter: int = option(
+        0, "apply --split-screen-size until this iteration (0 = off)", ge=0
+    )
+    # AbsGS / gsplat: threshold the absolute gradient (sum over pixels of |dL/dmean2d|, which
+    # does not cancel where a Gaussian covers opposite gradients) instead of the plain one.
+    # Off by default as in gsplat; needs a renderer that computes it (rasterize absgrad=True).
+    absgrad: bool = option(False, "densify on the absolute 2D gradient (AbsGS)")
+    absgrad_threshold: float = option(
+        8e-4, "clone/split above this NDC absgrad (with --absgrad; gsplat 0.0008)", gt=0
+    )
+    # Bulò et al. 2024: a clone pair (split_samples copies) keeps the composite opacity,
+    # 1 - sqrt(1 - o) each. Off by default: Inria's behaviour; not measured better here yet.
+    opacity_correction: bool = option(
+        False, "copies of a clone/split share the parent's opacity (Bulò et al.)"
+    )
+    # The veil's cause (docs/evaluation.md): Gaussians around the flight path that a training
+    # camera sits inside; their splat there is off-screen or culled, so no loss sees them, and
+    # a held-out camera between the training ones lands in them. Prune those holding a training
+    # camera centre within this many standard deviations, at each refinement and every
+    # `every` steps after the window. 0 = off.
+    prune_near_camera: float = option(
+        0.0, "prune Gaussians with a training camera within N sigma (0 = off)", ge=0
+    )
     max_gaussians: int | None = option(
         None, "cap: no growth beyond this count", parse=_positive_int, ge=1
     )
@@ -145,6 +187,22 @@ class LossConfig(Validated):
         "image", "where L_edge is averaged: image (the paper) or building (the dilated mask)",
         choices=("image", "building"),
     )  # fmt: skip
+
+
+@dataclass
+class AppearanceConfig(Validated):
+    """Per-image affine colour transforms, `--appearance affine` (train/appearance.py)."""
+
+    # A transform moves only at the steps that render its photo (iterations / views of them,
+    # ~50 for 300 photos in 15000 steps) and Adam moves it by about lr each: 0.01 covers a
+    # 20 % exposure change in that many; decaying to 1e-3 (log-linear, as the means) steadies
+    # the end. Inria's exposure defaults (exposure_lr_init / _final) are the same.
+    lr: float = option(
+        0.01, "Adam learning rate of the colour transforms ...", flag="appearance-lr", gt=0
+    )
+    lr_final: float = option(1e-3, "... at the last step", flag="appearance-lr-final", gt=0)
+    # weight of |A - I|^2 + |b|^2 per step; the mean transform is held at identity anyway
+    reg: float = option(0.01, "L2 pull of each transform to identity", flag="appearance-reg", ge=0)
 
 
 @dataclass
@@ -317,12 +375,25 @@ class TrainConfig(Validated):
     progress: bool = option(True, "tqdm progress bar")
     # Inria's adaptive density control, or MCMC (relocation, growth to a cap, noise)
     strategy: str = option("default", "densification strategy", choices=STRATEGIES)
+    # per-image exposure / white-balance compensation, for auto-exposure flights
+    appearance: str = option(
+        "none", "per-image colour compensation (affine: a 3x3 matrix + offset per photo)",
+        choices=APPEARANCES,
+    )  # fmt: skip
+    # Mip-Splatting (gaussians/filter3d.py): the 2D Mip filter (eps2d 0.1 with opacity
+    # compensation) and the 3D smoothing filter from the training cameras' sampling rates.
+    # "none" until measured better on our scenes (docs/rendering.md, "Anti-aliasing").
+    antialias: str = option(
+        "none", "anti-aliasing: none | mip (2D Mip filter + 3D smoothing filter)",
+        choices=ANTIALIAS,
+    )  # fmt: skip
     resume: str | None = option(None, "run folder to continue", cli=False)
     optim: OptimConfig = field(default_factory=OptimConfig)
     densify: DensifyConfig = field(default_factory=DensifyConfig)
     mcmc: MCMCConfig = field(default_factory=MCMCConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     init: InitConfig = field(default_factory=InitConfig)
+    appearance_settings: AppearanceConfig = field(default_factory=AppearanceConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

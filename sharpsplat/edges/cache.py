@@ -39,8 +39,6 @@ from tqdm import tqdm
 
 from sharpsplat.atomic import atomic_write_text
 from sharpsplat.edges.io import (
-    decode_mask,
-    decode_rgb,
     list_names,
     read_bytes,
     read_png16_raw,
@@ -51,6 +49,7 @@ from sharpsplat.edges.io import (
 from sharpsplat.edges.maps import EdgeParams, building_edges
 from sharpsplat.edges.masks import MaskSource
 from sharpsplat.edges.preview import contact_sheet, sheet_sample, write_preview
+from sharpsplat.scene.io import read_mask, read_rgb_u8
 from sharpsplat.scene.types import View
 
 FORMAT = 1
@@ -224,9 +223,10 @@ def build_cache(
         (report.computed if todo == "full" else report.edges_only).append(view.name)
         if row["empty"]:
             report.empty.append(view.name)
+            # A file source names the mask file (an empty mask there is the file's doing).
             warnings.warn(
-                f"no building found in {view.name}: its mask is empty, so its edge map is "
-                "empty (no edge supervision for this image)",
+                f"{source.empty_message(view)}, so its edge map is empty (no edge "
+                "supervision for this image)",
                 NoBuildingWarning,
                 stacklevel=3,
             )
@@ -306,7 +306,7 @@ def _decode_checked(view: View, image_sha: str) -> np.ndarray:
     data = read_bytes(view.image_path, "image")
     if sha256_bytes(data) != image_sha:
         raise RuntimeError(f"image {view.image_path} changed while the edge cache was being built")
-    image = decode_rgb(data, Path(view.image_path))
+    image = read_rgb_u8(Path(view.image_path), data)
     h, w = image.shape[:2]
     if (w, h) != (view.width, view.height):
         raise ValueError(
@@ -317,7 +317,7 @@ def _decode_checked(view: View, image_sha: str) -> np.ndarray:
 
 def _read_mask(path: Path) -> np.ndarray:
 
-    return decode_mask(read_bytes(path, "cached mask"), path)
+    return read_mask(path, data=read_bytes(path, "cached mask"))
 
 
 def _index_row(manifest: dict[str, Any]) -> dict[str, Any]:
@@ -504,8 +504,7 @@ class EdgeCache:
 
         e = self._entry(name)
         path = self.root / "entries" / e["files"]["mask"]
-        mask = decode_mask(read_bytes(path, "cached mask"), path)
-        return torch.from_numpy(mask)
+        return torch.from_numpy(_read_mask(path))
 
     def check(self, views: Sequence[View]) -> None:
         """Raise one ValueError if any view is missing from the cache or has another size.

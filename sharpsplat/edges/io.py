@@ -1,18 +1,19 @@
-"""Small file helpers of the edges stage: image/mask decoding, hashing, atomic writes.
+"""Small file helpers of the edges stage: 16-bit edge maps, mask PNGs, hashing, atomic writes.
 
-Every reader raises a one-line ValueError/FileNotFoundError naming the file.
+Photos and masks are decoded by the one reader of every stage, `sharpsplat.scene.io`
+(`read_rgb_u8`, `read_mask`, `resize_mask`, `mask_fits`), not here. Every reader raises a
+one-line ValueError/FileNotFoundError naming the file.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import struct
 import zlib
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
 from sharpsplat.atomic import atomic_save, atomic_write_bytes
 
@@ -44,68 +45,6 @@ def sha256_file(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def decode_rgb(data: bytes, path: Path) -> np.ndarray:
-    """Decode image bytes to [H, W, 3] uint8 RGB (greyscale replicated, alpha dropped).
-
-    16-bit images are reduced to 8 bits. EXIF orientation is not applied (pixels must match
-    the camera model's width and height, as in COLMAP).
-    """
-
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            im.load()
-            if im.mode in ("I;16", "I;16B", "I;16L", "I"):
-                arr = np.asarray(im, dtype=np.float32) / 257.0
-                arr = np.clip(np.rint(arr), 0, 255).astype(np.uint8)
-                return np.repeat(arr[..., None], 3, axis=2)
-            return np.array(im.convert("RGB"), dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise ValueError(f"cannot read image {path}: {exc}") from None
-
-
-def decode_mask(data: bytes, path: Path) -> np.ndarray:
-    """Decode a mask file to [H, W] bool (True = building).
-
-    Rule: the file is converted to 8-bit luminance; if its maximum is above 1 a pixel is on when
-    >= 128 (0/255 masks, robust to JPEG noise and anti-aliased outlines), otherwise when
-    nonzero (0/1 masks saved straight from numpy). A mask with an alpha channel and constant
-    colour is read from its alpha.
-    """
-
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            im.load()
-            if im.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
-                arr = np.asarray(im, dtype=np.float64)
-                peak = arr.max(initial=0.0)
-                return arr >= peak / 2.0 if peak > 1 else arr > 0
-            if im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info):
-                rgba = np.asarray(im.convert("RGBA"))
-                if np.ptp(rgba[..., :3]) == 0:  # constant colour: the alpha is the mask
-                    gray = rgba[..., 3]
-                else:
-                    gray = np.asarray(im.convert("L"))
-            else:
-                gray = np.asarray(im.convert("L"))
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise ValueError(f"cannot read mask {path}: {exc}") from None
-    if gray.size and gray.max() > 1:
-        return gray >= 128
-    return gray > 0
-
-
-def resize_mask(mask: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Nearest-neighbour resize of a bool [H, W] mask to [height, width] (keeps it binary)."""
-
-    im = Image.fromarray(mask.astype(np.uint8) * 255)
-    return np.asarray(im.resize((width, height), Image.Resampling.NEAREST)) >= 128
-
-
-def same_aspect(w0: int, h0: int, w1: int, h1: int, tol: float = 0.01) -> bool:
-    """True when two sizes differ by a uniform scale (within `tol`, relative)."""
-    return abs((w0 / h0) / (w1 / h1) - 1.0) <= tol
 
 
 def encode_png16(values: np.ndarray) -> bytes:

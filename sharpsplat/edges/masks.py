@@ -4,10 +4,13 @@ A source turns training views (and their decoded photos) into bool [H, W] buildi
 the view's working resolution. `validate(views)` checks everything it can before the long loop
 and raises ONE error listing every problem, so a user fixes them all in one go.
 
-Mask files (folder, scene): single-channel or colour PNG/JPEG/..., 255 (or 1) = building.
+Mask files (folder, scene) are read by the one mask reader of every stage,
+`sharpsplat.scene.io.read_mask` (docs/data.md, "Reading rules"): grey, colour (brightest channel)
+or alpha PNG/JPEG/...; on where >= 128 (8-bit), or where nonzero in a mask that stays below 128.
 Size rule: a mask of the image's exact size is used as is; a mask with the same aspect ratio
-(within 1 %) is resized with nearest neighbour (masks made at the original resolution of a
-downscaled dataset); any other size is an error naming the image, the mask and both sizes.
+(within 1 %, or one pixel of rounding) is resized by the reader's box rule (masks made at the
+original resolution of a downscaled dataset); any other size is an error naming the image, the
+mask and both sizes.
 """
 
 from __future__ import annotations
@@ -19,17 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from sharpsplat.edges.io import (
-    decode_mask,
-    list_names,
-    read_bytes,
-    resize_mask,
-    same_aspect,
-    sha256_bytes,
-)
+from sharpsplat.edges.io import list_names, read_bytes, sha256_bytes
+from sharpsplat.scene.io import mask_fits, read_mask, resize_mask
 from sharpsplat.scene.types import View
 
 MASK_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+# Version of the mask reader's rules in file sources' cache keys: rule 2 (one reader: brightest
+# channel, box resize) redoes masks cached under rule 1 (luminance, nearest resize).
+MASK_RULE = 2
 
 
 class MaskSource(ABC):
@@ -72,6 +72,10 @@ class MaskSource(ABC):
         """Diagnostics of the last mask made for `view` (stored in the cache manifest)."""
         return {}
 
+    def empty_message(self, view: View) -> str:
+        """Says that `view`'s mask came out empty (the start of the cache's warning)."""
+        return f"no building found in {view.name}: its mask is empty"
+
     def __call__(self, image: Any, view: View) -> np.ndarray:
         """One image: float32 [H, W, 3] in [0, 1] -> bool [H, W]."""
         return self.masks([image], [view])[0]
@@ -100,7 +104,22 @@ class _FileMasks(MaskSource):
         path = self.path_for(view)
         if path is None:
             raise FileNotFoundError(f"no {self.name} mask for image {view.name}")
-        return sha256_bytes(read_bytes(path, "mask"))
+        return f"rule{MASK_RULE}:" + sha256_bytes(read_bytes(path, "mask"))
+
+    def empty_message(self, view: View) -> str:
+        # Name the file, so the user looks at the mask rather than the photo. By the mask rule
+        # an empty mask is a file of zeros, unless the resize to the working size emptied it.
+        path = self.path_for(view)
+        try:
+            on_in_file = path is not None and bool(read_mask(path).any())
+        except (OSError, ValueError):
+            on_in_file = False
+        if on_in_file:
+            return (
+                f"no building found in {view.name}: its mask {path} has no pixel left at "
+                f"{view.width}x{view.height} (a working pixel is on when at least half of it is)"
+            )
+        return f"no building found in {view.name}: its mask {path} is all zero"
 
     def validate(self, views: Sequence[View]) -> None:
         missing: list[str] = []
@@ -112,14 +131,12 @@ class _FileMasks(MaskSource):
                 missing.append(view.name)
                 continue
             try:
-                mask = decode_mask(path.read_bytes(), path)
+                mask = read_mask(path)
             except (OSError, ValueError):
                 unreadable.append(str(path.name))
                 continue
             h, w = mask.shape
-            if (w, h) != (view.width, view.height) and not same_aspect(
-                w, h, view.width, view.height
-            ):
+            if not mask_fits((w, h), (view.width, view.height)):
                 wrong_size.append(
                     f"{path.name} is {w}x{h}, image {view.name} is {view.width}x{view.height}"
                 )
@@ -146,16 +163,14 @@ class _FileMasks(MaskSource):
             path = self.path_for(view)
             if path is None:
                 raise FileNotFoundError(f"no {self.name} mask for image {view.name}")
-            mask = decode_mask(read_bytes(path, "mask"), path)
+            mask = read_mask(path, data=read_bytes(path, "mask"))
             h, w = mask.shape
-            if (w, h) != (view.width, view.height):
-                if not same_aspect(w, h, view.width, view.height):
-                    raise ValueError(
-                        f"mask {path} is {w}x{h} but image {view.name} is "
-                        f"{view.width}x{view.height} (different aspect ratio)"
-                    )
-                mask = resize_mask(mask, view.width, view.height)
-            out.append(mask)
+            if not mask_fits((w, h), (view.width, view.height)):
+                raise ValueError(
+                    f"mask {path} is {w}x{h} but image {view.name} is "
+                    f"{view.width}x{view.height} (different aspect ratio)"
+                )
+            out.append(resize_mask(mask, (view.height, view.width)))
         return out
 
 

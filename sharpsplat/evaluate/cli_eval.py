@@ -21,6 +21,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="auto", choices=BACKENDS)
     parser.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
     parser.add_argument("--no-renders", action="store_true", help="do not save the renders")
+    parser.add_argument(
+        "--fit-appearance",
+        action="store_true",
+        help="NeRF-W protocol for photos with their own exposure: fit an affine colour "
+        "transform on each view's left half, score the right half (into ..._fit_appearance)",
+    )
+    parser.add_argument(
+        "--no-covisibility",
+        action="store_true",
+        help="skip the metrics on the pixels the training views see (covisible)",
+    )
+    parser.add_argument(
+        "--edges",
+        metavar="CACHE",
+        help="edge cache holding the test views, for L_edge (default: the run's --edges)",
+    )
 
 
 def _background(text: str | None) -> tuple[float, float, float] | None:
@@ -36,6 +52,25 @@ def format_means(mean: dict[str, float]) -> str:
     from sharpsplat.evaluate.tables import COLUMNS, format_metric  # torch: not for --help
 
     return "  ".join(f"{h} {format_metric(k, mean.get(k, float('nan')))}" for k, h in COLUMNS)
+
+
+def format_extras(mean: dict[str, float]) -> str | None:
+    """One line of the covisible metrics and held-out L_edge, or None when there are none."""
+    from sharpsplat.evaluate.tables import format_metric
+
+    nan = float("nan")
+    parts = []
+    if "covisible" in mean:
+        cov = mean["covisible"]
+        share = "–" if cov != cov else f"{100 * cov:.1f} %"  # nan != nan
+        parts.append(
+            f"covisible pixels ({share}): PSNR {format_metric('psnr', mean.get('psnr_covisible', nan))}"
+            f"  SSIM {format_metric('ssim', mean.get('ssim_covisible', nan))}"
+            f"  Edge PSNR {format_metric('edge_psnr', mean.get('edge_psnr_covisible', nan))}"
+        )
+    if "edge_loss" in mean:
+        parts.append(f"L_edge {format_metric('edge_loss', mean['edge_loss'])}")
+    return "    ".join(parts) if parts else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,11 +93,17 @@ def run(args: argparse.Namespace) -> int:
         lpips=not args.no_lpips,
         save_renders=not args.no_renders,
         progress=True,
+        covisibility=False if args.no_covisibility else None,
+        edges=args.edges,
+        fit_appearance=args.fit_appearance,
     )
     for rec in res.per_image:
         psnr, ssim = format_metric("psnr", rec["psnr"]), format_metric("ssim", rec["ssim"])
         print(f"{rec['name']}: PSNR {psnr}  SSIM {ssim}")
     print(f"mean over {len(res.per_image)} views: {format_means(res.mean)}")
+    extras = format_extras(res.mean)
+    if extras:
+        print(f"  {extras}")
     out = res.info.get("out")
     if out:
         print(f"wrote {out}/metrics.json, metrics.csv")

@@ -7,7 +7,8 @@ Entry points:
   dataset, with the camera checks that make a mismatched pair a clear error.
 
 Output folder (default ``RUN/eval/iteration_<N>/``): ``metrics.json`` (per image and mean),
-``metrics.csv`` (one row per image, then ``mean``), ``renders/<image stem>.png``.
+``metrics.csv`` (one row per image, then ``mean``), ``renders/<image stem>.png``, and with
+covisibility ``covisible/<image stem>.png`` (white = covisible pixel).
 """
 
 from __future__ import annotations
@@ -29,9 +30,19 @@ from tqdm import tqdm
 
 from sharpsplat.atomic import atomic_write_bytes, atomic_write_text
 from sharpsplat.config import load_config
+from sharpsplat.edges.cache import EdgeCache
+from sharpsplat.evaluate.appearance_fit import fit_left_score_right
+from sharpsplat.evaluate.covisibility import (
+    DEPTH_TOLERANCE,
+    MIN_VIEWS,
+    Covisibility,
+    covisible_metrics,
+)
+from sharpsplat.evaluate.edge_loss import HeldOutEdgeLoss
 from sharpsplat.evaluate.lpips import get_lpips
 from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER, image_metrics
 from sharpsplat.evaluate.tables import json_safe, write_csv
+from sharpsplat.gaussians.filter3d import render_settings
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.gaussians.render import render_view
 from sharpsplat.scene import load_image, load_mask, load_scene
@@ -63,7 +74,7 @@ class EvalResult:
         payload = {"mean": self.mean, "per_image": self.per_image, "info": self.info}
         jpath, cpath = out / "metrics.json", out / "metrics.csv"
         atomic_write_text(jpath, json.dumps(json_safe(payload), indent=2) + "\n")
-        keys = ["name", *HIGHER_IS_BETTER, "coverage"]
+        keys = ["name", *metric_keys(self.per_image)]
         recs = [{k: rec.get(k, "") for k in keys} for rec in self.per_image]
         recs.append({"name": "mean", **{k: self.mean.get(k, "") for k in keys[1:]}})
         write_csv(cpath, recs)
@@ -83,6 +94,19 @@ class EvalResult:
 
         per = [{k: num(v) for k, v in rec.items()} for rec in d["per_image"]]
         return cls(per, {k: num(v) for k, v in d["mean"].items()}, d.get("info", {}))
+
+
+def metric_keys(per_image: Sequence[dict[str, Any]]) -> list[str]:
+    """The numeric keys of per-image records: the metrics of ``HIGHER_IS_BETTER``,
+    ``coverage``, then any others (covisible metrics, ``edge_loss``) in order of appearance."""
+    keys = [*HIGHER_IS_BETTER, "coverage"]
+    for rec in per_image:
+        keys += [
+            k
+            for k, v in rec.items()
+            if k not in keys and isinstance(v, (int, float)) and not isinstance(v, bool)
+        ]
+    return keys
 
 
 def _mean(values: list[float]) -> float:
@@ -106,6 +130,8 @@ def evaluate_views(
     band_radius: int = 3,
     tolerance: int = 2,
     progress: bool = False,
+    extra: Callable[..., dict[str, float]] | None = None,
+    fit_appearance: bool = False,
 ) -> EvalResult:
     """Renders each view with ``render_fn`` and scores it against the view's photo.
 
@@ -116,12 +142,21 @@ def evaluate_views(
             ``building_mask_path``; no mask = the whole image is building).
         lpips: also compute LPIPS (AlexNet v0.1).
         render_dir: save each render as ``<image stem>.png`` there.
+        extra: ``(view, render_fn's output, image [H, W, 3] clamped (CPU), photo [H, W, 3],
+            building mask [H, W] or None) -> {key: float}``, merged into each view's record
+            (and averaged): the covisible metrics and L_edge of :func:`evaluate_model`.
+        fit_appearance: the NeRF-W protocol (evaluate/appearance_fit.py): fit an affine colour
+            transform on the left half of each view, score only the right half with it
+            applied; the record gets the transform as ``appearance`` ([3, 4]). Whole-image
+            ``extra`` metrics do not combine with it.
     Raises:
         ValueError: no views, or a render whose size differs from its view's photo.
     """
 
     if not views:
         raise ValueError("no test views to evaluate (the dataset's split holds none)")
+    if fit_appearance and extra is not None:
+        raise ValueError("--fit-appearance scores half images; whole-image extras do not apply")
     lp = get_lpips() if lpips else None
     rdir = Path(render_dir) if render_dir is not None else None
     per: list[dict[str, Any]] = []
@@ -144,16 +179,21 @@ def evaluate_views(
         if getattr(view, "building_mask_path", None) is not None:
             mask = torch.from_numpy(load_mask(view.building_mask_path, (view.height, view.width)))
         rec: dict[str, Any] = {"name": view.name}
-        rec.update(
-            image_metrics(img, gt, mask, lpips=lp, band_radius=band_radius, tolerance=tolerance)
-        )
+        scored = (img, gt, mask)
+        if fit_appearance:  # NeRF-W: colour fitted on the left half, the right half scored
+            *scored, transform = fit_left_score_right(img, gt, mask)
+            rec["appearance"] = transform.tolist()
+        rec.update(image_metrics(*scored, lpips=lp, band_radius=band_radius, tolerance=tolerance))
         rec["coverage"] = (
             float(torch.as_tensor(alpha).float().mean()) if alpha is not None else math.nan
         )
+        if extra is not None:
+            with torch.no_grad():
+                rec.update(extra(view, out, img, gt, mask))
         per.append(rec)
         if rdir is not None:
             _save_png(rdir / f"{Path(view.name).stem}.png", img.numpy())
-    mean = {k: _mean([r[k] for r in per]) for k in [*HIGHER_IS_BETTER, "coverage"]}
+    mean = {k: _mean([r.get(k, math.nan) for r in per]) for k in metric_keys(per)}
     return EvalResult(per, mean)
 
 
@@ -170,20 +210,60 @@ def evaluate_model(
     *,
     background: Sequence[float] = (0.0, 0.0, 0.0),
     backend: str = "auto",
+    antialias: str = "none",
+    train_views: Sequence[Any] | None = None,
+    covisible_min_views: int = MIN_VIEWS,
+    covisible_tolerance: float = DEPTH_TOLERANCE,
+    edges: str | os.PathLike | EdgeCache | None = None,
     **kwargs: Any,
 ) -> EvalResult:
     """:func:`evaluate_views` for a GaussianModel rendered by ``render_view``.
+
+    ``antialias``: the training run's mode ("mip": render with the 2D Mip filter; its 3D
+    filter is already baked into the PLYs such a run writes).
+
+    ``train_views``: score covisibility against them (sharpsplat/evaluate/covisibility.py):
+    each record gets ``covisible`` (pixel fraction), ``psnr_covisible``, ``ssim_covisible``
+    and ``edge_psnr_covisible``, and with ``render_dir`` the mask is saved as
+    ``<render_dir>/../covisible/<stem>.png``. None = no covisibility.
+    ``edges``: an edge cache (folder or EdgeCache): each record gets ``edge_loss``, the
+    training L_edge of the render against the view's cached E_SAM (nan where it has none).
 
     Raises ValueError when every render is (nearly) empty: the cameras do not see the model,
     which means the model and the dataset do not belong together.
     """
 
     bg = torch.tensor(list(background), dtype=torch.float32, device=model.device)
+    aa = render_settings(antialias)
 
     def fn(view: Any) -> Any:
-        return render_view(model, view, background=bg, backend=backend)
+        return render_view(model, view, background=bg, backend=backend, **aa)
 
-    res = evaluate_views(fn, views, **kwargs)
+    covis = None
+    if train_views:
+        covis = Covisibility(
+            fn, train_views, min_views=covisible_min_views, tolerance=covisible_tolerance
+        )
+    edge_loss = HeldOutEdgeLoss(edges) if edges is not None else None
+    render_dir = kwargs.get("render_dir")
+    mask_dir = Path(render_dir).parent / "covisible" if render_dir is not None else None
+
+    def extra(view: Any, out: Any, img: torch.Tensor, gt: torch.Tensor, mask: Any) -> dict:
+        rec: dict[str, float] = {}
+        if covis is not None:
+            cm = covis.mask(view, out).cpu()
+            band_radius = kwargs.get("band_radius", 3)
+            rec.update(covisible_metrics(img, gt, cm, mask, band_radius=band_radius))
+            if mask_dir is not None:
+                _save_png(mask_dir / f"{Path(view.name).stem}.png", cm.float().numpy())
+        if edge_loss is not None:  # the raw render, as the training loss sees it
+            rec["edge_loss"] = edge_loss(view, out.image)
+        return rec
+
+    use_extra = covis is not None or edge_loss is not None
+    res = evaluate_views(fn, views, extra=extra if use_extra else None, **kwargs)
+    if covis is not None:
+        res.info["covisibility"] = covis.settings()
     cov = [r["coverage"] for r in res.per_image]
     if cov and all(not math.isnan(c) and c < _EMPTY_ALPHA for c in cov):
         raise ValueError(
@@ -277,6 +357,9 @@ def evaluate_run(
     lpips: bool = True,
     save_renders: bool = True,
     progress: bool = False,
+    covisibility: bool | None = None,
+    edges: str | os.PathLike | bool | None = None,
+    fit_appearance: bool = False,
 ) -> EvalResult:
     """Evaluates a run folder (or ``ply`` + ``data``) on its test views; writes the results.
 
@@ -290,6 +373,13 @@ def evaluate_run(
         out: output folder (default ``RUN/eval/iteration_<N>``, or ``<ply folder>/eval``).
         downscale, test_every, background: default the run's config (or 1, 8, black).
         scene: an already loaded Scene for ``data`` (skips loading).
+        covisibility: add the covisible metrics, against the dataset's training views
+            (``scene.train``); None = on when the split has training views.
+        edges: edge cache for ``edge_loss`` on the test views it holds; None = the run's
+            ``edges`` if it is a finished cache, False = none.
+        fit_appearance: the NeRF-W protocol (:func:`evaluate_views`); the default output
+            folder becomes ``.../iteration_<N>_fit_appearance`` and covisibility and
+            ``edges`` default to off (they score whole images).
     Returns:
         the :class:`EvalResult`, also written as metrics.json / metrics.csv (+ renders).
     Raises:
@@ -354,16 +444,33 @@ def evaluate_run(
             out = run_dir / "eval" / f"iteration_{iteration}"
         else:
             out = ply_path.parent / "eval"
+        if fit_appearance:  # never over the plain results
+            out = Path(out).with_name(Path(out).name + "_fit_appearance")
     out = Path(out)
+    cache = None
+    if edges is not None and edges is not False:
+        cache = EdgeCache.open(edges)  # asked for: a missing cache is an error
+    elif edges is None and cfg is not None and cfg.edges and not fit_appearance:
+        try:  # the run's own cache, when it is still there
+            cache = EdgeCache.open(cfg.edges)
+        except (FileNotFoundError, ValueError):
+            cache = None
+    covis = bool(scene.train) and not fit_appearance
+    covis = covis if covisibility is None else bool(covisibility)
     res = evaluate_model(
         model,
         scene.test,
         background=bg,
         backend=backend,
+        antialias=cfg.antialias if cfg is not None else "none",  # as trained
         lpips=lpips,
         render_dir=out / "renders" if save_renders else None,
         progress=progress,
+        train_views=scene.train if covis else None,
+        edges=cache,
+        fit_appearance=fit_appearance,
     )
+    covis_info = res.info.get("covisibility")
     res.info = {
         "run": str(run_dir) if run_dir else None,
         "ply": str(ply_path),
@@ -373,8 +480,12 @@ def evaluate_run(
         "test_every": te,
         "background": list(bg),
         "backend": backend,
+        "antialias": cfg.antialias if cfg is not None else "none",
         "num_gaussians": model.num_gaussians,
         "num_views": len(scene.test),
+        "covisibility": covis_info,
+        "edges": str(cache.root) if cache is not None else None,
+        "fit_appearance": fit_appearance,
         "out": str(out),
     }
     res.write(out)

@@ -22,7 +22,16 @@ COLUMNS: list[tuple[str, str]] = [
     ("edge_f1", "Edge F1↑"),
     ("gmsd", "GMSD↓"),
 ]
-DECIMALS = {"psnr": 2, "edge_psnr": 2}
+# Keys `eval` adds beside COLUMNS (not in the main table): the metrics on the covisible pixels
+# (evaluate/covisibility.py) and L_edge on the test views (evaluate/edge_loss.py).
+EXTRA_COLUMNS: list[tuple[str, str]] = [
+    ("covisible", "Covisible"),
+    ("psnr_covisible", "PSNR covis.↑"),
+    ("ssim_covisible", "SSIM covis.↑"),
+    ("edge_psnr_covisible", "Edge PSNR covis.↑"),
+    ("edge_loss", "L_edge↓"),
+]
+DECIMALS = {"psnr": 2, "edge_psnr": 2, "psnr_covisible": 2, "edge_psnr_covisible": 2}
 # Differences smaller than this count as a tie in the verdicts (metric units).
 TIE = {"psnr": 0.01, "edge_psnr": 0.01}
 TIE_DEFAULT = 1e-4

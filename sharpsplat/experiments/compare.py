@@ -110,8 +110,15 @@ def ensure_run(cfg: Any, scene: Any) -> Path:
     return Path(train(cfg, scene=scene))
 
 
-def ensure_eval(run: Path, iteration: int, scene: Any, cc: CompareConfig) -> Any:
-    """Evaluates ``run`` at ``iteration`` unless ``eval/iteration_<N>/metrics.json`` is newer."""
+def ensure_eval(
+    run: Path, iteration: int, scene: Any, cc: CompareConfig, edges: Path | None = None
+) -> Any:
+    """Evaluates ``run`` at ``iteration`` unless ``eval/iteration_<N>/metrics.json`` is newer.
+
+    ``edges``: the comparison's edge cache, so every method (the baseline too, whose config
+    names none) gets ``edge_loss`` on the test views; an older evaluation without it (or
+    without the covisible metrics) is redone.
+    """
     out = run / "eval" / f"iteration_{iteration}"
     ply = list_iterations(run).get(iteration)
     if ply is None:
@@ -119,7 +126,9 @@ def ensure_eval(run: Path, iteration: int, scene: Any, cc: CompareConfig) -> Any
     done = out / "metrics.json"
     if done.is_file() and done.stat().st_mtime >= ply.stat().st_mtime:
         res = EvalResult.read(done)
-        if (not cc.lpips) or res.mean.get("lpips") == res.mean.get("lpips"):  # not nan
+        need = (["covisible"] if scene.train else []) + (["edge_loss"] if edges else [])
+        has_lpips = (not cc.lpips) or res.mean.get("lpips") == res.mean.get("lpips")  # not nan
+        if has_lpips and all(k in res.mean for k in need):
             return res
     return evaluate_run(
         run,
@@ -130,6 +139,7 @@ def ensure_eval(run: Path, iteration: int, scene: Any, cc: CompareConfig) -> Any
         device=cc.device,
         lpips=cc.lpips,
         progress=cc.progress,
+        edges=edges,
     )
 
 
@@ -253,7 +263,7 @@ def compare(
                     curves[key if len(datasets) == 1 else f"{label}: {key}"] = run / "metrics.jsonl"
                 for it in cc.eval_steps():
                     log(f"[{label}] evaluating {what} @ {it}")
-                    res = ensure_eval(run, it, scene, cc)
+                    res = ensure_eval(run, it, scene, cc, Path(cache) if cache else None)
                     rows.append(
                         ReportRow(
                             dataset=label,

@@ -30,7 +30,14 @@ from PIL import Image, ImageDraw, ImageFont
 from scipy import ndimage
 
 from sharpsplat.atomic import atomic_write_bytes, atomic_write_text
-from sharpsplat.evaluate.tables import COLUMNS, format_metric, is_better, json_safe, write_csv
+from sharpsplat.evaluate.tables import (
+    COLUMNS,
+    EXTRA_COLUMNS,
+    format_metric,
+    is_better,
+    json_safe,
+    write_csv,
+)
 from sharpsplat.experiments import seed_stats
 from sharpsplat.experiments.rows import (
     ReportRow,
@@ -146,6 +153,50 @@ def verdicts(rows: list[ReportRow]) -> list[str]:
     return out
 
 
+def extra_columns(rows: list[ReportRow]) -> list[tuple[str, str]]:
+    """The keys of :data:`EXTRA_COLUMNS` (covisible metrics, held-out L_edge) some row has."""
+    return [(k, h) for k, h in EXTRA_COLUMNS if any(k in r.metrics for r in rows)]
+
+
+def extra_table_rows(rows: list[ReportRow]) -> tuple[list[str], list[list[str]]]:
+    """Header and cells of the table of extra keys, one row per (dataset, method,
+    iteration); with several seeds each cell is "mean ± std" over the seeds. Empty when no
+    row has an extra key."""
+    cols = extra_columns(rows)
+    if not cols:
+        return [], []
+    multi = seed_stats.is_multi_seed(rows)
+    groups: dict[tuple[str, int, float, str], list[ReportRow]] = {}
+    for r in sorted_rows(rows):
+        groups.setdefault((r.dataset, r.iteration, r.lambda_edge, r.method), []).append(r)
+    header = ["Dataset", "Method", "Iter"] + (["Seeds"] if multi else []) + [h for _, h in cols]
+    body = []
+    for (dataset, it, _, method), group in groups.items():
+        cells = [dataset, method, str(it)] + ([str(len(group))] if multi else [])
+        for k, _ in cols:
+            vals = [r.metrics.get(k, math.nan) for r in group]
+            vals = [v for v in vals if v is not None and not math.isnan(v)]
+            if not vals:
+                cells.append(format_metric(k, math.nan))
+                continue
+            cell = format_metric(k, float(np.mean(vals)))
+            if len(vals) > 1:
+                cell += f" ± {format_metric(k, float(np.std(vals, ddof=1)))}"
+            cells.append(cell)
+        body.append(cells)
+    return header, body
+
+
+def extra_table(rows: list[ReportRow]) -> str:
+    """:func:`extra_table_rows` as Markdown ("" when there is nothing to show)."""
+    header, body = extra_table_rows(rows)
+    if not header:
+        return ""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cells) + " |" for cells in body]
+    return "\n".join(lines) + "\n"
+
+
 # --------------------------------------------------------------------------------------------
 # Images: loading, crops, figures
 
@@ -184,13 +235,18 @@ def edge_strength(gt: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     return mag
 
 
-def pick_crops(strength: np.ndarray, size: int, count: int = 2) -> list[tuple[int, int]]:
+def pick_crops(
+    strength: np.ndarray, size: int, count: int = 2, prefer: np.ndarray | None = None
+) -> list[tuple[int, int]]:
     """Top-left corners (y, x) of ``count`` non-overlapping ``size`` squares with the most edge.
 
     Greedy: the square with the largest summed ``strength`` [H, W], then the best square that
-    does not overlap the ones already taken.
+    does not overlap the ones already taken. ``prefer`` [H, W] bool (e.g. the covisible
+    pixels): only the strength on those pixels counts, unless they hold none.
     """
 
+    if prefer is not None and prefer.shape == strength.shape and (strength * prefer).sum() > 0:
+        strength = strength * prefer
     h, w = strength.shape
     size = min(size, h, w)
     # Sum over each size x size window, indexed by its top-left corner.
@@ -275,13 +331,30 @@ def _save_png(path: Path, arr: np.ndarray) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def covisible_of(rows: list[ReportRow], stem: str, shape: tuple[int, int]) -> np.ndarray | None:
+    """[H, W] bool: pixels covisible in every row's evaluation (``renders/../covisible/
+    <stem>.png``, written by `eval`), so crops compare the methods where all are scored;
+    None when no row has such a mask."""
+    masks = []
+    for r in rows:
+        p = r.renders.parent / "covisible" / f"{stem}.png" if r.renders is not None else None
+        if p is not None and p.is_file():
+            masks.append(_load_gray(p, shape) > 0.5)
+    return np.logical_and.reduce(masks) if masks else None
+
+
 def make_figures(
-    report: Report, out_dir: Path, max_images: int = 3, crops_per_image: int = 2
+    report: Report,
+    out_dir: Path,
+    max_images: int = 3,
+    crops_per_image: int = 2,
+    prefer_covisible: bool = True,
 ) -> list[Path]:
     """Side-by-side figures (ground truth | baseline | each SharpSplat λ) at the last iteration.
 
     One figure per test image (at most ``max_images`` per dataset), zoomed where the edge map
-    (or the photo's gradient) is strongest. Returns the PNG paths.
+    (or the photo's gradient) is strongest; with ``prefer_covisible``, on the pixels that are
+    covisible for every method shown, where the evaluations saved masks. Returns the PNG paths.
     """
     paths = []
     for dataset, gts in sorted(report.ground_truth.items()):
@@ -315,7 +388,8 @@ def make_figures(
             else:
                 strength = edge_strength(gt, mask)
             size = max(24, min(h, w) // 6)
-            crops = pick_crops(strength, size, crops_per_image)
+            prefer = covisible_of(rows, stem, (h, w)) if prefer_covisible else None
+            crops = pick_crops(strength, size, crops_per_image, prefer=prefer)
             fig = side_by_side(panels, crops, size, panel_width=min(360, w))
             path = out_dir / "figures" / f"{_slug(dataset)}_{stem}.png"
             _save_png(path, fig)
@@ -507,6 +581,17 @@ _METRIC_HELP = (
 )
 
 
+_EXTRA_HELP = (
+    "On the test views, beside the table above: Covisible = fraction of pixels whose rendered "
+    "surface at least 2 training cameras see (depth agreeing within 5 %); PSNR/SSIM/Edge PSNR "
+    "covis. = those metrics on the covisible pixels only (the mask comes from each model's own "
+    "depth, so the pixel sets differ a little between methods); L_edge = the training edge "
+    "loss mean |E_render − E_SAM| of the render against the test view's cached edge map, no "
+    "gradient, for every method alike (lower = closer to the SAM edges). "
+    "See docs/evaluation.md."
+)
+
+
 _DIFF_HELP = (
     "Each cell: the mean over seeds of (SharpSplat − 3DGS) for runs with the same seed, ± its "
     "standard deviation, in square brackets the 95 % confidence interval of the difference of "
@@ -533,6 +618,17 @@ def _html_difference_table(diffs: list[seed_stats.SeedDifference]) -> str:
         "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows
     )
     return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _html_extra_table(rows: list[ReportRow]) -> str:
+    header, body = extra_table_rows(rows)
+    if not header:
+        return ""
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    cells = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in body
+    )
+    return f"<table><tr>{head}</tr>{cells}</table>"
 
 
 def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
@@ -582,6 +678,9 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     if multi:
         md += [f"Means ± standard deviations over {len(seeds)} seeds ({_seed_list(seeds)}).", ""]
     md += [table]
+    extras = extra_table(report.rows)
+    if extras:
+        md += ["## Held-out L_edge and covisible pixels", "", _EXTRA_HELP, "", extras]
     if multi:
         md += ["## SharpSplat − 3DGS, paired by seed", "", _DIFF_HELP, "", diff_table]
     md += ["## Verdict", ""]
@@ -619,6 +718,12 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
         means = f"Means ± standard deviations over {len(seeds)} seeds ({_seed_list(seeds)})."
         h.append(f"<p>{html.escape(means)}</p>")
     h += [_html_table(report.rows), f"<p><small>{html.escape(_METRIC_HELP)}</small></p>"]
+    if extras:
+        h += [
+            "<h2>Held-out L_edge and covisible pixels</h2>",
+            f"<p><small>{html.escape(_EXTRA_HELP)}</small></p>",
+            _html_extra_table(report.rows),
+        ]
     if multi:
         h += [
             "<h2>SharpSplat − 3DGS, paired by seed</h2>",

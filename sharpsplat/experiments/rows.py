@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
+from sharpsplat.evaluate.tables import EXTRA_COLUMNS
 
 
 @dataclass
@@ -72,7 +73,9 @@ def best_in_group(group: list[ReportRow], key: str) -> float | None:
 
 
 def results_records(rows: list[ReportRow]) -> list[dict[str, Any]]:
-    """Rows as flat JSON-able dicts (dataset, method, lambda_edge, iteration, metrics...)."""
+    """Rows as flat JSON-able dicts (dataset, method, lambda_edge, iteration, metrics...),
+    then the extra keys (``EXTRA_COLUMNS``: covisible metrics, edge_loss) some row has."""
+    extras = [k for k, _ in EXTRA_COLUMNS if any(k in r.metrics for r in rows)]
     recs = []
     for r in sorted_rows(rows):
         rec: dict[str, Any] = {
@@ -83,5 +86,6 @@ def results_records(rows: list[ReportRow]) -> list[dict[str, Any]]:
             "seed": r.seed,
         }
         rec.update({k: r.metrics.get(k, math.nan) for k in HIGHER_IS_BETTER})
+        rec.update({k: r.metrics.get(k, math.nan) for k in extras})  # same keys in every row
         recs.append(rec)
     return recs

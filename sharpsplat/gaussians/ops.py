@@ -212,3 +212,33 @@ def append_copies(
         return torch.cat([w, _zeros_rows(w, len(src))])
 
     update_params_and_optimizers(params, optimizers, param_fn, state_fn)
+
+
+def set_rows(
+    params: Params,
+    optimizers: Optimizers,
+    mask: torch.Tensor,
+    updates: dict[str, torch.Tensor],
+) -> None:
+    """Overwrite the raw values of the rows selected by ``mask`` ([N] bool), keeping every
+    Adam moment: ``params[name][mask] = updates[name]`` for each name in ``updates``.
+
+    Used before :func:`duplicate` / :func:`split` to give the copies new values (e.g. the
+    corrected opacity of a clone), so those two stay the only code that adds rows.
+
+    Args:
+        updates: name -> [M, ...] new raw values, M = mask.sum(), in row order.
+    """
+    sel = mask.nonzero(as_tuple=True)[0]
+    for name, v in updates.items():
+        if v.shape[0] != len(sel):
+            raise ValueError(f"{name}: {v.shape[0]} values for {len(sel)} selected rows")
+
+    def param_fn(name: str, p: torch.Tensor) -> torch.Tensor:
+        q = p.clone()
+        q[sel] = updates[name].to(q)
+        return q
+
+    update_params_and_optimizers(
+        params, optimizers, param_fn, lambda _n, _k, v: v, names=list(updates)
+    )

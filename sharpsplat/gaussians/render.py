@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 
+from sharpsplat.gaussians.filter3d import check_filter3d, filtered_opacities, filtered_scales
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.render import RenderOutput, rasterize
 from sharpsplat.scene.types import View
@@ -17,6 +18,10 @@ def render_view(
     background: torch.Tensor | None = None,
     backend: str = "auto",
     sh_degree: int | None = None,
+    filter3d: torch.Tensor | None = None,
+    antialiased: bool = False,
+    eps2d: float = 0.3,
+    absgrad: bool = False,
 ) -> RenderOutput:
     """Differentiable render of ``model`` from ``view`` at the view's working resolution.
 
@@ -26,9 +31,15 @@ def render_view(
         background: [3] RGB in [0, 1] behind the Gaussians; None = black.
         backend: rasterizer backend ("auto", "cpu", "cuda", "reference").
         sh_degree: SH degree to evaluate (<= model.sh_degree); default the model's.
+        filter3d: [N] variance of Mip-Splatting's 3D smoothing filter per Gaussian
+            (gaussians/filter3d.py: ``update_filter3d``), a constant; None = no 3D filter.
+            Scales and opacities are filtered differentiably before rasterizing.
+        antialiased, eps2d, absgrad: as `sharpsplat.render.rasterize` (the 2D Mip filter is
+            ``antialiased=True, eps2d=0.1``; ``filter3d.render_settings("mip")`` gives both).
     Returns:
         RenderOutput with image [H, W, 3], alpha [H, W, 1], depth [H, W, 1], radii [N],
-        means2d [N, 2] (pixels; its .grad after backward feeds densification), ...
+        means2d [N, 2] (pixels; its .grad after backward feeds densification; with
+        ``absgrad`` also .absgrad), ...
     """
     device = model.device
     degree = model.sh_degree if sh_degree is None else sh_degree
@@ -36,11 +47,17 @@ def render_view(
     K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
     if background is not None:
         background = background.to(device=device, dtype=torch.float32)
+    scales, opacities = model.scales, model.opacities
+    if filter3d is not None:
+        check_filter3d(filter3d, model.num_gaussians, values=False)  # shape only: per step
+        filter3d = filter3d.detach().to(device=device, dtype=torch.float32)
+        opacities = filtered_opacities(opacities, scales, filter3d)
+        scales = filtered_scales(scales, filter3d)
     return rasterize(
         model.means,
         model.params["quats"],  # the rasterizer normalises (and differentiates through it)
-        model.scales,
-        model.opacities,
+        scales,
+        opacities,
         model.sh(degree),
         viewmat,
         K,
@@ -48,5 +65,8 @@ def render_view(
         int(view.height),
         sh_degree=degree,
         background=background,
+        eps2d=eps2d,
+        antialiased=antialiased,
+        absgrad=absgrad,
         backend=backend,
     )

@@ -194,6 +194,8 @@ def rasterize(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     eps2d: float = 0.3,
+    antialiased: bool = False,
+    absgrad: bool = False,
     backend: str = "auto",
 ) -> RenderOutput:
     """Render N 3D Gaussians from one camera, differentiably (standard 3DGS semantics).
@@ -214,6 +216,15 @@ def rasterize(
         alpha_max: cap on each Gaussian's alpha (0.99 Inria; gsplat uses 0.999).
         near_plane, far_plane: camera-space z range kept (z <= near or z >= far is culled).
         eps2d: screen-space dilation added to the 2D covariance diagonal, pixels^2.
+        antialiased: the 2D Mip filter (Mip-Splatting; gsplat's ``rasterize_mode=
+            "antialiased"``): each opacity is also multiplied by sqrt(det(Sigma_2D) /
+            det(Sigma_2D + eps2d I)), so the dilation blurs a Gaussian without adding energy
+            (Mip-Splatting uses eps2d=0.1 with it). False: the classic 3DGS dilation.
+        absgrad: also compute gsplat's absgrad: after ``backward()``,
+            ``out.means2d.absgrad`` [N, 2] holds per Gaussian the sum over pixels of
+            |dL/d(means2d)| of each pixel's contribution, per axis, in pixels like
+            ``means2d.grad`` (None until a backward; each backward pass through the render
+            adds to it, like ``.grad``, torch.autograd.grad included).
         backend: "auto" (cuda when the tensors are on a GPU and gsplat imports, else cpu),
             "cpu" (our C++), "cuda" (gsplat), "reference" (pure PyTorch, slow).
 
@@ -250,6 +261,8 @@ def rasterize(
         near_plane=float(near_plane),
         far_plane=float(far_plane),
         eps2d=float(eps2d),
+        antialiased=bool(antialiased),
+        absgrad=bool(absgrad),
     )
     if name == "reference":
         return reference.rasterize_reference(*args, **kwargs)

@@ -1,9 +1,11 @@
 """The ``cpu`` backend: our C++ rasterizer (csrc/rasterizer.cpp) behind autograd Functions.
 
 Three Functions, each with a hand-written C++ backward: projection (means, quats, scales ->
-means2d, conics, depths), SH colour evaluation, and tile rasterization. ``means2d`` is the
-projection's output and the rasterizer's input, so after ``backward()`` its ``.grad`` is
-dL/d(means2d) as 3DGS densification expects.
+means2d, conics, depths, and with ``antialiased`` the 2D Mip filter's opacity compensations),
+SH colour evaluation, and tile rasterization. ``means2d`` is the projection's output and the
+rasterizer's input, so after ``backward()`` its ``.grad`` is dL/d(means2d) as 3DGS
+densification expects; with ``absgrad`` the rasterizer's backward also sets
+``means2d.absgrad`` (gsplat's name), the sum over pixels of |each pixel's dL/d(means2d)|.
 """
 
 from __future__ import annotations
@@ -31,23 +33,23 @@ def load_extension() -> ModuleType:
 
 class _Project(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, quats, scales, viewmat, K, width, height, eps2d, near, far):
-        means2d, conics, depths, radii, rects, visible = load_extension().project_forward(
-            means, quats, scales, viewmat, K, width, height, eps2d, near, far
+    def forward(ctx, means, quats, scales, viewmat, K, width, height, eps2d, near, far, aa):
+        means2d, conics, depths, radii, rects, visible, comp = load_extension().project_forward(
+            means, quats, scales, viewmat, K, width, height, eps2d, near, far, aa
         )
         ctx.save_for_backward(means, quats, scales, viewmat, K)
-        ctx.cfg = (width, height, eps2d, near, far)
+        ctx.cfg = (width, height, eps2d, near, far, aa)
         ctx.mark_non_differentiable(radii, rects, visible)
-        return means2d, conics, depths, radii, rects, visible
+        return means2d, conics, depths, radii, rects, visible, comp
 
     @staticmethod
-    def backward(ctx, v_means2d, v_conics, v_depths, _v_radii, _v_rects, _v_visible):
+    def backward(ctx, v_means2d, v_conics, v_depths, _v_radii, _v_rects, _v_visible, v_comp):
         means, quats, scales, viewmat, K = ctx.saved_tensors
         v_means, v_quats, v_scales = load_extension().project_backward(
             means, quats, scales, viewmat, K, *ctx.cfg,
-            _dense(v_means2d), _dense(v_conics), _dense(v_depths),
+            _dense(v_means2d), _dense(v_conics), _dense(v_depths), _dense(v_comp),
         )  # fmt: skip
-        return v_means, v_quats, v_scales, None, None, None, None, None, None, None
+        return v_means, v_quats, v_scales, None, None, None, None, None, None, None, None
 
 
 class _SH(torch.autograd.Function):
@@ -69,8 +71,9 @@ class _SH(torch.autograd.Function):
 class _Rasterize(torch.autograd.Function):
     @staticmethod
     def forward(
-        ctx, means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
-    ):
+        ctx, means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax,
+        absgrad,
+    ):  # fmt: skip
         image, alpha, depth, offsets, ids, last, tfinal, order = load_extension().rasterize_forward(
             means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
         )
@@ -78,23 +81,32 @@ class _Rasterize(torch.autograd.Function):
             means2d, conics, colors, opacities, depths, bg, offsets, ids, order, last, tfinal,
             depth,
         )  # fmt: skip
-        ctx.cfg = (width, height, amax)
+        ctx.cfg = (width, height, amax, absgrad)
         ctx.n_isect = int(ids.numel())
         return image, alpha, depth, ids
 
     @staticmethod
     def backward(ctx, v_image, v_alpha, v_depth, _v_ids):
         m2, con, col, op, dep, bg, offsets, ids, order, last, tfinal, depth = ctx.saved_tensors
-        width, height, amax = ctx.cfg
-        v_m2, v_con, v_col, v_op, v_dep = load_extension().rasterize_backward(
+        width, height, amax, absgrad = ctx.cfg
+        v_m2, v_con, v_col, v_op, v_dep, v_abs = load_extension().rasterize_backward(
             m2, con, col, op, dep, width, height, bg, amax, offsets, ids, order, last, tfinal,
             depth,
-            _dense(v_image), _dense(v_alpha), _dense(v_depth),
+            _dense(v_image), _dense(v_alpha), _dense(v_depth), absgrad,
         )  # fmt: skip
-        return v_m2, v_con, v_col, v_op, v_dep, None, None, None, None, None, None
+        if absgrad:  # m2 is the caller's means2d (a saved input unpacks as the same tensor)
+            _set_absgrad(m2, v_abs)
+        return v_m2, v_con, v_col, v_op, v_dep, None, None, None, None, None, None, None
 
 
 _EMPTY = torch.empty(0)
+
+
+def _set_absgrad(means2d: torch.Tensor, v_abs: torch.Tensor) -> None:
+    """Add [N, 2] ``v_abs`` to ``means2d.absgrad`` (None before the first backward), so it
+    accumulates over backward passes as ``.grad`` does."""
+    prev = getattr(means2d, "absgrad", None)
+    means2d.absgrad = v_abs if prev is None else prev + v_abs
 
 
 def _dense(g: torch.Tensor | None) -> torch.Tensor:
@@ -120,15 +132,21 @@ def rasterize_cpu(
     near_plane: float,
     far_plane: float,
     eps2d: float,
+    antialiased: bool = False,
+    absgrad: bool = False,
 ) -> RenderOutput:
     """Validated float32 CPU inputs -> RenderOutput (contract: `sharpsplat.render.rasterize`)."""
     # Inputs arrive contiguous (api.rasterize makes them so before validating them).
     vm, Kd = viewmat.detach(), K.detach()
-    means2d, conics, depths, radii, rects, visible = _Project.apply(
-        means, quats, scales, vm, Kd, width, height, eps2d, near_plane, far_plane
+    means2d, conics, depths, radii, rects, visible, comp = _Project.apply(
+        means, quats, scales, vm, Kd, width, height, eps2d, near_plane, far_plane, antialiased
     )
+    if antialiased:  # the 2D Mip filter keeps each Gaussian's integral: opacity * comp
+        opacities = opacities * comp
     if means2d.requires_grad:
         means2d.retain_grad()
+        if absgrad:
+            means2d.absgrad = None  # filled by the backward
     if sh_degree is None:
         rgb = colors
     else:
@@ -136,7 +154,7 @@ def rasterize_cpu(
         rgb = _SH.apply(colors, means, campos, sh_degree)
     image, alpha, depth, ids = _Rasterize.apply(
         means2d, conics, rgb, opacities, depths, radii, rects, width, height,
-        background.detach().contiguous(), alpha_max,
+        background.detach().contiguous(), alpha_max, absgrad and means2d.requires_grad,
     )  # fmt: skip
     return RenderOutput(
         image=image,

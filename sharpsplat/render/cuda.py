@@ -10,6 +10,8 @@ Differences from the ``cpu``/``reference`` semantics, all inside gsplat's kernel
   are the same in both definitions for opacities <= 0.35, so images agree exactly there.
 - ``means2d`` is a leaf copy of gsplat's projected means: after ``backward()`` its ``.grad``
   holds dL/d(means2d) (filled by a hook), but using it in a loss does not reach the model.
+- ``antialiased`` is gsplat's ``rasterize_mode="antialiased"`` (the same compensation, computed
+  by gsplat), ``absgrad`` its ``absgrad=True`` (copied into ``means2d.absgrad`` by the hook).
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ def rasterize_cuda(
     near_plane: float,
     far_plane: float,
     eps2d: float,
+    antialiased: bool = False,
+    absgrad: bool = False,
 ) -> RenderOutput:
     """Validated float32 CUDA inputs -> RenderOutput (contract: `sharpsplat.render.rasterize`)."""
     try:
@@ -67,15 +71,23 @@ def rasterize_cuda(
         means, quats, scales, opacities, colors, viewmat[None], K[None], width, height,
         near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=sh_degree,
         packed=False, tile_size=16, backgrounds=background[None], render_mode="RGB+ED",
-        rasterize_mode="classic", radius_clip=0.0,
+        rasterize_mode="antialiased" if antialiased else "classic", radius_clip=0.0,
+        absgrad=absgrad,
     )  # fmt: skip
     m2_gsplat = meta["means2d"]  # [1, N, 2]
     means2d = m2_gsplat[0].detach().clone()
     if m2_gsplat.requires_grad:
         means2d.requires_grad_(True)
+        if absgrad:
+            means2d.absgrad = None
 
         def _copy_grad(g: torch.Tensor) -> None:
             means2d.grad = g[0].clone() if means2d.grad is None else means2d.grad + g[0]
+            # gsplat's rasterizer backward set m2_gsplat.absgrad [1, N, 2] before this hook ran
+            abs_g = getattr(m2_gsplat, "absgrad", None) if absgrad else None
+            if abs_g is not None:
+                prev = means2d.absgrad
+                means2d.absgrad = abs_g[0].clone() if prev is None else prev + abs_g[0]
 
         m2_gsplat.register_hook(_copy_grad)
     radii = meta["radii"][0]

@@ -10,7 +10,10 @@ matrices, so it scales with the number of tile-Gaussian intersections times 256.
 
 from __future__ import annotations
 
+import functools
 import math
+import weakref
+from collections.abc import Callable
 
 import torch
 
@@ -116,6 +119,26 @@ def project(
         [[a, b], [b, c]], depths [N] camera z, radii [N] float (3 sigma, integer-valued, 0 if
         culled), tile_rect [N, 4] int64 (x0, x1, y0, y1), tiles [x0, x1) x [y0, y1).
     """
+    return _project(
+        means, quats, scales, viewmat, K, width, height, eps2d, near_plane, far_plane, False
+    )[:5]
+
+
+def _project(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    viewmat: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    eps2d: float,
+    near_plane: float,
+    far_plane: float,
+    antialiased: bool,
+) -> tuple[torch.Tensor, ...]:
+    """`project` plus, when ``antialiased``, the 2D Mip filter's compensation [N]
+    sqrt(det(cov2d) / det(cov2d + eps2d I)) (0 where det(cov2d) <= 0), else None."""
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     p = means @ R.T + t
     x, y, z = p.unbind(-1)
@@ -148,6 +171,12 @@ def project(
     det_s = torch.where(ok, det, torch.ones_like(det))
     conics = torch.stack([c / det_s, -b / det_s, a / det_s], dim=-1)
     means2d = torch.stack([fx * x / zs + cx, fy * y / zs + cy], dim=-1)
+    comp = None
+    if antialiased:
+        det0 = cov2d[:, 0, 0] * cov2d[:, 1, 1] - b * b  # before the dilation
+        pos = ok & (det0 > 0)
+        ones = torch.ones_like(det0)
+        comp = torch.where(pos, torch.sqrt(torch.where(pos, det0, ones) / det_s), 0.0)
 
     with torch.no_grad():
         mid = 0.5 * (a + c)
@@ -165,7 +194,7 @@ def project(
         radius = torch.where(hit, radius, torch.zeros_like(radius))
         rect = torch.stack([x0, x1, y0, y1], dim=-1).long()
         rect[~hit] = 0
-    return means2d, conics, z, radius, rect
+    return means2d, conics, z, radius, rect, comp
 
 
 def composite_tile(
@@ -177,14 +206,18 @@ def composite_tile(
     pix: torch.Tensor,
     background: torch.Tensor,
     alpha_max: float,
+    on_pixel_grad: Callable[[torch.Tensor], None] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Front-to-back compositing of n depth-sorted Gaussians over P pixels.
 
     Args: means2d [n, 2], conics [n, 3], colors [n, 3], opacities [n], depths [n],
-        pix [P, 2] pixel centres, background [3].
+        pix [P, 2] pixel centres, background [3]; ``on_pixel_grad`` is called in the backward
+        with the [P, n, 2] per-pixel gradients of means2d (for absgrad).
     Returns: rgb [P, 3] (background included), alpha [P], depth [P].
     """
     d = means2d[None, :, :] - pix[:, None, :]  # [P, n, 2]
+    if on_pixel_grad is not None and d.requires_grad:
+        d.register_hook(on_pixel_grad)  # d/d(means2d) of d is the identity per pixel
     dx, dy = d[..., 0], d[..., 1]
     ca, cb, cc = conics[:, 0], conics[:, 1], conics[:, 2]
     power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
@@ -222,13 +255,20 @@ def rasterize_reference(
     near_plane: float,
     far_plane: float,
     eps2d: float,
+    antialiased: bool = False,
+    absgrad: bool = False,
 ) -> RenderOutput:
     """Validated inputs -> RenderOutput (see `sharpsplat.render.rasterize` for the contract)."""
-    means2d, conics, depths, radius, rect = project(
-        means, quats, scales, viewmat, K, width, height, eps2d, near_plane, far_plane
+    means2d, conics, depths, radius, rect, comp = _project(
+        means, quats, scales, viewmat, K, width, height, eps2d, near_plane, far_plane, antialiased
     )
+    if antialiased:
+        opacities = opacities * comp
+    on_pixel_grad = None
     if means2d.requires_grad:
         means2d.retain_grad()
+        if absgrad:
+            on_pixel_grad = _absgrad_hooks(means2d)
     rgb = colors if sh_degree is None else sh_colors(sh_degree, colors, means, viewmat)
 
     # Global stable depth order; each tile takes the Gaussians whose tile-rect covers it.
@@ -258,6 +298,7 @@ def rasterize_reference(
             rgb_t, a_t, d_t = composite_tile(
                 means2d[ids], conics[ids], rgb[ids], opacities[ids], depths[ids], pix,
                 background, alpha_max,
+                None if on_pixel_grad is None else functools.partial(on_pixel_grad, ids),
             )  # fmt: skip
             out_rgb.append(rgb_t)
             out_a.append(a_t)
@@ -280,6 +321,31 @@ def rasterize_reference(
         n_intersections=n_isect,
         backend="reference",
     )
+
+
+def _absgrad_hooks(means2d: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], None]:
+    """Hooks that make ``means2d.absgrad`` the sum over pixels of |per-pixel dL/d(means2d)|.
+
+    The returned ``tile_hook(ids, g)`` adds |g| [P, n, 2] of one tile's Gaussians ``ids`` into
+    a buffer; a hook on means2d itself, which autograd runs only once every consumer (every
+    tile) has passed its gradient, moves the buffer into ``means2d.absgrad``.
+    """
+    acc = torch.zeros_like(means2d.detach())
+    ref = weakref.ref(means2d)  # no reference cycle through the tensor's own hook
+    means2d.absgrad = None
+
+    def tile_hook(ids: torch.Tensor, g: torch.Tensor) -> None:
+        acc.index_add_(0, ids, g.abs().sum(dim=0))  # returns None: the gradient is unchanged
+
+    def finish(_g: torch.Tensor) -> None:
+        m = ref()
+        if m is not None:
+            prev = m.absgrad
+            m.absgrad = acc.clone() if prev is None else prev + acc
+        acc.zero_()
+
+    means2d.register_hook(finish)
+    return tile_hook
 
 
 def _used_prefix(

@@ -24,6 +24,9 @@ class RenderOutput:
         means2d: [N, 2] projected means in pixels (K's coordinates, pixel centres at i + 0.5).
             A non-leaf tensor with ``retain_grad()`` already called: after ``backward()`` its
             ``.grad`` holds dL/d(means2d) in pixels (what 3DGS densification thresholds).
+            With ``rasterize(..., absgrad=True)`` it also carries ``.absgrad`` [N, 2]: None
+            until a backward, then the sum over pixels of |each pixel's dL/d(means2d)| per
+            axis, in pixels (gsplat's absgrad, for absgrad densification).
         depths: [N] camera-space z of every Gaussian's mean.
         n_intersections: number of (tile, Gaussian) pairs that were rasterized.
         backend: the backend that produced this output.

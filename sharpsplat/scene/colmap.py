@@ -43,6 +43,32 @@ UNDISTORTABLE_MODELS = frozenset(
 
 MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")
 
+# The parameters each COLMAP camera model takes, in cameras.txt order (COLMAP's
+# src/colmap/sensor/models.h; tests/scene/test_bad_inputs.py checks it against pycolmap).
+CAMERA_PARAMS: dict[str, tuple[str, ...]] = {
+    name: tuple(params.split())
+    for name, params in {
+        "SIMPLE_PINHOLE": "f cx cy",
+        "PINHOLE": "fx fy cx cy",
+        "SIMPLE_RADIAL": "f cx cy k",
+        "RADIAL": "f cx cy k1 k2",
+        "OPENCV": "fx fy cx cy k1 k2 p1 p2",
+        "OPENCV_FISHEYE": "fx fy cx cy k1 k2 k3 k4",
+        "FULL_OPENCV": "fx fy cx cy k1 k2 p1 p2 k3 k4 k5 k6",
+        "FOV": "fx fy cx cy omega",
+        "SIMPLE_RADIAL_FISHEYE": "f cx cy k",
+        "RADIAL_FISHEYE": "f cx cy k1 k2",
+        "THIN_PRISM_FISHEYE": "fx fy cx cy k1 k2 p1 p2 k3 k4 sx1 sy1",
+        "RAD_TAN_THIN_PRISM_FISHEYE": "fx fy cx cy k0 k1 k2 k3 k4 k5 p0 p1 s0 s1 s2 s3",
+        "SIMPLE_DIVISION": "f cx cy k",
+        "DIVISION": "fx fy cx cy k",
+        "SIMPLE_FISHEYE": "f cx cy",
+        "FISHEYE": "fx fy cx cy",
+        "EUCM": "fx fy cx cy alpha beta",
+        "EQUIRECTANGULAR": "w h",
+    }.items()
+}
+
 
 def is_model_dir(folder: Path) -> bool:
     """True if ``folder`` holds a COLMAP model (cameras and images, .bin or .txt)."""
@@ -97,24 +123,57 @@ def read_model(model_dir: Path):
 
 
 def _check_camera_lines(model_dir: Path) -> None:
-    """Reject unknown camera model names in cameras.txt before pycolmap sees them.
+    """Check cameras.txt line by line before pycolmap reads it: model name, integer id and
+    size, and the model's number of numeric parameters (`CAMERA_PARAMS`).
 
-    pycolmap may abort the process on some invalid cameras, so this is checked in Python.
+    pycolmap may abort the process on some invalid cameras, or answer with an internal check
+    ("camera.VerifyParams()") that names neither the line nor the camera, so this is done here.
     """
     import pycolmap
 
     txt = model_dir / "cameras.txt"
     if (model_dir / "cameras.bin").is_file() or not txt.is_file():
         return
-    known = set(pycolmap.CameraModelId.__members__) - {"INVALID"}
+    # A model newer than the table is let through to pycolmap (its count is not checked).
+    known = set(CAMERA_PARAMS) | (set(pycolmap.CameraModelId.__members__) - {"INVALID"})
     for lineno, line in enumerate(txt.read_text(errors="replace").splitlines(), 1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
-        if len(parts) < 4 or parts[1] not in known:
+        where = f"{txt}:{lineno}"
+        model = parts[1] if len(parts) > 1 else "?"
+        if model not in known:
+            raise ValueError(f"{where}: unknown camera model {model!r}")
+        if len(parts) < 4 or not all(_is_int(v) for v in parts[0:1] + parts[2:4]):
             raise ValueError(
-                f"{txt}:{lineno}: unknown camera model {parts[1] if len(parts) > 1 else '?'!r}"
+                f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...' with integer id, "
+                f"width and height, got {line.strip()!r}"
             )
+        names, params = CAMERA_PARAMS.get(model), parts[4:]
+        if names is not None and len(params) != len(names):
+            raise ValueError(
+                f"{where}: camera {parts[0]} is {model}, which takes {len(names)} parameters "
+                f"({', '.join(names)}), but the line has {len(params)}"
+            )
+        bad = [v for v in params if not _is_float(v)]
+        if bad:
+            raise ValueError(f"{where}: camera {parts[0]} has a non-numeric parameter {bad[0]!r}")
+
+
+def _is_int(text: str) -> bool:
+    try:
+        int(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def registered_images(recon) -> list:
@@ -262,7 +321,7 @@ def undistort_mask(mask_path: Path, distorted_cam, out_path: Path) -> Path:
     from .io import read_mask
 
     mask = read_mask(mask_path, (distorted_cam.height, distorted_cam.width))
-    rgb = np.repeat((mask * 255).astype(np.uint8)[..., None], 3, axis=2)
+    rgb = np.repeat((mask.astype(np.uint8) * 255)[..., None], 3, axis=2)
     bitmap = pycolmap.Bitmap.from_array(np.ascontiguousarray(rgb))
     out, _ = pycolmap.undistort_image(pycolmap.UndistortCameraOptions(), bitmap, distorted_cam)
     arr = np.asarray(out.to_array())

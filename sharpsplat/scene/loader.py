@@ -28,15 +28,15 @@ import numpy as np
 from sharpsplat.atomic import atomic_write_text
 
 from . import colmap
-from .io import image_size, read_rgb, resize_image_file
+from .io import ImageInfo, image_info, image_size, read_mask, read_rgb, resize_image_file
 from .types import Scene, View
 
 
 def load_image(view: View) -> np.ndarray:
-    """Decode a view's image at its working resolution.
+    """Decode a view's image at its working resolution, by the photo rule of :mod:`.io`.
 
     Returns:
-        [H, W, 3] float32 in [0, 1], H = view.height, W = view.width.
+        [H, W, 3] float32 in [0, 1] (8-bit values / 255), H = view.height, W = view.width.
 
     Raises:
         ValueError: unreadable file, or its size differs from the view's (the file changed
@@ -52,21 +52,19 @@ def load_image(view: View) -> np.ndarray:
 
 
 def load_mask(path: Path | None, size: tuple[int, int]) -> np.ndarray:
-    """A view's mask at the working resolution.
+    """A view's mask at the working resolution, by the mask rule of :mod:`.io`.
 
     Args:
-        path: mask file (``View.building_mask_path`` or ``View.loss_mask_path``); None gives an
-            all-ones mask.
+        path: mask file (``View.building_mask_path`` or ``View.loss_mask_path``, at the
+            original or the working resolution); None gives an all-ones mask.
         size: (height, width) of the working image.
 
     Returns:
-        [H, W] float32 in {0, 1} (box-filtered then thresholded at 0.5 when resized).
+        [H, W] float32 in {0, 1} (resized by the box rule when the file is larger).
     """
-    from .io import read_mask
-
     if path is None:
         return np.ones(size, np.float32)
-    return read_mask(path, size)
+    return read_mask(path, size).astype(np.float32)
 
 
 def default_cache_dir(root: Path) -> Path:
@@ -206,12 +204,14 @@ def load_scene(
 
     # Check every listed image against its camera before any work: missing, corrupt, size.
     image_files: list[Path] = []
+    infos: dict[str, ImageInfo] = {}
     for im in posed:
         cam = recon.cameras[im.camera_id]
         W, H = cam.width, cam.height
         if use_pre:
             p = pre / im.name
-            w, h = image_size(p)
+            infos[im.name] = info = image_info(p)
+            w, h = info.width, info.height
             if abs(w - W / downscale) > 1 or abs(h - H / downscale) > 1:
                 raise ValueError(
                     f"image {p} is {w}x{h}, expected about {round(W / downscale)}x"
@@ -220,7 +220,8 @@ def load_scene(
                 )
         else:
             p = image_dir / im.name
-            w, h = image_size(p)
+            infos[im.name] = info = image_info(p)
+            w, h = info.width, info.height
             if (w, h) != (W, H):
                 hint = ""
                 if w and h and abs(W / w - H / h) < 0.01 and W != w:
@@ -230,6 +231,7 @@ def load_scene(
                     f"is {W}x{H}{hint}"
                 )
         image_files.append(p)
+    _warn_alpha([(f, infos[im.name]) for f, im in zip(image_files, posed, strict=True)])
 
     distorted_cams = {im.name: recon.cameras[im.camera_id] for im in posed}
     undistorted = False
@@ -261,18 +263,22 @@ def load_scene(
         K = colmap.pinhole_K(cam).copy()
         K[0, :] *= w / W  # fx, cx (pixel-corner origin: no half-pixel shift)
         K[1, :] *= h / H  # fy, cy
-        specs.append((im, src, dst, w, h, K))
+        # 16-bit sources are tagged in the cache manifest: copies made before the one reader
+        # clipped them to white and must be redone (8-bit copies come out the same: kept).
+        # (Undistorted copies are COLMAP's 8-bit output.)
+        tag16 = dst is not None and not undistorted and infos[im.name].wide
+        specs.append((im, src, dst, w, h, K, tag16))
 
     _build_resized(specs, downscale)
 
     views: list[View] = []
-    for im, src, dst, w, h, K in specs:
+    for im, src, dst, w, h, K, _ in specs:
         building = _find_mask(root / "masks", im.name)
         loss = _find_mask(root / "loss_masks", im.name) or extra_loss_masks.get(im.name)
         dcam = distorted_cams[im.name]
         for m in (building, loss):
-            if m is not None and image_size(m) != (dcam.width, dcam.height):
-                mw, mh = image_size(m)
+            if m is not None and image_size(m, "mask") != (dcam.width, dcam.height):
+                mw, mh = image_size(m, "mask")
                 raise ValueError(
                     f"mask {m} is {mw}x{mh} but its image {im.name} is {dcam.width}x{dcam.height}"
                 )
@@ -312,6 +318,19 @@ def load_scene(
     )
 
 
+def _warn_alpha(photos: list[tuple[Path, ImageInfo]]) -> None:
+    """One line per dataset when photos carry alpha: it is dropped, not composited."""
+    with_alpha = [p for p, info in photos if info.has_alpha]
+    if not with_alpha:
+        return
+    print(
+        f"sharpsplat: warning: {len(with_alpha)} of {len(photos)} photos have an alpha channel "
+        f"(e.g. {with_alpha[0]}); it is ignored, as COLMAP ignores it (the RGB is used as is); "
+        "to leave pixels out of the loss, put masks in loss_masks/",
+        file=sys.stderr,
+    )
+
+
 def _undistorted_mask(mask: Path | None, dcam, cache: Path, kind: str, name: str) -> Path | None:
     if mask is None:
         return None
@@ -325,7 +344,7 @@ def _build_resized(specs, downscale: float) -> None:
     """Create missing or stale resized copies, in parallel, with a progress bar."""
     todo = []
     manifests: dict[Path, dict] = {}
-    for im, src, dst, w, h, _ in specs:
+    for im, src, dst, w, h, _, tag16 in specs:
         if dst is None:
             continue
         folder = dst.parents[len(Path(im.name).parts) - 1]
@@ -336,7 +355,7 @@ def _build_resized(specs, downscale: float) -> None:
             except (OSError, json.JSONDecodeError):
                 manifests[folder] = {}
         st = src.stat()
-        entry = [st.st_size, st.st_mtime_ns, w, h]
+        entry = [st.st_size, st.st_mtime_ns, w, h] + (["grey16"] if tag16 else [])
         if manifests[folder].get(im.name) != entry or not dst.is_file():
             todo.append((src, dst, (w, h)))
             manifests[folder][im.name] = entry

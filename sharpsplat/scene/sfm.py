@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from . import colmap
-from .io import image_size, list_images, read_rgb
+from .io import IMAGE_EXTENSIONS, image_size, list_images, read_rgb
 
 MIN_SFM_IMAGES = 3
 EXHAUSTIVE_MAX_IMAGES = 60  # up to 1770 pairs; beyond that, pairs grow quadratically
@@ -85,12 +85,22 @@ def _colmap_log(verbose: bool):
 
 
 def resolve_photos_dir(photos: Path) -> Path:
-    """PHOTOS_DIR itself, or its ``images/`` folder when given a dataset folder."""
+    """PHOTOS_DIR itself, or its ``images/`` folder when given a dataset folder.
+
+    A dataset folder is one with ``images/`` and either a model (``sparse/``,
+    ``transforms.json``) or no photos of its own at the top; other top-level files (the
+    town's town.json, a README) do not make it a photos folder.
+    """
     photos = Path(photos)
     if not photos.is_dir():
         raise FileNotFoundError(f"photos folder not found: {photos}")
-    if not any(p.is_file() for p in photos.iterdir()) and (photos / "images").is_dir():
-        return photos / "images"
+    if (photos / "images").is_dir():
+        has_model = (photos / "sparse").is_dir() or (photos / "transforms.json").is_file()
+        own_photos = any(
+            p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS for p in photos.iterdir()
+        )
+        if has_model or not own_photos:
+            return photos / "images"
     return photos
 
 

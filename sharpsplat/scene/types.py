@@ -26,10 +26,13 @@ class View:
         viewmat: [4, 4] float64 world-to-camera.
         K: [3, 3] float64 intrinsics in pixels of the working resolution.
         width, height: working resolution in pixels.
-        loss_mask_path: optional single-channel PNG, nonzero = pixel used by the photometric loss
-            (sky, moving cars excluded). None = all pixels.
-        building_mask_path: optional single-channel PNG of ground-truth building masks shipped
-            with the dataset (the procedural town writes them), nonzero = building.
+        loss_mask_path: optional mask file, on = pixel used by the photometric loss (sky,
+            moving cars excluded). None = all pixels.
+        building_mask_path: optional mask file of ground-truth building masks shipped with the
+            dataset (the procedural town writes them), on = building.
+            Both may be at the original (or undistorted) resolution: readers resize them to
+            width x height with the one mask reader, `sharpsplat.scene.io.read_mask` (on =
+            >= 128, or nonzero in a mask that stays below 128; box resize).
     """
 
     name: str

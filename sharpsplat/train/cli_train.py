@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from sharpsplat.config import (
+    AppearanceConfig,
     DensifyConfig,
     InitConfig,
     LossConfig,
@@ -29,6 +30,7 @@ _GROUPS = (
     ("mcmc", MCMCConfig, "MCMC densification (--strategy mcmc)"),
     ("optim", OptimConfig, "learning rates"),
     ("init", InitConfig, "initialisation"),
+    ("appearance_settings", AppearanceConfig, "exposure compensation (--appearance affine)"),
 )
 
 

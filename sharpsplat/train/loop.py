@@ -5,6 +5,7 @@ directly to time its phases. One step (iteration ``i``, 1-based)::
 
     view  <- next of a shuffled pass over the training views
     out   <- render_view(model, view, background)                       # render
+    out   <- A_view out + b_view  (--appearance affine only)             #   (appearance.py)
     loss  <- (1 - l_ssim) L1 + l_ssim (1 - SSIM)                         # loss
     loss  += term.weight * term.loss(...) for each plug-in term          #   (edge_term.py)
     loss.backward()                                                      # backward
@@ -29,17 +30,19 @@ from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image
 from tqdm import tqdm
 
 from sharpsplat.atomic import atomic_write_text
 from sharpsplat.config import TrainConfig
+from sharpsplat.gaussians import filter3d as mip
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.gaussians.render import render_view
 from sharpsplat.gaussians.strategy import make_strategy
 from sharpsplat.render import available_backends
 from sharpsplat.scene import load_scene
+from sharpsplat.scene.io import read_mask, read_rgb_u8
 from sharpsplat.train import checkpoint as ckpt
+from sharpsplat.train.appearance import make_appearance
 from sharpsplat.train.edge_term import loss_terms
 from sharpsplat.train.losses import dssim_loss, l1_loss, psnr
 from sharpsplat.train.schedules import active_sh_degree, exponential_lr
@@ -91,29 +94,22 @@ def _load_rgb(path: Path, width: int, height: int) -> torch.Tensor:
 
 
 def _load_rgb_u8(path: Path, width: int, height: int) -> torch.Tensor:
-    """[1, 3, H, W] uint8 as stored (value = integer / 255); size checked as `_load_rgb`."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"training image not found: {path}")
-    with Image.open(path) as im:
-        if im.size != (width, height):
-            raise ValueError(
-                f"{path}: image is {im.size[0]}x{im.size[1]} but its camera says {width}x{height}"
-            )
-        arr = np.array(im.convert("RGB"), dtype=np.uint8)  # a writable copy for torch
+    """[1, 3, H, W] uint8 (value = integer / 255), read by the one photo reader
+    (`sharpsplat.scene.io.read_rgb_u8`: 16-bit quantised, alpha dropped); size checked as
+    `_load_rgb`. Unreadable or truncated files raise a ValueError naming the file."""
+    arr = read_rgb_u8(Path(path))  # a writable array for torch
+    if arr.shape[:2] != (height, width):
+        raise ValueError(
+            f"{path}: image is {arr.shape[1]}x{arr.shape[0]} but its camera says {width}x{height}"
+        )
     return torch.from_numpy(arr).permute(2, 0, 1).unsqueeze(0).contiguous()
 
 
 def _load_mask(path: Path, width: int, height: int) -> torch.Tensor:
-    """[1, 1, H, W] bool (nonzero pixel in the file = pixel used by the loss)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"loss mask not found: {path}")
-    with Image.open(path) as im:
-        if im.size != (width, height):
-            raise ValueError(f"{path}: mask is {im.size[0]}x{im.size[1]}, want {width}x{height}")
-        arr = np.asarray(im.convert("L")) > 0
-    return torch.from_numpy(arr)[None, None]
+    """[1, 1, H, W] bool, True = pixel used by the loss, read by the one mask reader
+    (`sharpsplat.scene.io.read_mask`): a mask at the original resolution (``loss_masks/``
+    with ``--downscale 2``) is resized to the working ``width`` x ``height`` by its box rule."""
+    return torch.from_numpy(read_mask(Path(path), (height, width)))[None, None]
 
 
 class Trainer:
@@ -164,6 +160,12 @@ class Trainer:
             [1.0] * n,
         )
         self.terms = loss_terms(cfg, self.views, self.device)
+        # --appearance affine: a colour transform per training photo, applied to the render
+        # before the loss, its pull to identity one more term; None (the default): no code runs
+        names = [v.name for v in self.views]
+        self.appearance = make_appearance(cfg, names, self.images, self.device)
+        if self.appearance is not None:
+            self.terms.append(self.appearance)
 
         self.generator = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
@@ -180,12 +182,20 @@ class Trainer:
             )
         self.model.to(self.device)
         self.model.create_optimizers(cfg.optim, self.extent)
+        centers = torch.tensor(np.stack([v.camera_center for v in self.views]), dtype=torch.float32)
         self.strategy = make_strategy(
-            cfg.strategy, cfg, self.extent, cfg.iterations, generator=self.generator
-        )
+            cfg.strategy, cfg, self.extent, cfg.iterations, generator=self.generator,
+            camera_centers=centers.to(self.device),
+        )  # fmt: skip
+        # densify.absgrad: the renderer also computes means2d.absgrad for the strategy
+        self.absgrad = cfg.strategy == "default" and cfg.densify.absgrad
         self.background = torch.tensor(cfg.background, dtype=torch.float32, device=self.device)
         self.view_stack: list[int] = []
         self.start_step = 0
+        # --antialias mip: the 2D Mip filter's settings and the 3D filter (gaussians/filter3d.py)
+        self.aa = mip.render_settings(cfg.antialias)
+        mip_on = cfg.antialias == "mip"
+        self.filter3d = mip.update_filter3d(self.model, self.views) if mip_on else None
         if resume_from is not None:
             self._restore(resume_from)
 
@@ -200,6 +210,11 @@ class Trainer:
     def _restore(self, path: Path) -> None:
         state = ckpt.load_checkpoint(path)
         self.model.load_state_dict(state["model"], self.cfg.optim, self.extent)
+        if self.filter3d is not None:  # the saved filter (bitwise resume), else a fresh one
+            f3d = state.get("filter3d")
+            ok = f3d is not None and f3d.shape[0] == self.model.num_gaussians
+            f3d = f3d if ok else mip.update_filter3d(self.model, self.views)
+            self.filter3d = f3d.to(self.device)
         self.strategy.load_state_dict(
             {
                 k: (v.to(self.device) if v is not None else None)
@@ -209,6 +224,8 @@ class Trainer:
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         self.view_stack = list(state["view_stack"])
+        if self.appearance is not None and "appearance" in state:  # else: start at identity
+            self.appearance.load_state_dict(state["appearance"])
         self.start_step = int(state["step"])
         if self.start_step >= self.cfg.iterations:
             raise ValueError(
@@ -260,7 +277,10 @@ class Trainer:
             bg = self.background
         degree = active_sh_degree(step, model.sh_degree, cfg.sh_degree_every)
         try:
-            out = render_view(model, view, background=bg, backend=cfg.backend, sh_degree=degree)
+            out = render_view(
+                model, view, background=bg, backend=cfg.backend, sh_degree=degree,
+                filter3d=self.filter3d, absgrad=self.absgrad, **self.aa,
+            )  # fmt: skip
         except ValueError:
             # The rasterizer rejects NaN inputs; name the divergence instead of its symptom.
             bad = model.check_finite()
@@ -276,6 +296,8 @@ class Trainer:
         }
         self.strategy.step_pre_backward(model, step, info)
         img = out.image.permute(2, 0, 1).unsqueeze(0)  # [1, 3, H, W]
+        if self.appearance is not None:  # this photo's exposure / white balance
+            img = self.appearance.apply(idx, img)
         t = mark("render", t)
 
         lam = cfg.loss.lambda_ssim
@@ -308,11 +330,17 @@ class Trainer:
             )
         )
         model.optimizer_step()
+        if self.appearance is not None:
+            self.appearance.optimizer_step(step, idx)
         t = mark("optimizer", t)
 
         report = self.strategy.step_post_backward(model, step, info)
         if model.num_gaussians == 0:
             raise RuntimeError(f"step {step}: densification pruned every Gaussian")
+        if self.filter3d is not None and (
+            report or step % mip.UPDATE_EVERY == 0 or len(self.filter3d) != model.num_gaussians
+        ):  # Gaussians added, removed or moved: the 3D filter follows (as Mip-Splatting)
+            self.filter3d = mip.update_filter3d(model, self.views)
         mark("densify", t)
         return {
             "loss": loss_value,
@@ -350,6 +378,10 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "view_stack": list(self.view_stack),
         }
+        if self.appearance is not None:
+            state["appearance"] = self.appearance.state_dict()
+        if self.filter3d is not None:
+            state["filter3d"] = self.filter3d
         ckpt.save_checkpoint(path, state)
         self.last_good_checkpoint = path
         # Evaluation checkpoints are kept; only periodic ones rotate.
@@ -366,12 +398,22 @@ class Trainer:
     @torch.no_grad()
     def evaluate(self, step: int) -> dict[str, Any]:
         """Save the PLY + a kept checkpoint and write the test views' PSNR to eval.jsonl."""
-        self.model.save_ply(self.run_dir / "point_cloud" / f"iteration_{step}" / "point_cloud.ply")
+        # With the 3D filter the PLY holds the filtered Gaussians (standard layout, as trained)
+        f3d = self.filter3d
+        ply_model = self.model if f3d is None else mip.baked_model(self.model, f3d)
+        ply_model.save_ply(self.run_dir / "point_cloud" / f"iteration_{step}" / "point_cloud.ply")
+        if self.appearance is not None:  # the training photos' transforms, readable
+            self.appearance.save_json(
+                self.run_dir / "point_cloud" / f"iteration_{step}" / "appearance.json"
+            )
         self.save_checkpoint(step, keep=True)
         per_view = {}
         for v in self.scene.test:
             gt = _load_rgb(v.image_path, v.width, v.height).to(self.device)
-            out = render_view(self.model, v, background=self.background, backend=self.cfg.backend)
+            out = render_view(
+                self.model, v, background=self.background, backend=self.cfg.backend,
+                filter3d=self.filter3d, **self.aa,
+            )  # fmt: skip
             per_view[v.name] = psnr(out.image.permute(2, 0, 1)[None].clamp(0, 1), gt)
         record = {
             "step": step,

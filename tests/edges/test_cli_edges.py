@@ -47,7 +47,8 @@ def test_downscale_and_folder_masks_with_warning(data: Path, tmp_path: Path, cap
     argv = ["edges", str(data), "--masks", "folder", "--mask-dir", str(masks), "--out", str(out)]
     assert main([*argv, "--downscale", "2", "--quiet", "--no-previews"]) == 0
     err = capsys.readouterr().err
-    assert f"warning: no building found in {names[3]}.jpg" in err
+    # The warning names the mask file (the empty mask is the file's doing, not the photo's).
+    assert f"warning: no building found in {names[3]}.jpg: its mask {masks / names[3]}.png" in err
     cache = EdgeCache.open(out)
     assert cache.size(cache.names[0]) == (384, 256)
     m = cache.load_mask(cache.names[0])

@@ -39,7 +39,7 @@ def test_folder_masks_matched_by_stem_in_any_encoding(make_views, tmp_path: Path
     assert src.mask_key(views[0]) != k0
 
 
-def test_same_aspect_masks_are_resized_nearest(make_views, tmp_path: Path) -> None:
+def test_same_aspect_masks_are_resized_by_the_box_rule(make_views, tmp_path: Path) -> None:
     views = make_views(1, 40, 30)
     big = np.zeros((60, 80), dtype=np.uint8)
     big[20:, 10:50] = 255  # the same region at twice the resolution

@@ -2,6 +2,7 @@
 //
 // Three stages, each with its own backward (wrapped by torch.autograd.Functions in cpu.py):
 //   project   means, quats, scales, camera -> means2d, conics, depths, radii, tile rects
+//             (+ the 2D Mip filter's opacity compensation when antialiased)
 //   sh        SH coefficients, means, camera centre -> clamped RGB
 //   rasterize means2d, conics, colours, opacities, depths -> image, alpha, expected depth
 // Semantics (docs/rendering.md) mirror sharpsplat/render/reference.py, which the tests hold
@@ -10,6 +11,8 @@
 // Pixels are processed a tile row (16 lanes) at a time so the per-Gaussian work vectorises
 // across pixels; backward walks each row back to front from the saved per-pixel stop index,
 // accumulating into per-thread gradient buffers that are summed at the end (no atomics).
+// Optional, compile-time switched so the plain path is untouched: absgrad (the backward also sums
+// |each pixel's dL/dmeans2d|, gsplat's densification statistic).
 
 #include <torch/extension.h>
 
@@ -23,6 +26,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -111,9 +115,13 @@ static inline Mat3 cam_cov(const Camera& cam, const float* q, const float* s, Ma
 
 std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                                            torch::Tensor viewmat, torch::Tensor K, int64_t width,
-                                           int64_t height, double eps2d, double near_plane, double far_plane) {
+                                           int64_t height, double eps2d, double near_plane, double far_plane,
+                                           bool antialiased) {
   const int64_t N = means.size(0);
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  // sqrt(det(cov2d) / det(cov2d + eps2d I)) per Gaussian, 0 where culled; empty if not asked.
+  auto comp = torch::zeros({antialiased ? N : 0}, f32);
+  float* ocomp = comp.data_ptr<float>();
   auto means2d = torch::zeros({N, 2}, f32);
   auto conics = torch::zeros({N, 3}, f32);
   auto depths = torch::zeros({N}, f32);
@@ -159,6 +167,13 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     (void)b0;
     float det = ca * cc - cb * cb;
     if (!(det > 0.f)) continue;
+    if (antialiased) {
+      // The undilated determinant from the undilated diagonal (not ca - eps: that cancels for
+      // the sub-pixel Gaussians the filter is for).
+      const float A = a0 * j00 + a2 * j02, C = b1 * j11 + b2 * j12;
+      const float det0 = A * C - cb * cb;
+      ocomp[i] = det0 > 0.f ? std::sqrt(det0 / det) : 0.f;
+    }
     float mx = cam.fx * p[0] / z + cam.cx, my = cam.fy * p[1] / z + cam.cy;
     float mid = 0.5f * (ca + cc);
     float lam = mid + std::sqrt(std::max(mid * mid - det, 0.1f));
@@ -180,14 +195,16 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     orect[4 * i + 2] = (int32_t)y0;
     orect[4 * i + 3] = (int32_t)y1;
   }
-  return {means2d, conics, depths, radii, rects, visible};
+  return {means2d, conics, depths, radii, rects, visible, comp};
 }
 
-// Gradients of means, quats, scales from those of means2d [N,2], conics [N,3], depths [N].
+// Gradients of means, quats, scales from those of means2d [N,2], conics [N,3], depths [N] and,
+// when antialiased, of the compensations [N].
 std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                                             torch::Tensor viewmat, torch::Tensor K, int64_t width,
                                             int64_t height, double eps2d, double near_plane, double far_plane,
-                                            torch::Tensor v_means2d, torch::Tensor v_conics, torch::Tensor v_depths) {
+                                            bool antialiased, torch::Tensor v_means2d, torch::Tensor v_conics,
+                                            torch::Tensor v_depths, torch::Tensor v_comp) {
   const int64_t N = means.size(0);
   auto v_means = torch::zeros({N, 3}, means.options());
   auto v_quats = torch::zeros({N, 4}, means.options());
@@ -202,6 +219,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   const float* g2 = v_means2d.numel() ? v_means2d.data_ptr<float>() : zeros.data();
   const float* gc = v_conics.numel() ? v_conics.data_ptr<float>() : zeros.data();
   const float* gd = v_depths.numel() ? v_depths.data_ptr<float>() : zeros.data();
+  const float* gcomp = antialiased && v_comp.numel() ? v_comp.data_ptr<float>() : nullptr;
   float* om = v_means.data_ptr<float>();
   float* oq = v_quats.data_ptr<float>();
   float* os = v_scales.data_ptr<float>();
@@ -218,6 +236,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
     Mat3 rq, M, S;
     float qn[4], qnorm;
     float ca = 0, cb = 0, cc = 0, det = 0;
+    float A0 = 0, C0 = 0;  // undilated diagonal of cov2d (antialiased only)
     float u = 0, v = 0, j00 = 0, j02 = 0, j11 = 0, j12 = 0;
     bool ux = false, uy = false;
     if (ok) {
@@ -239,6 +258,10 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
       cc = b1 * j11 + b2 * j12 + feps;
       det = ca * cc - cb * cb;
       ok = det > 0.f;
+      if (gcomp != nullptr) {  // as in project_forward
+        A0 = a0 * j00 + a2 * j02;
+        C0 = b1 * j11 + b2 * j12;
+      }
     }
     if (ok) {
       // means2d = (fx x / z + cx, fy y / z + cy)
@@ -253,6 +276,18 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
       float t10 = qb * ga + qc * gb, t11 = qb * gb + qc * gcc;
       float V00 = -(t00 * qa + t01 * qb), V01 = -(t00 * qb + t01 * qc);
       float V11 = -(t10 * qb + t11 * qc);
+      if (gcomp != nullptr) {
+        // comp = sqrt(det0 / det), det0 = A0 C0 - cb^2 undilated, det dilated:
+        // d comp = comp / 2 (d ln det0 - d ln det). The dilation is constant, so derivatives by
+        // A0, C0 are those by ca, cc. comp = 0 (det0 <= 0) passes no gradient.
+        const float det0 = A0 * C0 - cb * cb;
+        if (det0 > 0.f && gcomp[i] != 0.f) {
+          const float comp = std::sqrt(det0 / det), h = 0.5f * gcomp[i] * comp;
+          V00 += h * (C0 / det0 - cc / det);
+          V11 += h * (A0 / det0 - ca / det);
+          V01 += h * cb * (1.f / det - 1.f / det0);  // half of d/d(cb): V is symmetric
+        }
+      }
       float V[2][2] = {{V00, V01}, {V01, V11}};
       float J[2][3] = {{j00, 0.f, j02}, {0.f, j11, j12}};
       // dL/dJ = 2 V J S ; dL/dS = J^T V J
@@ -692,6 +727,8 @@ static inline vf row_eval(const TileData& td, int k, vf PX, float py, vf& dx, fl
 
 static inline vi row_valid(vf power, vf al) { return (power <= 0.f) & (al >= ALPHA_MIN); }
 
+static inline vf vabs(vf x) { return (vf)((vi)x & 0x7fffffff); }  // clears the sign bit
+
 }  // namespace
 
 // -> image [H,W,3], alpha [H,W,1], depth [H,W,1], tile offsets, tile ids, last [H*W] (number of
@@ -813,25 +850,25 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   return {image, alpha, depth, offsets, ids, last, tfinal, order};
 }
 
-// -> v_means2d [N,2], v_conics [N,3], v_colors [N,3], v_opacities [N], v_depths [N]
+// -> v_means2d [N,2], v_conics [N,3], v_colors [N,3], v_opacities [N], v_depths [N], and
+// v_means2d_abs [N,2] (absgrad: the sum over pixels of |each pixel's dL/dmeans2d|; empty if not)
 std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                               torch::Tensor opacities, torch::Tensor depths, int64_t width,
                                               int64_t height, torch::Tensor background, double alpha_max,
                                               torch::Tensor offsets, torch::Tensor ids, torch::Tensor order,
                                               torch::Tensor last, torch::Tensor tfinal, torch::Tensor depth_out,
                                               torch::Tensor v_image,
-                                              torch::Tensor v_alpha, torch::Tensor v_depth) {
+                                              torch::Tensor v_alpha, torch::Tensor v_depth, bool absgrad) {
   const int64_t N = means2d.size(0);
   const int W = (int)width, H = (int)height;
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
-  constexpr int NG = 10;  // per-Gaussian gradient slots: mx my a b c r g b o z
   const int nt = omp_get_max_threads();
   const int64_t V = order.numel();  // visible Gaussians, in depth order
   const int32_t* pord = order.data_ptr<int32_t>();
   // Per-thread gradient accumulators, reused across calls (fresh pages cost more than zeroing).
   // (thread_local belongs to the calling thread: parallel regions use the pointer `bufp`.)
   static thread_local std::vector<float> buf;
-  buf.resize((size_t)nt * V * NG);  // indexed by depth-sorted position
+  buf.resize((size_t)nt * V * (absgrad ? 12 : 10));  // indexed by depth-sorted position
   float* bufp = buf.data();
   const float* m2 = means2d.data_ptr<float>();
   const float* con = conics.data_ptr<float>();
@@ -859,143 +896,170 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   pack(P_store, pord, V, m2, con, col, op, dep);
   const Packed* P = P_store.data();
 
-  int team = nt;  // threads actually granted (only their buffers are zeroed and summed)
-#pragma omp parallel num_threads(nt)
-  {
-    TileData td;
-#pragma omp single nowait
-    team = omp_get_num_threads();
-    float* mybuf = bufp + (size_t)omp_get_thread_num() * V * NG;
-    std::fill(mybuf, mybuf + (size_t)V * NG, 0.f);  // each thread writes only its own buffer
-    // Static round-robin tiles: which thread sums which tile, and so the order of every
-    // floating-point sum, is the same each run -> bitwise reproducible gradients for a given
-    // thread count (dynamic scheduling made training runs drift apart by ~1e-3 in 40 steps).
-#pragma omp for schedule(static, 1)
-    for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
-      const int tx = tile % tiles_x, ty = tile / tiles_x;
-      const int start = offs[tile], n = offs[tile + 1] - start;
-      if (n == 0) continue;
-      const int xb = tx * TILE, y0 = ty * TILE, rows = std::min(H - y0, TILE);
-      td.load(pid + start, n, P, y0, rows);
-      vf PX[SEGS];
-      for (int q = 0; q < SEGS; ++q) PX[q] = lane + (float)(xb + q * LANES);
-      vf T[MAXSEG], Tf[MAXSEG], gR[MAXSEG], gG[MAXSEG], gB[MAXSEG], gD[MAXSEG], gAb[MAXSEG];
-      vf Sr[MAXSEG], Sg[MAXSEG], Sb[MAXSEG], Sd[MAXSEG];
-      vi lst[MAXSEG];
-      int row_kmax[MAXSEG];  // per segment
-      int kmax = 0;
-      for (int r = 0; r < rows * SEGS; ++r) {
-        Sr[r] = Sg[r] = Sb[r] = Sd[r] = splat(0.f);
-        row_kmax[r] = 0;
-        const int xs = xb + (r % SEGS) * LANES;
-        for (int l = 0; l < LANES; ++l) {
-          if (xs + l >= W) {
-            lst[r][l] = 0;
-            T[r][l] = Tf[r][l] = 1.f;
-            gR[r][l] = gG[r][l] = gB[r][l] = gD[r][l] = gAb[r][l] = 0.f;
-            continue;
-          }
-          const int64_t pix = (int64_t)(y0 + r / SEGS) * W + xs + l;
-          lst[r][l] = plast[pix];
-          row_kmax[r] = std::max(row_kmax[r], (int)plast[pix]);
-          T[r][l] = Tf[r][l] = pT[pix];
-          gR[r][l] = gimg[3 * pix];
-          gG[r][l] = gimg[3 * pix + 1];
-          gB[r][l] = gimg[3 * pix + 2];
-          const float acc = 1.f - pT[pix];
-          // depth = D / A: dL/dD = g / A and an extra -g depth / A on dL/dA.
-          gD[r][l] = acc > 0.f ? gdepth[pix] / acc : 0.f;
-          const float gA = galpha[pix] - (acc > 0.f ? gdepth[pix] * pdo[pix] / acc : 0.f);
-          // The background enters as T_final * bg: fold it into the alpha-output term.
-          gAb[r][l] = gA - (gimg[3 * pix] * bg[0] + gimg[3 * pix + 1] * bg[1] + gimg[3 * pix + 2] * bg[2]);
-        }
-        kmax = std::max(kmax, row_kmax[r]);
-      }
-      // Back to front: transmittance in front of Gaussian k is recovered as T / (1 - alpha_k),
-      // and S* hold the normalised colour/depth composited behind it.
-      for (int k = kmax - 1; k >= 0; --k) {
-        const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
-        const float ga = td.a[k], gb = td.b[k], gc = td.c[k], go = td.o[k];
-        vf a_mx{}, a_my{}, a_a{}, a_b{}, a_c{}, a_r{}, a_g{}, a_bl{}, a_o{}, a_z{};
-        bool touched = false;
-        for (int r = td.row0[k] * SEGS; r < td.row1[k] * SEGS; ++r) {
-          if (k >= row_kmax[r]) continue;
-          const float py = (float)(y0 + r / SEGS) + 0.5f;
-          vf dx, power, oa;
-          float dy;
-          const vf G = row_eval(td, k, PX[r % SEGS], py, dx, dy, power, oa);
-          const vf al = oa < amax ? oa : splat(amax);
-          const vi valid = (splati(k) < lst[r]) & row_valid(power, al);
-          if (!any(valid)) continue;
-          touched = true;
-          const vf om = 1.f - al;
-          const vf Tb = T[r] / om;
-          const vf w = valid ? al * Tb : splat(0.f);
-          a_r += w * gR[r];
-          a_g += w * gG[r];
-          a_bl += w * gB[r];
-          a_z += w * gD[r];
-          vf dLda = Tb * (gR[r] * (cr - Sr[r]) + gG[r] * (cg - Sg[r]) + gB[r] * (cbl - Sb[r]) +
-                          gD[r] * (cz - Sd[r])) +
-                    gAb[r] * Tf[r] / om;
-          // alpha clamped at alpha_max passes no gradient (as autograd through min()).
-          dLda = (valid & (oa <= amax)) ? dLda : splat(0.f);
-          Sr[r] = valid ? al * cr + om * Sr[r] : Sr[r];
-          Sg[r] = valid ? al * cg + om * Sg[r] : Sg[r];
-          Sb[r] = valid ? al * cbl + om * Sb[r] : Sb[r];
-          Sd[r] = valid ? al * cz + om * Sd[r] : Sd[r];
-          T[r] = valid ? Tb : T[r];
-          const vf vpow = go * G * dLda;
-          a_o += G * dLda;
-          a_mx -= vpow * (ga * dx + gb * dy);
-          a_my -= vpow * (gc * dy + gb * dx);
-          a_a -= 0.5f * vpow * dx * dx;
-          a_b -= vpow * dx * dy;
-          a_c -= 0.5f * vpow * dy * dy;
-        }
-        if (!touched) continue;
-        float* dst = mybuf + (size_t)pid[start + k] * NG;  // position in depth order
-        dst[0] += hsum(a_mx);
-        dst[1] += hsum(a_my);
-        dst[2] += hsum(a_a);
-        dst[3] += hsum(a_b);
-        dst[4] += hsum(a_c);
-        dst[5] += hsum(a_r);
-        dst[6] += hsum(a_g);
-        dst[7] += hsum(a_bl);
-        dst[8] += hsum(a_o);
-        dst[9] += hsum(a_z);
-      }
-    }
-  }
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
   auto v_means2d = torch::zeros({N, 2}, f32);  // culled Gaussians keep zeros
   auto v_conics = torch::zeros({N, 3}, f32);
   auto v_colors = torch::zeros({N, 3}, f32);
   auto v_opac = torch::zeros({N}, f32);
   auto v_depths = torch::zeros({N}, f32);
-  float *o2 = v_means2d.data_ptr<float>(), *oc = v_conics.data_ptr<float>(), *ocl = v_colors.data_ptr<float>();
-  float *oo = v_opac.data_ptr<float>(), *oz = v_depths.data_ptr<float>();
-#pragma omp parallel for schedule(static) if (V > 20000)
-  for (int64_t s = 0; s < V; ++s) {
-    float g[NG] = {0};
-    for (int t = 0; t < team; ++t) {
-      const float* b = bufp + ((size_t)t * V + s) * NG;
-      for (int k = 0; k < NG; ++k) g[k] += b[k];
+  auto v_abs = torch::zeros({absgrad ? N : 0, 2}, f32);
+
+  // ABS (absgrad) is a compile-time switch, so the plain instantiation is the code it was
+  // before absgrad existed (same float operations, bitwise the same gradients).
+  auto run = [&](auto abs_tag) {
+    constexpr bool ABS = decltype(abs_tag)::value;
+    constexpr int NG = ABS ? 12 : 10;  // per-Gaussian slots: mx my a b c r g b o z (|mx| |my|)
+    int team = nt;  // threads actually granted (only their buffers are zeroed and summed)
+#pragma omp parallel num_threads(nt)
+    {
+      TileData td;
+#pragma omp single nowait
+      team = omp_get_num_threads();
+      float* mybuf = bufp + (size_t)omp_get_thread_num() * V * NG;
+      std::fill(mybuf, mybuf + (size_t)V * NG, 0.f);  // each thread writes only its own buffer
+      // Static round-robin tiles: which thread sums which tile, and so the order of every
+      // floating-point sum, is the same each run -> bitwise reproducible gradients for a given
+      // thread count (dynamic scheduling made training runs drift apart by ~1e-3 in 40 steps).
+#pragma omp for schedule(static, 1)
+      for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
+        const int tx = tile % tiles_x, ty = tile / tiles_x;
+        const int start = offs[tile], n = offs[tile + 1] - start;
+        if (n == 0) continue;
+        const int xb = tx * TILE, y0 = ty * TILE, rows = std::min(H - y0, TILE);
+        td.load(pid + start, n, P, y0, rows);
+        vf PX[SEGS];
+        for (int q = 0; q < SEGS; ++q) PX[q] = lane + (float)(xb + q * LANES);
+        vf T[MAXSEG], Tf[MAXSEG], gR[MAXSEG], gG[MAXSEG], gB[MAXSEG], gD[MAXSEG], gAb[MAXSEG];
+        vf Sr[MAXSEG], Sg[MAXSEG], Sb[MAXSEG], Sd[MAXSEG];
+        vi lst[MAXSEG];
+        int row_kmax[MAXSEG];  // per segment
+        int kmax = 0;
+        for (int r = 0; r < rows * SEGS; ++r) {
+          Sr[r] = Sg[r] = Sb[r] = Sd[r] = splat(0.f);
+          row_kmax[r] = 0;
+          const int xs = xb + (r % SEGS) * LANES;
+          for (int l = 0; l < LANES; ++l) {
+            if (xs + l >= W) {
+              lst[r][l] = 0;
+              T[r][l] = Tf[r][l] = 1.f;
+              gR[r][l] = gG[r][l] = gB[r][l] = gD[r][l] = gAb[r][l] = 0.f;
+              continue;
+            }
+            const int64_t pix = (int64_t)(y0 + r / SEGS) * W + xs + l;
+            lst[r][l] = plast[pix];
+            row_kmax[r] = std::max(row_kmax[r], (int)plast[pix]);
+            T[r][l] = Tf[r][l] = pT[pix];
+            gR[r][l] = gimg[3 * pix];
+            gG[r][l] = gimg[3 * pix + 1];
+            gB[r][l] = gimg[3 * pix + 2];
+            const float acc = 1.f - pT[pix];
+            // depth = D / A: dL/dD = g / A and an extra -g depth / A on dL/dA.
+            gD[r][l] = acc > 0.f ? gdepth[pix] / acc : 0.f;
+            const float gA = galpha[pix] - (acc > 0.f ? gdepth[pix] * pdo[pix] / acc : 0.f);
+            // The background enters as T_final * bg: fold it into the alpha-output term.
+            gAb[r][l] = gA - (gimg[3 * pix] * bg[0] + gimg[3 * pix + 1] * bg[1] + gimg[3 * pix + 2] * bg[2]);
+          }
+          kmax = std::max(kmax, row_kmax[r]);
+        }
+        // Back to front: transmittance in front of Gaussian k is recovered as T / (1 - alpha_k),
+        // and S* hold the normalised colour/depth composited behind it.
+        for (int k = kmax - 1; k >= 0; --k) {
+          const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
+          const float ga = td.a[k], gb = td.b[k], gc = td.c[k], go = td.o[k];
+          vf a_mx{}, a_my{}, a_a{}, a_b{}, a_c{}, a_r{}, a_g{}, a_bl{}, a_o{}, a_z{};
+          vf a_ax{}, a_ay{};  // ABS only
+          bool touched = false;
+          for (int r = td.row0[k] * SEGS; r < td.row1[k] * SEGS; ++r) {
+            if (k >= row_kmax[r]) continue;
+            const float py = (float)(y0 + r / SEGS) + 0.5f;
+            vf dx, power, oa;
+            float dy;
+            const vf G = row_eval(td, k, PX[r % SEGS], py, dx, dy, power, oa);
+            const vf al = oa < amax ? oa : splat(amax);
+            const vi valid = (splati(k) < lst[r]) & row_valid(power, al);
+            if (!any(valid)) continue;
+            touched = true;
+            const vf om = 1.f - al;
+            const vf Tb = T[r] / om;
+            const vf w = valid ? al * Tb : splat(0.f);
+            a_r += w * gR[r];
+            a_g += w * gG[r];
+            a_bl += w * gB[r];
+            a_z += w * gD[r];
+            vf dLda = Tb * (gR[r] * (cr - Sr[r]) + gG[r] * (cg - Sg[r]) + gB[r] * (cbl - Sb[r]) +
+                            gD[r] * (cz - Sd[r])) +
+                      gAb[r] * Tf[r] / om;
+            // alpha clamped at alpha_max passes no gradient (as autograd through min()).
+            dLda = (valid & (oa <= amax)) ? dLda : splat(0.f);
+            Sr[r] = valid ? al * cr + om * Sr[r] : Sr[r];
+            Sg[r] = valid ? al * cg + om * Sg[r] : Sg[r];
+            Sb[r] = valid ? al * cbl + om * Sb[r] : Sb[r];
+            Sd[r] = valid ? al * cz + om * Sd[r] : Sd[r];
+            T[r] = valid ? Tb : T[r];
+            const vf vpow = go * G * dLda;
+            a_o += G * dLda;
+            a_mx -= vpow * (ga * dx + gb * dy);
+            a_my -= vpow * (gc * dy + gb * dx);
+            if constexpr (ABS) {  // |v x| = |v| |x| exactly; own expressions leave the above as is
+              const vf avp = vabs(vpow);
+              a_ax += avp * vabs(ga * dx + gb * dy);
+              a_ay += avp * vabs(gc * dy + gb * dx);
+            }
+            a_a -= 0.5f * vpow * dx * dx;
+            a_b -= vpow * dx * dy;
+            a_c -= 0.5f * vpow * dy * dy;
+          }
+          if (!touched) continue;
+          float* dst = mybuf + (size_t)pid[start + k] * NG;  // position in depth order
+          dst[0] += hsum(a_mx);
+          dst[1] += hsum(a_my);
+          dst[2] += hsum(a_a);
+          dst[3] += hsum(a_b);
+          dst[4] += hsum(a_c);
+          dst[5] += hsum(a_r);
+          dst[6] += hsum(a_g);
+          dst[7] += hsum(a_bl);
+          dst[8] += hsum(a_o);
+          dst[9] += hsum(a_z);
+          if constexpr (ABS) {
+            dst[10] += hsum(a_ax);
+            dst[11] += hsum(a_ay);
+          }
+        }
+      }
     }
-    const int64_t i = pord[s];
-    o2[2 * i] = g[0];
-    o2[2 * i + 1] = g[1];
-    oc[3 * i] = g[2];
-    oc[3 * i + 1] = g[3];
-    oc[3 * i + 2] = g[4];
-    ocl[3 * i] = g[5];
-    ocl[3 * i + 1] = g[6];
-    ocl[3 * i + 2] = g[7];
-    oo[i] = g[8];
-    oz[i] = g[9];
-  }
-  return {v_means2d, v_conics, v_colors, v_opac, v_depths};
+    float *o2 = v_means2d.data_ptr<float>(), *oc = v_conics.data_ptr<float>(), *ocl = v_colors.data_ptr<float>();
+    float *oo = v_opac.data_ptr<float>(), *oz = v_depths.data_ptr<float>();
+    float* oab = v_abs.data_ptr<float>();
+#pragma omp parallel for schedule(static) if (V > 20000)
+    for (int64_t s = 0; s < V; ++s) {
+      float g[NG] = {0};
+      for (int t = 0; t < team; ++t) {
+        const float* b = bufp + ((size_t)t * V + s) * NG;
+        for (int k = 0; k < NG; ++k) g[k] += b[k];
+      }
+      const int64_t i = pord[s];
+      o2[2 * i] = g[0];
+      o2[2 * i + 1] = g[1];
+      oc[3 * i] = g[2];
+      oc[3 * i + 1] = g[3];
+      oc[3 * i + 2] = g[4];
+      ocl[3 * i] = g[5];
+      ocl[3 * i + 1] = g[6];
+      ocl[3 * i + 2] = g[7];
+      oo[i] = g[8];
+      oz[i] = g[9];
+      if constexpr (ABS) {
+        oab[2 * i] = g[10];
+        oab[2 * i + 1] = g[11];
+      }
+    }
+  };
+  if (absgrad)
+    run(std::true_type{});
+  else
+    run(std::false_type{});
+  return {v_means2d, v_conics, v_colors, v_opac, v_depths, v_abs};
 }
 
 // ---------------------------------------------------------------------------------------------

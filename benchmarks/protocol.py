@@ -58,6 +58,11 @@ METHODS: dict[str, dict[str, object]] = {
 }
 
 
+# What each result keeps: per view, and as means over the test views.
+VIEW_KEYS = ("psnr", "ssim", "lpips", "edge_psnr", "covisible", "psnr_covisible", "edge_loss")
+MEAN_KEYS = (*VIEW_KEYS, "edge_ssim", "edge_f1", "gmsd")
+
+
 def scene_dir(name: str) -> Path:
     """The dataset folder of a scene, prepared once under build/protocol/scenes/."""
     spec = SCENES[name]
@@ -122,8 +127,9 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
         CONFIGS[config],
     )
     cfg = with_values(cfg, METHODS[method])
+    cache = edge_cache(scene, data)
     if cfg.loss.lambda_edge > 0:
-        cfg = with_values(cfg, {"edges": str(edge_cache(scene, data))})
+        cfg = with_values(cfg, {"edges": str(cache)})
     run = Path(cfg.out)
     if (run / "config.json").exists():  # an interrupted run: start it again, cleanly
         import shutil
@@ -135,10 +141,11 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
     wall = time.perf_counter() - t0
     written = []
     for it in eval_at:
-        res = evaluate_run(run, iteration=it, scene=scene_obj, save_renders=False, progress=False)
-        per_view = {
-            r["name"]: {k: r.get(k) for k in ("psnr", "ssim", "lpips")} for r in res.per_image
-        }
+        # The same edge cache scores both methods' held-out L_edge (3DGS has none of its own).
+        res = evaluate_run(
+            run, iteration=it, scene=scene_obj, save_renders=False, progress=False, edges=cache
+        )
+        per_view = {r["name"]: {k: r.get(k) for k in VIEW_KEYS} for r in res.per_image}
         record = {
             "scene": scene,
             "config": config,
@@ -152,7 +159,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
             "train_views": len(scene_obj.train),
             "test_views": len(scene_obj.test),
             "num_gaussians": res.info.get("num_gaussians"),
-            "mean": {k: res.mean.get(k) for k in ("psnr", "ssim", "lpips", "edge_psnr", "edge_f1")},
+            "mean": {k: res.mean.get(k) for k in MEAN_KEYS},
             "per_view": per_view,
             "train_wall_s": wall,
             "git": _git_rev(),

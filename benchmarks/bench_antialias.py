@@ -72,6 +72,12 @@ def photo(view: View, w: int, h: int) -> torch.Tensor:
         return torch.from_numpy(np.asarray(im, dtype=np.float32) / 255.0)
 
 
+def _rel(path: Path) -> str:
+    """The path relative to the repository when inside it (the JSON is kept in git)."""
+    path = Path(path).resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
     mse = float(((a.clamp(0, 1) - b) ** 2).mean())
     return float("inf") if mse == 0 else -10.0 * float(np.log10(mse))
@@ -153,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{sp:>6} {k:>6} {a:7.2f} {b:7.2f} {b - a:+9.2f}")
     result = {
         "config": {
-            "data": str(data), "width": scene.train[0].width, "height": scene.train[0].height,
+            "data": _rel(data), "width": scene.train[0].width, "height": scene.train[0].height,
             "train_views": len(scene.train), "test_views": len(scene.test),
             "iterations": args.iterations, "seeds": seeds, "backend": "cpu",
             "lambda_edge": 0.0, "densify_start": args.densify_start,

@@ -205,9 +205,11 @@ def _stats(records: list[dict]) -> dict[str, float]:
         "psnr_sd": statistics.stdev(psnr) if len(psnr) > 1 else math.nan,
         "worst_gap": max(gaps),
     }
-    for k in ("ssim", "lpips"):
+    for k in ("ssim", "lpips", "edge_psnr"):
         vals = [r["mean"][k] for r in records if r["mean"].get(k) is not None]
         out[k] = statistics.fmean(vals) if vals else math.nan
+    out["gaussians"] = statistics.fmean(r["num_gaussians"] for r in records)
+    out["wall_s"] = statistics.median(r["train_wall_s"] for r in records)
     return out
 
 
@@ -224,19 +226,21 @@ def report(scene: str | None) -> str:
     for r in recs:
         groups.setdefault((r["scene"], r["config"], r["method"], r["iteration"]), []).append(r)
     lines = [
-        "| scene | config | method | iter | seeds | test PSNR | sd | worst gap | SSIM | LPIPS |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| scene | config | method | iter | seeds | test PSNR | sd | worst gap | SSIM | LPIPS "
+        "| edge PSNR | Gaussians | train s (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in sorted(groups):
         s = _stats(groups[key])
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {s['n']} | {s['psnr']:.2f} | "
-            f"{s['psnr_sd']:.2f} | {s['worst_gap']:.1f} | {s['ssim']:.4f} | {s['lpips']:.4f} |"
+            f"{s['psnr_sd']:.2f} | {s['worst_gap']:.1f} | {s['ssim']:.4f} | {s['lpips']:.4f} | "
+            f"{s['edge_psnr']:.2f} | {s['gaussians']:.0f} | {s['wall_s']:.0f} |"
         )
     lines += [
         "",
-        "| scene | iter | A − B | seeds | Δ PSNR | 95 % CI |",
-        "|---|---|---|---|---|---|",
+        "| scene | iter | A − B | seeds | Δ PSNR | 95 % CI | Δ edge PSNR | 95 % CI |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for (sc, config, method, it), group in sorted(groups.items()):
         refs = []
@@ -247,13 +251,16 @@ def report(scene: str | None) -> str:
         for ref in refs:
             if ref not in groups:
                 continue
-            a = [r["mean"]["psnr"] for r in group]
-            b = [r["mean"]["psnr"] for r in groups[ref]]
-            lo, hi = _welch_ci(a, b)
-            d = statistics.fmean(a) - statistics.fmean(b)
+            cells = []
+            for k in ("psnr", "edge_psnr"):
+                a = [r["mean"][k] for r in group]
+                b = [r["mean"][k] for r in groups[ref]]
+                lo, hi = _welch_ci(a, b)
+                d = statistics.fmean(a) - statistics.fmean(b)
+                cells.append(f"{d:+.2f} | [{lo:+.2f}, {hi:+.2f}]")
             lines.append(
-                f"| {sc} | {it} | {config}/{method} − {ref[1]}/{ref[2]} | {len(a)}/{len(b)} | "
-                f"{d:+.2f} | [{lo:+.2f}, {hi:+.2f}] |"
+                f"| {sc} | {it} | {config}/{method} − {ref[1]}/{ref[2]} | "
+                f"{len(group)}/{len(groups[ref])} | {' | '.join(cells)} |"
             )
     return "\n".join(lines)
 

@@ -204,3 +204,25 @@ def building_edges(
             gray = kornia.filters.bilateral_blur(to_gray(crop), k, params.sigma_color, sigma_space)
         mag[:, :, y0:y1, x0:x1] = edge_magnitude(gray) * region[:, :, y0:y1, x0:x1]
     return normalize_edges(mag, params, region=region)
+
+
+def edge_alignment(
+    render: torch.Tensor,
+    target_edges: torch.Tensor,
+    params: EdgeParams | None = None,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The paper's L_edge, its definition: mean |image_edges(render) - E_SAM| over the (masked)
+    pixels. Training (`sharpsplat.train.edge_term`, which also has a fused CPU kernel of it)
+    and the held-out score (`sharpsplat.evaluate.edge_loss`) both use it.
+
+    Args:
+        render: [B, 3, H, W] RGB in [0, 1]. target_edges: [B, 1, H, W] E_SAM in [0, 1].
+        params: the cache's EdgeParams, so both sides normalise alike (default EdgeParams()).
+        mask: optional [B, 1, H, W] weights (a loss mask, the building region).
+    """
+    diff = (image_edges(render, params) - target_edges).abs()
+    if mask is None:
+        return diff.mean()
+    m = mask.expand_as(diff)
+    return (diff * m).sum() / m.sum().clamp_min(1.0)

@@ -4,9 +4,8 @@ training set?
     edge_loss = mean |normalise(Sobel(gray(render))) - E_SAM|
 
 over every pixel of a test view, against that view's E_SAM from an edge cache, normalised with
-the cache's EdgeParams: the training loss (``sharpsplat.train.edge_term.edge_loss_reference``
-with no mask) on a held-out view. Written here from the same ``image_edges`` rather than
-imported, since evaluation imports nothing of train/; tests/evaluate checks both agree.
+the cache's EdgeParams: the training loss's definition (``sharpsplat.edges.maps.edge_alignment``,
+which training uses too) on a held-out view, with no mask.
 It is computed for every method alike (plain 3DGS too) whenever the cache holds the test views,
 as ``compare`` builds it (over all views).
 """
@@ -20,7 +19,7 @@ import torch
 
 from sharpsplat.config import EdgeParams
 from sharpsplat.edges.cache import EdgeCache
-from sharpsplat.edges.maps import image_edges
+from sharpsplat.edges.maps import edge_alignment
 from sharpsplat.scene.types import View
 
 
@@ -35,7 +34,7 @@ def edge_loss_value(
     img = render.detach().float().permute(2, 0, 1)[None]
     e = target.to(device=img.device, dtype=torch.float32)[None, None]
     with torch.no_grad():
-        return float((image_edges(img, params) - e).abs().mean())
+        return float(edge_alignment(img, e, params))
 
 
 class HeldOutEdgeLoss:

@@ -25,10 +25,9 @@ import torch
 
 from sharpsplat.config import TrainConfig
 from sharpsplat.edges.cache import EdgeCache
-from sharpsplat.edges.maps import EdgeParams, dilate_mask, image_edges
+from sharpsplat.edges.maps import EdgeParams, dilate_mask, edge_alignment
 from sharpsplat.scene.types import View
 from sharpsplat.train import fused_edge_loss as fused
-from sharpsplat.train.losses import masked_mean
 from sharpsplat.train.view_data import CompactViews
 
 
@@ -77,9 +76,9 @@ def edge_loss_reference(
     params: EdgeParams | None = None,
     mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """`edge_loss` as tensor operations: its definition, and the path on CUDA, for the
-    percentile normalisation and without gradients. Same arguments as `edge_loss`."""
-    return masked_mean((image_edges(render, params) - target_edges).abs(), mask)
+    """`edge_loss` as tensor operations (`edges.maps.edge_alignment`, the definition): the path
+    on CUDA, for the percentile normalisation and without gradients. Same arguments."""
+    return edge_alignment(render, target_edges, params, mask)
 
 
 class EdgeTerm:

@@ -15,7 +15,7 @@ from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.loop import Trainer, train
 
 from .conftest import make_scene, write_colmap_text
-from .test_loop import final_params, read_jsonl, small_config
+from .test_loop import assert_resume_exact, final_params, read_jsonl, small_config
 
 
 @pytest.mark.parametrize("strategy", ["default", "mcmc"])
@@ -32,14 +32,8 @@ def test_resume_with_mip_matches_an_uninterrupted_run(tiny_scene, tmp_path, monk
         cfg.mcmc.every, cfg.mcmc.growth_factor = 10, 1.1
         return cfg
 
-    full = train(config(tmp_path / "full"), tiny_scene)
-    part = train(config(tmp_path / "part"), tiny_scene, stop_after=15)
-    resumed = config(tmp_path / "ignored")
-    resumed.resume = str(part)
-    train(resumed, tiny_scene)
-    a, b = final_params(full), final_params(part)
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    full, part = assert_resume_exact(config, tiny_scene, tmp_path)
+    a = final_params(full)
     fa = ckpt.load_checkpoint(ckpt.latest_checkpoint(full))["filter3d"]
     fb = ckpt.load_checkpoint(ckpt.latest_checkpoint(part))["filter3d"]
     assert torch.equal(fa, fb) and fa.shape[0] == a["means"].shape[0]

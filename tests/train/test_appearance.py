@@ -30,7 +30,7 @@ from sharpsplat.train.appearance import AffineAppearance, apply_affine
 from sharpsplat.train.loop import Trainer, train
 
 from .conftest import look_at
-from .test_loop import final_params, read_jsonl, small_config
+from .test_loop import assert_resume_exact, final_params, read_jsonl, small_config
 
 # The known colour change of the tests: gains 0.8 / 1.1 / 0.9 and an offset, as the issue asks.
 GAIN = torch.tensor([0.8, 1.1, 0.9])
@@ -234,14 +234,7 @@ def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path):
         cfg.densify.start_iter = 5
         return cfg
 
-    full = train(config(tmp_path / "full"), tiny_scene)
-    part = train(config(tmp_path / "part"), tiny_scene, stop_after=15)
-    resumed = config(tmp_path / "ignored")
-    resumed.resume = str(part)
-    train(resumed, tiny_scene)
-    a, b = final_params(full), final_params(part)
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    full, part = assert_resume_exact(config, tiny_scene, tmp_path)
     sa = ckpt.load_checkpoint(ckpt.latest_checkpoint(full))["appearance"]
     sb = ckpt.load_checkpoint(ckpt.latest_checkpoint(part))["appearance"]
     assert sa["names"] == sb["names"] == [v.name for v in tiny_scene.train]

@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 import pytest
-import torch
 
-from sharpsplat.train import checkpoint as ckpt
-from sharpsplat.train.loop import train
-
-from .test_loop import final_params, read_jsonl, small_config
+from .test_loop import assert_resume_exact, read_jsonl, small_config
 
 OPTIONS = {
     "screen": dict(prune_screen_size=25.0, prune_large_after=0, split_screen_stop_iter=20),
@@ -28,15 +24,6 @@ def test_resume_matches_an_uninterrupted_run_with_densify_options(tiny_scene, tm
             setattr(cfg.densify, k, v)
         return cfg
 
-    full = train(config(tmp_path / "full"), tiny_scene)
-    part = train(config(tmp_path / "part"), tiny_scene, stop_after=15)
-    assert ckpt.latest_checkpoint(part).name == "step_000015.pt"
-    resumed = config(tmp_path / "ignored")
-    resumed.resume = str(part)
-    train(resumed, tiny_scene)
-    a, b = final_params(full), final_params(part)
-    assert a["means"].shape == b["means"].shape
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    full, part = assert_resume_exact(config, tiny_scene, tmp_path)
     counts = [m["num_gaussians"] for m in read_jsonl(full / "metrics.jsonl")]
     assert counts[0] == 60 and len(set(counts)) > 1  # the options' densification acted

@@ -49,6 +49,23 @@ def final_params(run: Path) -> dict[str, torch.Tensor]:
     return ckpt.load_checkpoint(ckpt.latest_checkpoint(run))["model"]["params"]
 
 
+def assert_resume_exact(config, scene, root: Path, stop_after: int = 15) -> tuple[Path, Path]:
+    """Train ``config(folder)`` straight through and in two parts (stopped after
+    ``stop_after``, then resumed); assert the final parameters are bitwise equal. Returns the
+    (uninterrupted, resumed) run folders for further checks."""
+    full = train(config(root / "full"), scene)
+    part = train(config(root / "part"), scene, stop_after=stop_after)
+    assert ckpt.latest_checkpoint(part).name == f"step_{stop_after:06d}.pt"
+    resumed = config(root / "ignored")
+    resumed.resume = str(part)
+    train(resumed, scene)
+    a, b = final_params(full), final_params(part)
+    assert a["means"].shape == b["means"].shape
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    return full, part
+
+
 def test_training_fits_and_writes_the_run_folder(tiny_scene, tmp_path):
     cfg = small_config(tmp_path / "run", iterations=40, eval_at=(30,))
     run = train(cfg, tiny_scene)
@@ -87,16 +104,7 @@ def test_resume_matches_an_uninterrupted_run(tiny_scene, tmp_path, backend, stra
         cfg.mcmc.every, cfg.mcmc.growth_factor = 10, 1.1  # MCMC: relocation, growth, noise
         return cfg
 
-    full = train(config(tmp_path / "full"), tiny_scene)
-    part = train(config(tmp_path / "part"), tiny_scene, stop_after=15)
-    assert ckpt.latest_checkpoint(part).name == "step_000015.pt"
-    resumed = config(tmp_path / "ignored")
-    resumed.resume = str(part)
-    train(resumed, tiny_scene)
-    a, b = final_params(full), final_params(part)
-    assert a["means"].shape == b["means"].shape
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    full, part = assert_resume_exact(config, tiny_scene, tmp_path)
     # The metrics log has each step once.
     steps = [m["step"] for m in read_jsonl(part / "metrics.jsonl")]
     assert steps == [m["step"] for m in read_jsonl(full / "metrics.jsonl")]

@@ -263,4 +263,29 @@ def seed_verdicts(diffs: Sequence[SeedDifference], columns: Sequence[tuple[str, 
         if mixed:
             s += "; mixed: " + ", ".join(mixed)
         out.append(s + ".")
+        out.append(_interval_verdict(dataset, it, method, cells, columns))
     return out
+
+
+def interval_verdict(d: SeedDifference) -> str:
+    """ "better", "worse" or "not distinguishable", from the 95 % interval of the difference
+    (direction-aware), never from one run; "not distinguishable" also when it is undefined."""
+    if math.isnan(d.ci_low) or d.ci_low <= 0 <= d.ci_high:
+        return "not distinguishable"
+    higher = d.ci_low > 0
+    return "better" if higher == HIGHER_IS_BETTER[d.metric] else "worse"
+
+
+def _interval_verdict(
+    dataset: str,
+    it: int,
+    method: str,
+    cells: dict[str, SeedDifference],
+    columns: Sequence[tuple[str, str]],
+) -> str:
+    groups: dict[str, list[str]] = {"better": [], "worse": [], "not distinguishable": []}
+    for k, h in columns:
+        if k in cells:
+            groups[interval_verdict(cells[k])].append(h.rstrip("↑↓"))
+    parts = [f"{v}: {', '.join(names)}" for v, names in groups.items() if names]
+    return f"{dataset} @ {it}: {method} vs 3DGS by the 95 % intervals — " + "; ".join(parts) + "."

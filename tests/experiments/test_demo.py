@@ -92,4 +92,6 @@ def test_demo_quick_with_seeds(tmp_path, capsys):
     want = [by[("SharpSplat λ=0.01", s)] - by[("3DGS", s)] for s in (0, 1)]
     assert psnr["diffs"] == pytest.approx(want) and psnr["n_seeds"] == 2
     assert (out / "report" / "differences.csv").is_file()
-    assert all("over 2 seeds" in v for v in data["verdicts"])
+    signs = [v for v in data["verdicts"] if "95 % intervals" not in v]
+    assert signs and all("over 2 seeds" in v for v in signs)
+    assert any("95 % intervals" in v for v in data["verdicts"])

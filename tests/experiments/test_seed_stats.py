@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import statistics
@@ -91,10 +92,19 @@ def test_cells_tables_and_verdicts():
     assert table[0].startswith("| Dataset | Method − 3DGS | Iter | Seeds | PSNR↑")
     assert len(table) == 3 and "| 3 |" in table[2]
     said = R.verdicts(_rows())
-    assert len(said) == 1
+    assert len(said) == 2  # the signs over seeds, then the verdict from the intervals
     s = said[0]
     assert "over 3 seeds" in s and "better on every seed: GMSD −0.0167" in s
     assert "PSNR (1 better, 2 worse)" in s and "worse on every seed: none" in s
+    # The plain verdict from the intervals: 3 seeds with PSNR changing sign cannot tell.
+    by_ci = next(v for v in said if "95 % intervals" in v)
+    assert "not distinguishable: PSNR" in by_ci
+    d = next(d for d in diffs if d.metric == "psnr")
+    assert S.interval_verdict(d) == "not distinguishable"
+    sure = dataclasses.replace(d, ci_low=0.1, ci_high=0.5)
+    assert S.interval_verdict(sure) == "better"
+    lower_better = dataclasses.replace(d, metric="gmsd", ci_low=0.01, ci_high=0.02)
+    assert S.interval_verdict(lower_better) == "worse"  # GMSD up is worse
     md = R.markdown_table(_rows()).splitlines()
     assert "| Seeds |" in md[0] and len(md) == 4  # header, rule, one row per method
     base_line = next(line for line in md if "| 3DGS |" in line)

@@ -4,8 +4,10 @@ half-written (issue "Nothing silently wrong"). More cases live beside each verb'
 from __future__ import annotations
 
 import errno
+import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -87,3 +89,39 @@ def test_resume_falls_back_to_the_newest_checkpoint_that_loads(tmp_path):
         ckpt.load_latest_checkpoint(tmp_path)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         ckpt.load_latest_checkpoint(tmp_path / "empty")
+
+
+def _train_args(tmp_path, iterations: int = 12) -> tuple[list[str], Path]:
+    data = tmp_path / "town"
+    if not data.is_dir():
+        town = ["town", str(data), "--views", "4", "--width", "24", "--height", "16", "--quiet"]
+        assert main([*town, "--workers", "1"]) == 0
+    run = tmp_path / "run"
+    args = ["train", str(data), "--out", str(run), "--lambda-edge", "0"]
+    args += ["--iterations", str(iterations), "--checkpoint-every", "4", "--keep-checkpoints", "5"]
+    return [*args, "--no-progress"], run
+
+
+def test_power_loss_and_a_torn_log_resume_from_the_previous_checkpoint(tmp_path, capsys):
+    args, run = _train_args(tmp_path, iterations=8)
+    assert main(args) == 0  # checkpoints at 4 and 8
+    newest = ckpt.checkpoint_path(run, 8)
+    newest.write_bytes(newest.read_bytes()[:100])  # the power went during that write
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"step": 9, "lo')  # and a log line was cut short
+    with pytest.warns(UserWarning, match="resuming from the previous one, step_000004.pt"):
+        assert main(["train", "--resume", str(run), "--iterations", "12", "--no-progress"]) == 0
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 12  # each step once, from step 5 on
+
+
+def test_a_run_stopped_before_its_first_checkpoint_starts_again(tmp_path, capsys):
+    args, run = _train_args(tmp_path)
+    run.mkdir()
+    (run / "metrics.jsonl").write_text('{"step": 1}\n')
+    from sharpsplat.config import TrainConfig
+
+    TrainConfig(data=args[1], out=str(run), iterations=12).save(run / "config.json")
+    with pytest.warns(UserWarning, match="stopped before its first checkpoint"):
+        assert main(args) == 0  # no dead end between "use --resume" and "no checkpoint"
+    assert (run / "point_cloud" / "iteration_12" / "point_cloud.ply").is_file()

@@ -112,6 +112,14 @@ def _load_mask(path: Path, width: int, height: int) -> torch.Tensor:
     return torch.from_numpy(read_mask(Path(path), (height, width)))[None, None]
 
 
+def _logged_step(line: str) -> int | None:
+    """The step of a metrics / eval line; None for a blank or torn one (a kill mid-write)."""
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
 class Trainer:
     """Holds everything a run needs in memory: images, loss terms, model, strategy, RNG.
 
@@ -125,12 +133,24 @@ class Trainer:
         self.cfg = cfg
         self.device = _pick_device(cfg)
         self.run_dir = Path(cfg.resume if cfg.resume else cfg.out)
-        resume_from = ckpt.latest_checkpoint(self.run_dir) if cfg.resume else None
-        if not cfg.resume and (self.run_dir / "config.json").exists():
+        started = bool(ckpt.list_checkpoints(self.run_dir))
+        if (self.run_dir / "config.json").exists() and not started:
+            # Killed or diverged before its first checkpoint: nothing to continue; start over
+            # in the same folder (its config.json is rewritten below) instead of a dead end.
+            warnings.warn(
+                f"{self.run_dir} holds a run stopped before its first checkpoint; "
+                "starting it again from step 0",
+                stacklevel=2,
+            )
+            for name in ("metrics.jsonl", "eval.jsonl"):
+                (self.run_dir / name).unlink(missing_ok=True)
+        elif not cfg.resume and started:
             raise ValueError(
                 f"{self.run_dir} already holds a run; continue it with --resume {self.run_dir} "
                 "or choose another --out"
             )
+        resume = ckpt.load_latest_checkpoint(self.run_dir) if cfg.resume and started else None
+        resume_from = resume[0] if resume is not None else None
         if cfg.iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {cfg.iterations}")
 
@@ -196,8 +216,8 @@ class Trainer:
         self.aa = mip.render_settings(cfg.antialias)
         mip_on = cfg.antialias == "mip"
         self.filter3d = mip.update_filter3d(self.model, self.views) if mip_on else None
-        if resume_from is not None:
-            self._restore(resume_from)
+        if resume is not None:
+            self._restore(*resume)
 
         self.eval_steps = sorted({s for s in cfg.eval_at if 0 < s <= cfg.iterations})
         self.eval_steps = sorted(set(self.eval_steps) | {cfg.iterations})
@@ -207,8 +227,8 @@ class Trainer:
         cfg.save(self.run_dir / "config.json")
 
     # ------------------------------------------------------------------ setup helpers
-    def _restore(self, path: Path) -> None:
-        state = ckpt.load_checkpoint(path)
+    def _restore(self, path: Path, state: dict[str, Any]) -> None:
+        """Continue from checkpoint ``path`` (already loaded: ``state``)."""
         self.model.load_state_dict(state["model"], self.cfg.optim, self.extent)
         if self.filter3d is not None:  # the saved filter (bitwise resume), else a fresh one
             f3d = state.get("filter3d")
@@ -238,7 +258,7 @@ class Trainer:
                 keep = [
                     line
                     for line in f.read_text().splitlines()
-                    if line.strip() and json.loads(line)["step"] <= self.start_step
+                    if (step := _logged_step(line)) is not None and step <= self.start_step
                 ]
                 atomic_write_text(f, "".join(line + "\n" for line in keep))
 

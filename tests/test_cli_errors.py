@@ -33,14 +33,21 @@ def test_output_under_a_file_is_one_line_for_town_and_train(tmp_path, capsys):
 
 
 def test_a_broken_pipe_is_quiet():
-    # `sharpsplat ... | head`: the reader goes away; no traceback, the shell's SIGPIPE status.
-    code = "import sys; from sharpsplat.cli import main; sys.exit(main(['train', '--help']))"
+    # `sharpsplat ... | head`: the reader goes away mid-output; no traceback, the shell's
+    # SIGPIPE status. A stand-in verb prints far more than a pipe buffer holds.
+    code = (
+        "import sys, types; import sharpsplat.cli as c\n"
+        "m = types.ModuleType('loud'); m.add_arguments = lambda p: None\n"
+        "m.run = lambda a: [print('x' * 100) for _ in range(100000)]\n"
+        "sys.modules['loud'] = m; c.VERBS['loud'] = ('loud', 'prints a lot')\n"
+        "sys.exit(c.main(['loud']))\n"
+    )
     p = subprocess.Popen(
         [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )
-    p.stdout.close()  # before the child writes: its first write fails with EPIPE
+    p.stdout.close()  # the reader is gone: the child's writes fail with EPIPE
     err = p.stderr.read().decode()
-    assert p.wait() in (0, 141) and "Traceback" not in err, err
+    assert p.wait() == 141 and err == "", err
 
 
 def test_a_full_disk_is_one_line_and_the_cache_resumes(tmp_path, monkeypatch, capsys):

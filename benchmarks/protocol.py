@@ -55,6 +55,9 @@ METHODS: dict[str, dict[str, object]] = {
     "3dgs": {"loss.lambda_edge": 0.0},
     "sharpsplat": {},  # the config default lambda_edge, the paper's image-wide term
     "sharpsplat-building": {"loss.edge_region": "building"},
+    # the paper's lambda range, either side of the default
+    "sharpsplat-l0.001": {"loss.lambda_edge": 0.001},
+    "sharpsplat-l0.1": {"loss.lambda_edge": 0.1},
 }
 
 
@@ -99,8 +102,14 @@ def edge_cache(name: str, data: Path) -> Path:
     return out
 
 
-def result_path(scene: str, config: str, method: str, iteration: int, seed: int) -> Path:
-    return RESULTS / scene / config / method / f"it{iteration}_seed{seed}.json"
+def result_path(
+    scene: str, config: str, method: str, iteration: int, seed: int, iterations: int | None = None
+) -> Path:
+    """One run's score at one iteration. An iteration short of the run's budget is named with
+    the budget too: the schedules (densification stop, learning rates) depend on the budget, so
+    iteration 2000 of a 7000-step run is not a 2000-step run."""
+    budget = "" if iterations in (None, iteration) else f"of{iterations}"
+    return RESULTS / scene / config / method / f"it{iteration}{budget}_seed{seed}.json"
 
 
 def run_one(scene: str, config: str, method: str, seed: int, iterations: int) -> list[Path]:
@@ -165,7 +174,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
             "git": _git_rev(),
             "machine": platform.processor() or platform.machine(),
         }
-        path = result_path(scene, config, method, it, seed)
+        path = result_path(scene, config, method, it, seed, iterations)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(record, indent=1, default=_json_default) + "\n")
@@ -213,6 +222,12 @@ def _stats(records: list[dict]) -> dict[str, float]:
     return out
 
 
+def _iter_label(record: dict) -> str:
+    """ "2000" for a run's final score; "2000/7000" for iteration 2000 of a 7000-step run."""
+    it, budget = record["iteration"], record.get("iterations", record["iteration"])
+    return f"{it}" if it == budget else f"{it}/{budget}"
+
+
 def _welch_ci(a: list[float], b: list[float]) -> tuple[float, float]:
     from sharpsplat.experiments.seed_stats import welch
 
@@ -224,13 +239,15 @@ def report(scene: str | None) -> str:
     recs = load_results(scene)
     groups: dict[tuple, list[dict]] = {}
     for r in recs:
-        groups.setdefault((r["scene"], r["config"], r["method"], r["iteration"]), []).append(r)
+        key = (r["scene"], r["config"], r["method"], _iter_label(r))
+        groups.setdefault(key, []).append(r)
     lines = [
         "| scene | config | method | iter | seeds | test PSNR | sd | worst gap | SSIM | LPIPS "
         "| edge PSNR | Gaussians | train s (median) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for key in sorted(groups):
+    order = sorted(groups, key=lambda k: (*k[:3], [int(x) for x in k[3].split("/")]))
+    for key in order:
         s = _stats(groups[key])
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {s['n']} | {s['psnr']:.2f} | "
@@ -242,7 +259,8 @@ def report(scene: str | None) -> str:
         "| scene | iter | A − B | seeds | Δ PSNR | 95 % CI | Δ edge PSNR | 95 % CI |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for (sc, config, method, it), group in sorted(groups.items()):
+    for sc, config, method, it in order:
+        group = groups[(sc, config, method, it)]
         refs = []
         if method != "3dgs":
             refs.append((sc, config, "3dgs", it))

@@ -58,6 +58,9 @@ METHODS: dict[str, dict[str, object]] = {
     # the paper's lambda range, either side of the default
     "sharpsplat-l0.001": {"loss.lambda_edge": 0.001},
     "sharpsplat-l0.1": {"loss.lambda_edge": 0.1},
+    # edge-aware densification (beyond the paper): B = 5 doubles the statistic of a Gaussian
+    # whose footprint is ~20 % strong edge (a thin line through a small Gaussian)
+    "sharpsplat-edgedens": {"loss.edge_densify": 5.0},
 }
 
 
@@ -137,7 +140,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
     )
     cfg = with_values(cfg, METHODS[method])
     cache = edge_cache(scene, data)
-    if cfg.loss.lambda_edge > 0:
+    if cfg.loss.lambda_edge > 0 or cfg.loss.edge_densify > 0:
         cfg = with_values(cfg, {"edges": str(cache)})
     run = Path(cfg.out)
     if (run / "config.json").exists():  # an interrupted run: start it again, cleanly

@@ -187,6 +187,14 @@ class LossConfig(Validated):
         "image", "where L_edge is averaged: image (the paper) or building (the dilated mask)",
         choices=("image", "building"),
     )  # fmt: skip
+    # Edge-aware densification (beyond the paper; docs/edges.md): each step a Gaussian's
+    # densification statistic is multiplied by 1 + edge_densify * (mean E_SAM over its screen
+    # footprint), so Gaussians on roof lines and window frames reach the clone / split
+    # threshold first. 0 = off (Inria's rule); needs the edge cache, works with λ_edge = 0 too.
+    edge_densify: float = option(
+        0.0, "edge-aware densification: raise the densify statistic by 1 + B * mean E_SAM "
+        "under each Gaussian (0 = off)", metavar="B", ge=0,
+    )  # fmt: skip
 
 
 @dataclass

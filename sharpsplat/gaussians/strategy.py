@@ -4,7 +4,8 @@ The loop knows only this interface (as gsplat's ``Strategy``)::
 
     out = render(...)                                  # RenderOutput
     info = {"means2d": out.means2d, "radii": out.radii, "width": W, "height": H}
-    # (+ "absgrad": [N, 2] when densify.absgrad renders with absgrad=True)
+    # (+ "absgrad": [N, 2] when densify.absgrad renders with absgrad=True;
+    #  + "densify_weight": [N] from a loss plug-in, multiplying this step's statistic)
     strategy.step_pre_backward(model, step, info)
     loss.backward()
     model.optimizer_step()
@@ -218,7 +219,11 @@ class DefaultStrategy:
         visible = info["radii"] > 0
         g = grad[visible]
         scale = torch.tensor([info["width"] / 2.0, info["height"] / 2.0], device=g.device)
-        self.grad2d[visible] += (g * scale).norm(dim=-1)
+        norm = (g * scale).norm(dim=-1)
+        weight = info.get("densify_weight")  # [N], from a plug-in (edge-aware densification)
+        if weight is not None:
+            norm = norm * weight[visible]
+        self.grad2d[visible] += norm
         self.count[visible] += 1
         if self.track_radii:
             r = info["radii"].to(self.max_radii.dtype)

@@ -12,8 +12,10 @@ every step, after the photometric loss::
     value = term.loss(step, view_index, render, loss_mask)   # None = not this step
     loss = loss + term.weight * value                         # logged as term.name
 
-New options for the edge supervision (a building-only term, edge-aware densification) plug in
-here, not in the loop.
+The same plug-in also steers densification when ``loss.edge_densify`` > 0 (beyond the paper):
+before the strategy's post-backward step the loop asks each term for ``densify_weight(step,
+index, info)`` and hands a non-None answer to the strategy as ``info["densify_weight"]``.
+New options for the edge supervision plug in here, not in the loop.
 """
 
 from __future__ import annotations
@@ -40,6 +42,32 @@ class LossTerm(Protocol):
     def loss(
         self, step: int, index: int, render: torch.Tensor, mask: torch.Tensor | None
     ) -> torch.Tensor | None: ...
+
+
+def footprint_mean(edges: torch.Tensor, means2d: torch.Tensor, radii: torch.Tensor) -> torch.Tensor:
+    """Mean of an edge map over each Gaussian's screen footprint (its radius-r box).
+
+    Args:
+        edges: [H, W] map in [0, 1].
+        means2d: [N, 2] pixel positions (x, y; pixel centres at i + 0.5).
+        radii: [N] screen radii in pixels (0 = not visible).
+    Returns:
+        [N] float32: the box mean, clipped to the image; 0 where the box misses the image or
+        the Gaussian is not visible. One summed-area table per call: O(H W + N).
+    """
+    h, w = edges.shape
+    sat = torch.zeros(h + 1, w + 1, dtype=torch.float64, device=edges.device)
+    sat[1:, 1:] = edges.to(torch.float64).cumsum(0).cumsum(1)
+    xy = means2d.detach().to(torch.float64)
+    r = radii.to(torch.float64)
+    x0 = (xy[:, 0] - r).floor().clamp(0, w).long()
+    x1 = (xy[:, 0] + r).ceil().clamp(0, w).long()
+    y0 = (xy[:, 1] - r).floor().clamp(0, h).long()
+    y1 = (xy[:, 1] + r).ceil().clamp(0, h).long()
+    area = ((x1 - x0) * (y1 - y0)).to(torch.float64)
+    total = sat[y1, x1] - sat[y0, x1] - sat[y1, x0] + sat[y0, x0]
+    mean = torch.where((area > 0) & (radii > 0), total / area.clamp_min(1), 0.0)
+    return mean.to(torch.float32)
 
 
 def edge_loss(
@@ -92,6 +120,7 @@ class EdgeTerm:
         start_iter: the term is added from this iteration on.
         region: "image" (the paper: L_edge over every pixel) or "building" (over the building
             mask dilated as for E_SAM only; views without building then add nothing).
+        densify: edge-aware densification strength B (0 = off): :meth:`densify_weight`.
         device: where the maps are kept (as uint16, half of float32's memory).
     """
 
@@ -105,6 +134,7 @@ class EdgeTerm:
         weight: float,
         start_iter: int = 0,
         region: str = "image",
+        densify: float = 0.0,
         device: torch.device | str = "cpu",
     ) -> None:
         if region not in ("image", "building"):
@@ -112,6 +142,7 @@ class EdgeTerm:
         cache = EdgeCache.open(cache_dir)
         cache.check(list(views))  # clear error on missing images / wrong resolution
         self.weight = float(weight)
+        self.densify = float(densify)
         self.start_iter = int(start_iter)
         self.params: EdgeParams | None = cache.params
         maps, scales = [], []
@@ -140,22 +171,45 @@ class EdgeTerm:
     ) -> torch.Tensor | None:
         """L_edge of ``render`` ([1, 3, H, W]) against view ``index``'s map; None before
         ``start_iter``."""
-        if step < self.start_iter:
+        if step < self.start_iter or self.weight <= 0:
             return None
         if self.regions is not None:
             region = self.regions.get(index)
             mask = region if mask is None else region * mask
         return edge_loss(render, self.maps.get(index), self.params, mask)
 
+    def densify_weight(self, step: int, index: int, info: dict[str, Any]) -> torch.Tensor | None:
+        """[N] factor on this step's densification statistic: 1 + B * (mean E_SAM under each
+        Gaussian's footprint in view ``index``); None when edge-aware densification is off.
+
+        Why the footprint mean: the gradient rule misses edges whose photometric gradient
+        is weak at the current resolution (a pale roof line against a pale sky); E_SAM marks
+        them, and a Gaussian that covers them is the one whose split can resolve them.
+        """
+        if self.densify <= 0:
+            return None
+        edges = self.maps.get(index)[0, 0]
+        return 1.0 + self.densify * footprint_mean(edges, info["means2d"], info["radii"])
+
 
 def loss_terms(cfg: TrainConfig, views: Sequence[View], device: torch.device) -> list[Any]:
     """The terms a run adds to the photometric loss: none for plain 3DGS (λ_edge = 0)."""
-    if cfg.loss.lambda_edge <= 0:
+    if cfg.loss.lambda_edge <= 0 and cfg.loss.edge_densify <= 0:
         return []
     if not cfg.edges:
+        what = (
+            f"edge weight is {cfg.loss.lambda_edge}"
+            if cfg.loss.lambda_edge > 0
+            else f"--edge-densify is {cfg.loss.edge_densify}"
+        )
         raise ValueError(
-            f"edge weight is {cfg.loss.lambda_edge} but no edge cache was given; pass "
-            "--edges CACHE (from `sharpsplat edges`) or --lambda-edge 0 for plain 3DGS"
+            f"{what} but no edge cache was given; pass --edges CACHE (from `sharpsplat "
+            "edges`) or --lambda-edge 0 (and --edge-densify 0) for plain 3DGS"
+        )
+    if cfg.loss.edge_densify > 0 and cfg.strategy != "default":
+        raise ValueError(
+            f"--edge-densify steers the default strategy's gradient rule; --strategy "
+            f"{cfg.strategy} has none (use --strategy default or --edge-densify 0)"
         )
     term = EdgeTerm(
         cfg.edges,
@@ -163,6 +217,7 @@ def loss_terms(cfg: TrainConfig, views: Sequence[View], device: torch.device) ->
         weight=cfg.loss.lambda_edge,
         start_iter=cfg.loss.edge_start_iter,
         region=cfg.loss.edge_region,
+        densify=cfg.loss.edge_densify,
         device=device,
     )
     return [term]

@@ -40,6 +40,7 @@ from sharpsplat.gaussians.render import render_view
 from sharpsplat.gaussians.strategy import make_strategy
 from sharpsplat.render import available_backends
 from sharpsplat.scene import load_scene
+from sharpsplat.scene.georef import copy_into_run as copy_georef_into_run
 from sharpsplat.scene.io import read_mask, read_rgb_u8
 from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.appearance import make_appearance
@@ -225,6 +226,7 @@ class Trainer:
         self._stop_signal: int | None = None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         cfg.save(self.run_dir / "config.json")
+        copy_georef_into_run(getattr(scene, "root", None), self.run_dir)  # DATA/georef.json
 
     # ------------------------------------------------------------------ setup helpers
     def _restore(self, path: Path, state: dict[str, Any]) -> None:
@@ -354,6 +356,11 @@ class Trainer:
             self.appearance.optimizer_step(step, idx)
         t = mark("optimizer", t)
 
+        for term in self.terms:  # a plug-in may weight densification (--edge-densify)
+            weigh = getattr(term, "densify_weight", None)
+            weight = weigh(step, idx, info) if weigh is not None else None
+            if weight is not None:
+                info["densify_weight"] = weight
         report = self.strategy.step_post_backward(model, step, info)
         if model.num_gaussians == 0:
             raise RuntimeError(f"step {step}: densification pruned every Gaussian")

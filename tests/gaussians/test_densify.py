@@ -209,3 +209,24 @@ def test_empty_masks_are_no_ops(op):
     getattr(ops, op)(m.params, m.optimizers, mask)
     check_consistent(m)
     assert torch.equal(m.params["means"], before)
+
+
+def test_a_densify_weight_from_a_plug_in_raises_the_statistic():
+    """info["densify_weight"] (edge-aware densification) multiplies each step's norm: a
+    Gaussian below the threshold crosses it when weighted, the unweighted one does not."""
+    cfg = DensifyConfig(start_iter=0, every=1, grad_threshold=2e-4, opacity_reset_every=1000)
+
+    def refine(weight):
+        m = trained_model(2)
+        with torch.no_grad():
+            m.params["log_scales"][:] = math.log(0.001)
+            m.params["opacity_logits"][:] = 0.0
+        s = DefaultStrategy(cfg, extent=1.0, iterations=100)
+        info = fake_step(m, torch.tensor([[1.5e-6, 0.0], [1.5e-6, 0.0]]))  # NDC 1.5e-4 each
+        if weight is not None:
+            info["densify_weight"] = weight
+        return s.step_post_backward(m, 1, info)
+
+    assert refine(None)["cloned"] == 0
+    assert refine(torch.tensor([1.0, 1.0]))["cloned"] == 0  # weight 1 = Inria's rule
+    assert refine(torch.tensor([1.5, 1.0]))["cloned"] == 1

@@ -99,3 +99,54 @@ def test_a_view_without_building_adds_nothing_in_building_mode(tmp_path):
     assert render.grad.abs().max() == 0
     with pytest.raises(ValueError, match="edge region"):
         EdgeTerm(str(cache_dir), views, weight=0.1, region="roads")
+
+
+# --- edge-aware densification (loss.edge_densify) ---
+
+
+def test_footprint_mean_matches_a_brute_force_box_mean():
+    from sharpsplat.train.edge_term import footprint_mean
+
+    g = torch.Generator().manual_seed(3)
+    edges = torch.rand(H, W, generator=g)
+    means2d = torch.tensor([[5.5, 4.5], [39.0, 29.0], [-30.0, 5.0], [20.2, 15.7], [10.0, 10.0]])
+    radii = torch.tensor([2, 3, 4, 100, 0], dtype=torch.int32)
+    got = footprint_mean(edges, means2d, radii)
+    for i, ((x, y), r) in enumerate(zip(means2d.tolist(), radii.tolist(), strict=True)):
+        x0, x1 = (min(W, max(0, int(v))) for v in (np.floor(x - r), np.ceil(x + r)))
+        y0, y1 = (min(H, max(0, int(v))) for v in (np.floor(y - r), np.ceil(y + r)))
+        box = edges[y0:y1, x0:x1]
+        want = float(box.mean()) if r > 0 and x1 > x0 and y1 > y0 else 0.0
+        assert got[i].item() == pytest.approx(want, abs=1e-6), i
+    assert got[2].item() == 0.0 and got[4].item() == 0.0  # off-image, not visible
+
+
+def test_densify_weight_is_one_off_edges_and_raised_on_them(tmp_path):
+    views, cache_dir = _cache(tmp_path)
+    off = EdgeTerm(str(cache_dir), views, weight=0.1)
+    on = EdgeTerm(str(cache_dir), views, weight=0.0, densify=4.0)
+    edges = EdgeCache.open(cache_dir).load(views[0].name)
+    ys, xs = np.nonzero(edges.numpy() > 0.5)
+    assert len(xs), "the fixture's block must have strong edges"
+    # one Gaussian on a strong edge pixel, one in a corner without edges (the mask is 0 there)
+    means2d = torch.tensor([[xs[0] + 0.5, ys[0] + 0.5], [1.5, 1.5]], dtype=torch.float32)
+    info = {"means2d": means2d, "radii": torch.tensor([1, 1], dtype=torch.int32)}
+    assert off.densify_weight(1, 0, info) is None
+    w = on.densify_weight(1, 0, info)
+    assert w[0].item() > 1.5 and w[1].item() == pytest.approx(1.0)
+    assert on.loss(1, 0, torch.rand(1, 3, H, W), None) is None  # λ_edge 0: no loss term
+
+
+def test_edge_densify_needs_a_cache_and_the_default_strategy(tmp_path):
+    views, cache_dir = _cache(tmp_path)
+    cfg = TrainConfig()
+    cfg.loss.lambda_edge = 0.0
+    cfg.loss.edge_densify = 2.0
+    with pytest.raises(ValueError, match="--edge-densify is 2.0 but no edge cache"):
+        loss_terms(cfg, views, torch.device("cpu"))
+    cfg.edges = str(cache_dir)
+    (term,) = loss_terms(cfg, views, torch.device("cpu"))
+    assert term.weight == 0.0 and term.densify == 2.0
+    cfg.strategy = "mcmc"
+    with pytest.raises(ValueError, match="--strategy mcmc has none"):
+        loss_terms(cfg, views, torch.device("cpu"))

@@ -156,6 +156,23 @@ def test_edge_loss_is_used_from_its_start_iteration(tiny_scene, tmp_path):
     assert a.shape == b.shape and not torch.allclose(a, b)
 
 
+def test_edge_aware_densification_grows_more_gaussians_without_an_edge_loss(tiny_scene, tmp_path):
+    cache = build_edge_cache(tiny_scene, tmp_path / "edges")
+    cfg = small_config(tmp_path / "dens", iterations=30, edges=str(cache))
+    cfg.loss.edge_densify = 50.0  # strong, so the tiny scene's counts must differ
+    # above every unweighted statistic of this scene (max ~0.009), below the weighted (~0.1)
+    cfg.densify.grad_threshold = 0.02
+    cfg.log_every = 1
+    train(cfg, tiny_scene)
+    assert all(m.get("edge") is None for m in read_jsonl(tmp_path / "dens" / "metrics.jsonl"))
+    base = small_config(tmp_path / "base", iterations=30)
+    base.densify.grad_threshold = 0.02
+    train(base, tiny_scene)
+    n = final_params(tmp_path / "dens")["means"].shape[0]
+    n_base = final_params(tmp_path / "base")["means"].shape[0]
+    assert n > n_base
+
+
 def test_edge_cache_problems_are_clear_errors(tiny_scene, tmp_path):
     cfg = small_config(tmp_path / "r1", iterations=2)
     cfg.loss.lambda_edge = 0.01

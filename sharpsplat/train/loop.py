@@ -40,7 +40,6 @@ from sharpsplat.gaussians.render import render_view
 from sharpsplat.gaussians.strategy import make_strategy
 from sharpsplat.render import available_backends
 from sharpsplat.scene import load_scene
-from sharpsplat.scene.georef import copy_into_run as copy_georef_into_run
 from sharpsplat.scene.io import read_mask, read_rgb_u8
 from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.appearance import make_appearance
@@ -226,7 +225,6 @@ class Trainer:
         self._stop_signal: int | None = None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         cfg.save(self.run_dir / "config.json")
-        copy_georef_into_run(getattr(scene, "root", None), self.run_dir)  # DATA/georef.json
 
     # ------------------------------------------------------------------ setup helpers
     def _restore(self, path: Path, state: dict[str, Any]) -> None:

@@ -10,8 +10,9 @@ own: "peak RSS" is the process's resident-set high-water mark (getrusage ru_maxr
 "+RSS" the part above the RSS just before the first render (scene tensors, torch, the
 extension already loaded), i.e. what rendering itself needed at its worst.
 
-    .venv/bin/python benchmarks/bench_rasterizer.py            # all three configurations
+    .venv/bin/python benchmarks/bench_rasterizer.py            # all four configurations
     .venv/bin/python benchmarks/bench_rasterizer.py --quick    # 10k only, few reps
+    .venv/bin/python benchmarks/bench_rasterizer.py --no-large # without 1M@1280x960
 
 The reference is slow; it runs fewer repetitions (--ref-reps) and, by default, not at all for
 configurations above --ref-max-n Gaussians (the output says so).
@@ -29,7 +30,9 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIGS = [(10_000, 256, 192), (100_000, 320, 240), (300_000, 640, 480)]
+# The last one is a real photo resolution (1280x960, 1M Gaussians; ~10 s per fwd+bwd at
+# 2 threads); --no-large leaves it out.
+CONFIGS = [(10_000, 256, 192), (100_000, 320, 240), (300_000, 640, 480), (1_000_000, 1280, 960)]
 
 
 def _rss_mb() -> float:
@@ -105,6 +108,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=0, help="OMP_NUM_THREADS for the workers")
     ap.add_argument("--cpu-only", action="store_true", help="skip the reference")
     ap.add_argument("--quick", action="store_true", help="10k configuration only, 3 reps")
+    ap.add_argument("--no-large", action="store_true", help="skip the 1M@1280x960 configuration")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -112,7 +116,7 @@ def main() -> int:
         print(json.dumps(worker(int(n), int(w), int(h), backend, int(reps), int(warmup))))
         return 0
 
-    configs = CONFIGS[:1] if args.quick else CONFIGS
+    configs = CONFIGS[:1] if args.quick else CONFIGS[:-1] if args.no_large else CONFIGS
     reps = 3 if args.quick else args.reps
     import torch
 

@@ -11,6 +11,7 @@ densification expects; with ``absgrad`` the rasterizer's backward also sets
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 from types import ModuleType
 
@@ -20,15 +21,41 @@ from sharpsplat import extensions
 from sharpsplat.render.types import RenderOutput
 
 CSRC = Path(__file__).resolve().parent / "csrc"
-SOURCES = ("rasterizer.cpp",)
+SOURCES = ("rasterizer.cpp",)  # the SIMD build; both include csrc/rasterizer_impl.h
+SCALAR_SOURCES = ("rasterizer_scalar.cpp",)  # the same code with portable scalar pixel loops
+
+
+def simd_enabled() -> bool:
+    """False when ``SHARPSPLAT_SIMD=0``: `load_extension` then builds the scalar variant."""
+    return os.environ.get("SHARPSPLAT_SIMD", "1") != "0"
+
+
+def _build(simd: bool) -> ModuleType:
+    if simd:
+        return extensions.build_extension(
+            "sharpsplat_rasterizer", CSRC, SOURCES, "the 'cpu' rasterizer"
+        )
+    return extensions.build_extension(
+        "sharpsplat_rasterizer_scalar", CSRC, SCALAR_SOURCES, "the 'cpu' rasterizer (scalar)"
+    )
+
+
+@functools.cache
+def load_extension_variant(simd: bool = True) -> ModuleType:
+    """The SIMD (native vector pixel loops) or the portable scalar build of the rasterizer.
+
+    Each is its own extension (``sharpsplat_rasterizer_<hash>`` and
+    ``sharpsplat_rasterizer_scalar_<hash>``), so both can be loaded side by side; they give the
+    same images bit for bit (and the same gradients to float rounding, see docs/rendering.md).
+    """
+    return _build(simd)
 
 
 @functools.cache
 def load_extension() -> ModuleType:
-    """Compile (first time or after a source change) and import the rasterizer extension."""
-    return extensions.build_extension(
-        "sharpsplat_rasterizer", CSRC, SOURCES, "the 'cpu' rasterizer"
-    )
+    """Compile (first time or after a source change) and import the rasterizer extension:
+    the SIMD build, or the scalar one when ``SHARPSPLAT_SIMD=0`` is set."""
+    return _build(simd_enabled())
 
 
 class _Project(torch.autograd.Function):

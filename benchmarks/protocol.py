@@ -42,6 +42,8 @@ SCENES = {
     "town96": {"kind": "town", "views": 96, "width": 320, "height": 240, "downscale": 1},
     "entry-P10": {"kind": "strecha", "name": "entry-P10", "downscale": 2},
     "fountain-P11": {"kind": "strecha", "name": "fountain-P11", "downscale": 2},
+    # the real drone flight: SfM on the photos (~22 min here), georeferenced from its GCPs
+    "sheffield": {"kind": "flight", "name": "sheffield-cross", "downscale": 2},
 }
 # Engine configurations: dotted TrainConfig overrides on top of the defaults.
 CONFIGS: dict[str, dict[str, object]] = {
@@ -85,6 +87,11 @@ def scene_dir(name: str) -> Path:
             height=spec["height"],
             overwrite=True,
         )
+    elif spec["kind"] == "flight":
+        src = SHARED / spec["name"]
+        cmd = [sys.executable, "-m", "sharpsplat.cli", "prepare", str(src / "images"), str(out)]
+        gcp = ["--gcp", str(src / "gcp_list_4000x3000.txt"), "--gcp-pixel-scale", "0.2"]
+        subprocess.run([*cmd, *gcp], check=True)
     else:
         src = SHARED / "strecha" / spec["name"]
         cmd = [sys.executable, "-m", "sharpsplat.cli", "prepare", str(src / "images"), str(out)]

@@ -7,14 +7,14 @@ later session -- on any machine -- adds seeds or configurations and re-aggregate
 retraining. Runs that already have a result are skipped; the run folders themselves live under
 ``build/protocol/`` (not committed).
 
-    python benchmarks/protocol.py run --scene town96 --config default --method 3dgs \\
+    python benchmarks/protocol.py run --scene town96 --config nearcam --method 3dgs \\
         --seeds 1,2,3,4,5 --iterations 2000
     python benchmarks/protocol.py report [--scene town96]
 
 ``report`` prints, per scene / configuration / method / iteration: seeds, mean test PSNR ± its
 standard deviation over seeds, the worst run's gap between its mean and its worst test view
 (a veil shows as a gap of many dB), SSIM and LPIPS; then every method and configuration against
-its reference (3DGS of the same configuration; the `default` configuration) with the 95 %
+its reference (3DGS of the same configuration; the `inria` configuration) with the 95 %
 confidence interval of the difference of means (Welch).
 """
 
@@ -47,11 +47,15 @@ SCENES = {
 }
 # Engine configurations: dotted TrainConfig overrides on top of the defaults.
 CONFIGS: dict[str, dict[str, object]] = {
-    "default": {},
+    # Inria's adaptive density control alone: the trainer's defaults until 2026-12-15 (the
+    # results stored under "inria" were run as "default" then, with no overrides)
+    "inria": {"densify.prune_near_camera": 0.0},
     "mcmc": {"strategy": "mcmc"},
-    # the veil's cure (docs/evaluation.md): prune Gaussians a training camera sits inside
+    # the veil's cure (docs/evaluation.md): prune Gaussians a training camera sits inside;
+    # the trainer's default since 2026-12-15, pinned here so the name keeps its meaning
     "nearcam": {"densify.prune_near_camera": 5.0},
 }
+REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
 # Methods: overrides of the paper's layer on top of a configuration (3DGS: no edge term).
 METHODS: dict[str, dict[str, object]] = {
     "3dgs": {"loss.lambda_edge": 0.0},
@@ -274,8 +278,8 @@ def report(scene: str | None) -> str:
         refs = []
         if method != "3dgs":
             refs.append((sc, config, "3dgs", it))
-        if config != "default":
-            refs.append((sc, "default", method, it))
+        if config != REFERENCE_CONFIG:
+            refs.append((sc, REFERENCE_CONFIG, method, it))
         for ref in refs:
             if ref not in groups:
                 continue
@@ -298,7 +302,7 @@ def main() -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="train and score runs that have no result yet")
     r.add_argument("--scene", choices=sorted(SCENES), required=True)
-    r.add_argument("--config", choices=sorted(CONFIGS), default="default")
+    r.add_argument("--config", choices=sorted(CONFIGS), default="nearcam")
     r.add_argument("--method", choices=sorted(METHODS), default="3dgs")
     r.add_argument("--seeds", default="1,2,3,4,5")
     r.add_argument("--iterations", type=int, default=2000)

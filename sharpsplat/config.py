@@ -115,9 +115,12 @@ class DensifyConfig(Validated):
     # camera sits inside; their splat there is off-screen or culled, so no loss sees them, and
     # a held-out camera between the training ones lands in them. Prune those holding a training
     # camera centre within this many standard deviations, at each refinement and every
-    # `every` steps after the window. 0 = off.
+    # `every` steps after the window. 0 = off. 5 by default since it removed every veil on the
+    # town (worst test view 17.4 -> 3.9 dB below the mean, seed sd 0.59 -> 0.19 dB over 5
+    # seeds) and cost nothing distinguishable on the Strecha facades (-0.14 [-0.48, +0.19] and
+    # -0.07 [-0.80, +0.65] dB, 5 and 4 seeds): docs/evaluation.md, the protocol.
     prune_near_camera: float = option(
-        0.0, "prune Gaussians with a training camera within N sigma (0 = off)", ge=0
+        5.0, "prune Gaussians with a training camera within N sigma (0 = off)", ge=0
     )
     max_gaussians: int | None = option(
         None, "cap: no growth beyond this count", parse=_positive_int, ge=1

@@ -115,7 +115,9 @@ def fake_step(m: GaussianModel, grad_px: torch.Tensor, width=200, height=100, ra
 
 
 def test_strategy_clones_small_splits_large_in_ndc_units():
-    cfg = DensifyConfig(start_iter=0, every=10, grad_threshold=2e-4, opacity_reset_every=1000)
+    cfg = DensifyConfig(
+        prune_near_camera=0.0, start_iter=0, every=10, grad_threshold=2e-4, opacity_reset_every=1000
+    )
     m = trained_model(4)
     with torch.no_grad():
         m.params["log_scales"][:] = math.log(0.001)  # small: <= 0.01 * extent
@@ -134,7 +136,9 @@ def test_strategy_clones_small_splits_large_in_ndc_units():
 
 
 def test_strategy_ignores_invisible_and_counts_visible_steps():
-    cfg = DensifyConfig(start_iter=0, every=4, grad_threshold=2e-4, opacity_reset_every=1000)
+    cfg = DensifyConfig(
+        prune_near_camera=0.0, start_iter=0, every=4, grad_threshold=2e-4, opacity_reset_every=1000
+    )
     m = trained_model(2)
     with torch.no_grad():
         m.params["log_scales"][:] = math.log(0.001)
@@ -154,7 +158,12 @@ def test_strategy_ignores_invisible_and_counts_visible_steps():
 
 def test_strategy_prunes_and_resets_on_schedule():
     cfg = DensifyConfig(
-        start_iter=0, every=10, opacity_reset_every=20, prune_opacity=0.005, stop_iter=100
+        prune_near_camera=0.0,
+        start_iter=0,
+        every=10,
+        opacity_reset_every=20,
+        prune_opacity=0.005,
+        stop_iter=100,
     )
     m = trained_model(6)
     with torch.no_grad():
@@ -183,10 +192,10 @@ def test_strategy_prunes_and_resets_on_schedule():
 
 
 def test_strategy_stops_at_half_the_run_and_respects_the_cap():
-    cfg = DensifyConfig(start_iter=0, every=2, max_gaussians=5)
+    cfg = DensifyConfig(prune_near_camera=0.0, start_iter=0, every=2, max_gaussians=5)
     s = DefaultStrategy(cfg, extent=1.0, iterations=40)
     assert s.stop_iter == 20
-    assert DefaultStrategy(DensifyConfig(), 1.0, 30000).stop_iter == 15000
+    assert DefaultStrategy(DensifyConfig(prune_near_camera=0.0), 1.0, 30000).stop_iter == 15000
     m = trained_model(4)
     with torch.no_grad():
         m.params["log_scales"][:] = math.log(0.001)
@@ -214,7 +223,9 @@ def test_empty_masks_are_no_ops(op):
 def test_a_densify_weight_from_a_plug_in_raises_the_statistic():
     """info["densify_weight"] (edge-aware densification) multiplies each step's norm: a
     Gaussian below the threshold crosses it when weighted, the unweighted one does not."""
-    cfg = DensifyConfig(start_iter=0, every=1, grad_threshold=2e-4, opacity_reset_every=1000)
+    cfg = DensifyConfig(
+        prune_near_camera=0.0, start_iter=0, every=1, grad_threshold=2e-4, opacity_reset_every=1000
+    )
 
     def refine(weight):
         m = trained_model(2)

@@ -63,7 +63,9 @@ def legacy_refine(cfg, m, avg, step, extent, generator):
 
 @pytest.mark.parametrize("step", [10, 40])  # before / after the first reset (at 20)
 def test_default_options_refine_bitwise_as_before(step):
-    cfg = DensifyConfig(start_iter=0, every=step, opacity_reset_every=20, stop_iter=100)
+    cfg = DensifyConfig(
+        prune_near_camera=0.0, start_iter=0, every=step, opacity_reset_every=20, stop_iter=100
+    )
     torch.manual_seed(0)  # trained_model draws its loss weights from the global generator
     a = trained_model(40, seed=1)
     torch.manual_seed(0)
@@ -97,7 +99,8 @@ def test_new_keys_default_to_off():
     assert cfg.prune_screen_size == 0 and cfg.prune_large_after is None
     assert cfg.split_screen_stop_iter == 0 and cfg.split_screen_size == 0.05
     assert not cfg.absgrad and cfg.absgrad_threshold == 8e-4
-    assert not cfg.opacity_correction and cfg.prune_near_camera == 0
+    assert not cfg.opacity_correction
+    assert cfg.prune_near_camera == 5.0  # the one rule on by default (docs/evaluation.md)
     with pytest.raises(ValueError, match="prune_screen_size"):
         DensifyConfig(prune_screen_size=-1.0)
 
@@ -105,7 +108,12 @@ def test_new_keys_default_to_off():
 # --------------------------------------------------------------------- screen-size prune
 def test_screen_size_prune_uses_the_largest_radius_of_the_window():
     cfg = DensifyConfig(
-        start_iter=0, every=4, prune_screen_size=20.0, prune_large_after=0, stop_iter=100
+        prune_near_camera=0.0,
+        start_iter=0,
+        every=4,
+        prune_screen_size=20.0,
+        prune_large_after=0,
+        stop_iter=100,
     )
     m = small_model(4)
     m_id = m.params["means"].detach().clone()
@@ -124,7 +132,7 @@ def test_screen_size_prune_uses_the_largest_radius_of_the_window():
 
 def test_large_prunes_wait_for_the_first_reset_unless_told():
     def run(after):
-        cfg = DensifyConfig(
+        cfg = DensifyConfig(prune_near_camera=0.0,
             start_iter=0, every=5, prune_screen_size=20.0, prune_large_after=after,
             opacity_reset_every=3000, stop_iter=100,
         )  # fmt: skip
@@ -144,7 +152,12 @@ def test_large_prunes_wait_for_the_first_reset_unless_told():
 @pytest.mark.parametrize(("stop", "split"), [(0, False), (10, True), (5, False)])
 def test_split_by_screen_size_until_its_stop_iteration(stop, split):
     cfg = DensifyConfig(
-        start_iter=0, every=5, split_screen_size=0.05, split_screen_stop_iter=stop, stop_iter=100
+        prune_near_camera=0.0,
+        start_iter=0,
+        every=5,
+        split_screen_size=0.05,
+        split_screen_stop_iter=stop,
+        stop_iter=100,
     )
     m = small_model(2)
     s = DefaultStrategy(cfg, 1.0, 200)
@@ -165,7 +178,7 @@ def test_split_by_screen_size_until_its_stop_iteration(stop, split):
 
 # --------------------------------------------------------------------- absgrad
 def test_absgrad_thresholds_the_absolute_gradient_from_info():
-    cfg = DensifyConfig(start_iter=0, every=3, absgrad=True, stop_iter=100)
+    cfg = DensifyConfig(prune_near_camera=0.0, start_iter=0, every=3, absgrad=True, stop_iter=100)
     m = small_model(3)
     s = DefaultStrategy(cfg, 1.0, 200)
     assert s.threshold == 8e-4
@@ -179,7 +192,7 @@ def test_absgrad_thresholds_the_absolute_gradient_from_info():
 
 
 def test_absgrad_is_read_from_the_renderers_attribute_and_required():
-    cfg = DensifyConfig(start_iter=0, every=2, absgrad=True, stop_iter=100)
+    cfg = DensifyConfig(prune_near_camera=0.0, start_iter=0, every=2, absgrad=True, stop_iter=100)
     m = small_model(2)
     s = DefaultStrategy(cfg, 1.0, 200)
     for step in (1, 2):
@@ -206,7 +219,12 @@ def test_split_opacity_logits_keeps_the_composite():
 @pytest.mark.parametrize("samples", [2, 3])
 def test_opacity_correction_on_clone_and_split(samples):
     cfg = DensifyConfig(
-        start_iter=0, every=2, opacity_correction=True, split_samples=samples, stop_iter=100
+        prune_near_camera=0.0,
+        start_iter=0,
+        every=2,
+        opacity_correction=True,
+        split_samples=samples,
+        stop_iter=100,
     )
     m = small_model(3)
     with torch.no_grad():
@@ -293,7 +311,9 @@ def test_near_camera_prune_needs_the_cameras():
 
 # --------------------------------------------------------------------- checkpoints
 def test_state_dict_round_trip_with_radii():
-    cfg = DensifyConfig(start_iter=0, every=50, prune_screen_size=20.0, stop_iter=100)
+    cfg = DensifyConfig(
+        prune_near_camera=0.0, start_iter=0, every=50, prune_screen_size=20.0, stop_iter=100
+    )
     m = small_model(3)
     s = DefaultStrategy(cfg, 1.0, 200)
     radii = torch.tensor([3, 7, 5], dtype=torch.int32)
@@ -312,7 +332,7 @@ def test_state_dict_round_trip_with_radii():
 def test_every_option_on_keeps_rows_and_adam_state_aligned():
     cams = torch.tensor([[0.0, 0.0, 0.0]])
     cfg = dataclasses.replace(
-        DensifyConfig(start_iter=0, every=5, stop_iter=100, max_gaussians=60),
+        DensifyConfig(prune_near_camera=0.0, start_iter=0, every=5, stop_iter=100, max_gaussians=60),
         prune_screen_size=20.0, prune_large_after=0, split_screen_stop_iter=50,
         opacity_correction=True, prune_near_camera=5.0,
     )  # fmt: skip

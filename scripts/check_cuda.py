@@ -23,19 +23,30 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def main() -> int:
     import torch
 
-    from sharpsplat.render import available_backends, rasterize
+    try:  # the scene loader reads COLMAP models through pycolmap: a GPU run needs it too
+        import pycolmap
+    except ImportError as exc:
+        print(f"pycolmap does not import ({exc}): install it (scripts/device/fetch_wheels.sh)")
+        return 2
+
+    from sharpsplat.render import rasterize
+    from sharpsplat.render.api import cuda_status
     from sharpsplat.render.parity import measure
     from sharpsplat.render.synthetic import random_scene
 
     if not torch.cuda.is_available():
         print("no CUDA GPU visible: nothing to check")
         return 2
-    if "cuda" not in available_backends():
-        print("gsplat does not import: pip install .[cuda]")
+    ok, why = cuda_status()  # gsplat imports and a tiny render through it runs (compiles it)
+    if not ok:
+        print(f"the cuda backend cannot be used: {why}")
         return 2
     import gsplat
 
-    print(f"torch {torch.__version__}, gsplat {gsplat.__version__}, {torch.cuda.get_device_name()}")
+    print(
+        f"torch {torch.__version__}, gsplat {gsplat.__version__}, pycolmap {pycolmap.__version__}, "
+        f"{torch.cuda.get_device_name()}"
+    )
     img_tol, grad_tol = 1e-5, 1e-4
     ok = True
     cases = [

@@ -24,6 +24,10 @@ VERBS: dict[str, tuple[str, str]] = {
         "sharpsplat.scene.cli_prepare",
         "photos -> COLMAP dataset: SfM, or triangulation from known poses",
     ),
+    "georef": (
+        "sharpsplat.scene.cli_georef",
+        "tie a dataset to a metric CRS (UTM) from the photos' GPS and/or GCPs",
+    ),
     "edges": (
         "sharpsplat.edges.cli_edges",
         "building masks (SAM 3, folder, scene, none) + edge maps, cached for training",
@@ -34,15 +38,35 @@ VERBS: dict[str, tuple[str, str]] = {
         "sharpsplat.experiments.cli_compare",
         "train 3DGS and SharpSplat alike, evaluate both, write a report",
     ),
+    "view": (
+        "sharpsplat.viewer.cli_view",
+        "runs in a web viewer on localhost: cameras, held-out views, switch between runs",
+    ),
     "export": (
         "sharpsplat.export.cli_export",
         "a trained model as .ply, .splat (web viewers), .spz (compressed) or .las (GIS)",
     ),
+    "ortho": (
+        "sharpsplat.export.cli_ortho",
+        "orthophoto and DSM GeoTIFFs of a georeferenced run (top-down orthographic render)",
+    ),
+    "mesh": (
+        "sharpsplat.mesh.cli_mesh",
+        "a coloured triangle mesh of a run (TSDF fusion of depth)",
+    ),
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a usage error on one line (its usage block is in --help): a bad flag is
+    reported as every other bad input is, `sharpsplat VERB: error: ...`, exit code 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="sharpsplat",
         description="3D Gaussian Splatting of buildings from UAV photos, with crisp edges.",
     )

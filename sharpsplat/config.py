@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import sys
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
@@ -24,6 +25,18 @@ BACKENDS = ("auto", "cpu", "cuda", "reference")
 STRATEGIES = ("default", "mcmc")
 ANTIALIAS = ("none", "mip")  # Mip-Splatting's filters (gaussians/filter3d.py)
 APPEARANCES = ("none", "affine")  # per-image colour compensation (train/appearance.py)
+
+
+# Training stops as diverged when the Gaussians have "left the scene": the median distance of
+# their centres from the training cameras' centroid exceeds this many times the scene's radius
+# (the cameras' extent, or the starting model's median distance when that is larger). No real
+# scene is 1000x wider than the space its cameras span; a model gets there only when its
+# positions run away (a position learning rate of 1e30 put coordinates of 1e30 in the PLY).
+LEFT_SCENE_FACTOR = 1000.0
+
+# The cap on each Gaussian's alpha, Inria's 0.99 (sharpsplat/render/api.py ALPHA_MAX: the
+# same number, kept here without importing torch).
+ALPHA_MAX = 0.99
 
 
 def _positive_int(text: str) -> int:
@@ -358,9 +371,14 @@ class TrainConfig(Validated):
     edges: str | None = option(None, "edge cache from `sharpsplat edges`", metavar="CACHE")
     out: str = option("runs/run", "run folder", cli=False)
     downscale: int = option(1, "image downscale factor", metavar="D", ge=1)
-    test_every: int = option(8, "hold out every K-th view (0 = none)", metavar="K", ge=0)
+    # views sorted by name; view i is held out when i % K == 0 (Inria's llffhold). 0 holds none
+    # out (every view trains; nothing to score); negative values are refused.
+    test_every: int = option(
+        8, "hold out every K-th view (0 = none: train on all, no test PSNR)", metavar="K", ge=0
+    )
     iterations: int = option(15000, "training steps", metavar="N", ge=1)
-    # save PLY + checkpoint + test PSNR; the final iteration is always saved too
+    # save PLY + checkpoint + test PSNR; the final iteration is always saved too. Values beyond
+    # --iterations are not reached: said in one line when the run starts (unreached_eval_at)
     eval_at: tuple[int, ...] = option(
         (7000, 15000), "save + test PSNR at these iterations", metavar="N,M",
         parse=parse_list(_positive_int, "positive iterations"), ge=1,
@@ -375,6 +393,11 @@ class TrainConfig(Validated):
     # a fresh random colour each step (Inria --random_background)
     random_background: bool = option(False, "a random background colour each step")
     seed: int = option(0, "random seed", ge=0)
+    # Inria's 0.99; the cuda backend's gsplat kernels clamp at 0.999 whatever it says (and warn),
+    # so --alpha-max 0.999 trains every backend alike
+    alpha_max: float = option(
+        ALPHA_MAX, "cap on a Gaussian's alpha (the cuda backend can only do 0.999)", gt=0, le=0.9999
+    )
     backend: str = option("auto", "rasterizer backend", choices=BACKENDS)
     # auto = cuda when the backend is cuda/auto and a GPU exists
     device: str = option("auto", "training device: auto, cpu, cuda, cuda:N")
@@ -470,7 +493,37 @@ class CompareConfig(Validated):
     progress: bool = option(True, "progress bars", cli=False)
 
     def eval_steps(self) -> list[int]:
+        """The iterations evaluated: ``eval_at`` up to ``iterations``, and the last one. Values
+        beyond ``iterations`` are dropped, with one line on stderr (once per setting)."""
+        warn_unreached_eval_at(self.eval_at, self.iterations)
         return sorted({s for s in self.eval_at if 0 < s <= self.iterations} | {self.iterations})
+
+
+def unreached_eval_at(eval_at: tuple[int, ...], iterations: int) -> tuple[int, ...]:
+    """The ``eval_at`` values a run of ``iterations`` steps never reaches. The default
+    (7000, 15000) counts as none: it is meant for the default budget, and a shorter run
+    evaluates its last step anyway."""
+    if tuple(eval_at) == TrainConfig.eval_at:
+        return ()
+    return tuple(s for s in eval_at if s > iterations)
+
+
+_warned_eval_at: set[tuple[tuple[int, ...], int]] = set()
+
+
+def warn_unreached_eval_at(eval_at: tuple[int, ...], iterations: int) -> None:
+    """One line on stderr when some ``eval_at`` values lie beyond ``iterations`` (they were
+    dropped silently before); once per process and setting."""
+    late = unreached_eval_at(eval_at, iterations)
+    if not late or (tuple(eval_at), iterations) in _warned_eval_at:
+        return
+    _warned_eval_at.add((tuple(eval_at), iterations))
+    shown = ",".join(map(str, late))
+    print(
+        f"sharpsplat: warning: --eval-at {shown} lies beyond --iterations {iterations}: "
+        f"not evaluated (the last iteration, {iterations}, always is)",
+        file=sys.stderr,
+    )
 
 
 def load_config(path: str | os.PathLike) -> TrainConfig:

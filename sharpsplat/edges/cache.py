@@ -186,7 +186,7 @@ def build_cache(
             and (not previews or paths["preview"].is_file())
         ):
             todo = "skip"
-            index[view.name] = _index_row(old)
+            index[view.name] = {**_index_row(old), **_image_identity(view, image_sha)}
             report.up_to_date.append(view.name)
             if old.get("empty"):
                 report.empty.append(view.name)
@@ -321,9 +321,40 @@ def _read_mask(path: Path) -> np.ndarray:
 
 
 def _index_row(manifest: dict[str, Any]) -> dict[str, Any]:
-    return {
-        k: manifest[k] for k in ("edge_key", "width", "height", "empty", "mask_fraction", "files")
-    }
+    keys = ("edge_key", "width", "height", "empty", "mask_fraction", "files")
+    row = {k: manifest[k] for k in keys}
+    row.update({k: manifest[k] for k in IDENTITY_KEYS if k in manifest})
+    return row
+
+
+# What training checks against the photo it loads (EdgeCache.check): its bytes' hash, and
+# size + mtime to skip re-hashing an untouched file.
+IDENTITY_KEYS = ("image_sha256", "image_bytes", "image_mtime_ns")
+
+
+def _image_identity(view: View, image_sha: str) -> dict[str, Any]:
+    st = os.stat(view.image_path)
+    return {"image_sha256": image_sha, "image_bytes": st.st_size, "image_mtime_ns": st.st_mtime_ns}
+
+
+def _changed_images(entries: dict[str, Any], views: Sequence[View]) -> list[str]:
+    """Views whose photo is not the one the cache was made from (another dataset with the same
+    names and sizes, or photos edited since). Hashes only files whose size or mtime moved;
+    entries from caches older than these keys are not checked."""
+    changed = []
+    for v in views:
+        e = entries.get(v.name)
+        if e is None or "image_sha256" not in e:
+            continue
+        try:
+            st = os.stat(v.image_path)
+        except OSError:
+            continue  # a missing photo is reported by whoever reads it
+        if (st.st_size, st.st_mtime_ns) == (e["image_bytes"], e["image_mtime_ns"]):
+            continue
+        if sha256_bytes(read_bytes(v.image_path, "image")) != e["image_sha256"]:
+            changed.append(v.name)
+    return changed
 
 
 @dataclass
@@ -403,6 +434,7 @@ def _process(
         "edge_mean": float(edges.mean()),
         "source_info": info,
         "files": {k: paths[k].name for k in ("edges", "mask")},
+        **_image_identity(view, image_sha),
     }
     # Written last: its presence means the files above are complete.
     atomic_write_text(paths["manifest"], json.dumps(manifest, indent=1, sort_keys=True))
@@ -523,6 +555,12 @@ class EdgeCache:
         problems = []
         if missing:
             problems.append(f"{len(missing)} image(s) missing: {list_names(missing)}")
+        changed = _changed_images(self._entries, views)
+        if changed:
+            problems.append(
+                f"{len(changed)} photo(s) differ from the ones the cache was made from "
+                f"(another dataset, or edited since): {list_names(changed)}"
+            )
         if wrong:
             problems.append(
                 f"{len(wrong)} at another resolution: {list_names(wrong, 5)} "

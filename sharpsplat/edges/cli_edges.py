@@ -65,13 +65,19 @@ def default_out(data: Path) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The options first (a bad one is refused before torch loads), then the heavy imports
+    if args.test_every < 0:  # split_views would hold none out, as 0 does: say it instead
+        raise ValueError(f"--test-every must be >= 0 (0 holds no view out), got {args.test_every}")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    params = apply_options(EdgeParams(), args)
+    masks = apply_options(MaskConfig(), args)
+
     # torch, kornia and the cache load only when the verb runs (--help stays fast)
     from sharpsplat.edges.cache import NoBuildingWarning, build_cache
     from sharpsplat.edges.sources import make_mask_source
     from sharpsplat.scene import load_scene
 
-    params = apply_options(EdgeParams(), args)
-    masks = apply_options(MaskConfig(), args)
     if args.prompts:
         masks = dataclasses.replace(masks, prompts=tuple(args.prompts))
     if args.sam3_model is None and os.environ.get("SHARPSPLAT_SAM3_MODEL"):

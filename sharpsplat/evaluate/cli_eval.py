@@ -37,6 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="CACHE",
         help="edge cache holding the test views, for L_edge (default: the run's --edges)",
     )
+    parser.add_argument(
+        "--mesh",
+        help="score this mesh against the dataset's ground-truth surface instead (town: "
+        "accuracy, completeness, Chamfer, F-score; docs/mesh.md)",
+    )
 
 
 def _background(text: str | None) -> tuple[float, float, float] | None:
@@ -74,12 +79,24 @@ def format_extras(mean: dict[str, float]) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "mesh", None):  # the mesh report (sharpsplat/mesh/), not the views
+        from sharpsplat.mesh.cli_mesh import run_eval
+
+        return run_eval(args)
+    # The options first (a bad one is refused before torch loads)
+    if args.run is None and (args.ply is None or args.data is None):
+        raise ValueError("give a run folder, or --ply together with --data")
+    if args.test_every is not None and args.test_every < 1:
+        raise ValueError(
+            f"--test-every {args.test_every}: want K >= 1 (view i is held out when i % K == 0); "
+            "0 holds no view out, which leaves nothing to evaluate"
+        )
+    background = _background(args.background)
+
     # torch and the renderer load only when the verb runs (--help stays fast)
     from sharpsplat.evaluate.evaluate import evaluate_run
     from sharpsplat.evaluate.tables import format_metric
 
-    if args.run is None and (args.ply is None or args.data is None):
-        raise ValueError("give a run folder, or --ply together with --data")
     res = evaluate_run(
         args.run,
         data=args.data,
@@ -88,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         out=args.out,
         downscale=args.downscale,
         test_every=args.test_every,
-        background=_background(args.background),
+        background=background,
         backend=args.backend,
         lpips=not args.no_lpips,
         save_renders=not args.no_renders,

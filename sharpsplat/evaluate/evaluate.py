@@ -45,6 +45,8 @@ from sharpsplat.evaluate.tables import json_safe, write_csv
 from sharpsplat.gaussians.filter3d import render_settings
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.gaussians.render import render_view
+from sharpsplat.render import available_backends
+from sharpsplat.render.api import ALPHA_MAX, require_cuda
 from sharpsplat.scene import load_image, load_mask, load_scene
 
 # A render whose mean alpha is below this sees (almost) nothing of the model.
@@ -201,7 +203,12 @@ def _pick_device(backend: str, device: str) -> str:
 
     if device != "auto":
         return device
-    return "cuda" if backend in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
+    if backend == "cuda":
+        require_cuda()  # one line (no GPU, no gsplat, kernels that do not build), not a traceback
+        return "cuda"
+    # auto: the GPU only when the cuda backend runs there (a GPU without a working gsplat
+    # falls back to the CPU, with one line saying why; render/api.py cuda_status)
+    return "cuda" if backend == "auto" and "cuda" in available_backends() else "cpu"
 
 
 def evaluate_model(
@@ -215,9 +222,12 @@ def evaluate_model(
     covisible_min_views: int = MIN_VIEWS,
     covisible_tolerance: float = DEPTH_TOLERANCE,
     edges: str | os.PathLike | EdgeCache | None = None,
+    alpha_max: float = ALPHA_MAX,
     **kwargs: Any,
 ) -> EvalResult:
     """:func:`evaluate_views` for a GaussianModel rendered by ``render_view``.
+
+    ``alpha_max``: the training run's cap on alpha (``TrainConfig.alpha_max``).
 
     ``antialias``: the training run's mode ("mip": render with the 2D Mip filter; its 3D
     filter is already baked into the PLYs such a run writes).
@@ -237,7 +247,7 @@ def evaluate_model(
     aa = render_settings(antialias)
 
     def fn(view: Any) -> Any:
-        return render_view(model, view, background=bg, backend=backend, **aa)
+        return render_view(model, view, background=bg, backend=backend, alpha_max=alpha_max, **aa)
 
     covis = None
     if train_views:
@@ -463,6 +473,7 @@ def evaluate_run(
         background=bg,
         backend=backend,
         antialias=cfg.antialias if cfg is not None else "none",  # as trained
+        alpha_max=cfg.alpha_max if cfg is not None else ALPHA_MAX,
         lpips=lpips,
         render_dir=out / "renders" if save_renders else None,
         progress=progress,

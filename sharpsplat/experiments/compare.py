@@ -105,8 +105,7 @@ def ensure_run(cfg: Any, scene: Any) -> Path:
             return run
         if list_checkpoints(run):
             cfg = dataclasses.replace(cfg, resume=str(run))
-            return Path(train(cfg, scene=scene))
-        raise ValueError(f"{run} holds an unfinished run without checkpoints; remove it")
+    # a folder cut off before its first checkpoint: the trainer starts it over by itself
     return Path(train(cfg, scene=scene))
 
 

@@ -21,6 +21,7 @@ import io
 import json
 import math
 import os
+import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -603,6 +604,26 @@ _DIFF_HELP = (
 )
 
 
+def viewer_commands(rows: list[ReportRow]) -> list[str]:
+    """One ``sharpsplat view`` command per dataset: its runs of the first seed, 3DGS first (the
+    viewer switches between them at the same camera; a static page cannot start it)."""
+    out = []
+    for dataset in dict.fromkeys(r.dataset for r in rows):
+        mine = [r for r in rows if r.dataset == dataset and r.run is not None]
+        first_seed = min((r.seed for r in mine if r.seed is not None), default=None)
+        mine = [r for r in mine if r.seed == first_seed]
+        runs = dict.fromkeys(str(r.run) for r in sorted(mine, key=lambda r: r.lambda_edge))
+        if runs:
+            out.append("sharpsplat view " + " ".join(shlex.quote(p) for p in runs))
+    return out
+
+
+_VIEWER_HELP = (
+    "To look around both models in a browser (the held-out views as buttons, one switch between "
+    "the runs at the same camera), run on this machine:"
+)
+
+
 def _seed_list(seeds: list[int]) -> str:
     return ", ".join(str(s) for s in seeds)
 
@@ -686,6 +707,9 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     md += ["## Verdict", ""]
     md += [f"- {s}" for s in said] or ["- (no SharpSplat rows to compare)"]
     md += [f"- {n}" for n in report.notes]
+    views = viewer_commands(report.rows)
+    if views:
+        md += ["", "## Interactive viewer", "", _VIEWER_HELP, "", "```bash", *views, "```"]
     md += ["", "## Metrics", "", _METRIC_HELP, ""]
     if multi:
         md += ["## Every run", ""]
@@ -734,6 +758,9 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     h += [f"<li>{html.escape(s)}</li>" for s in said] or ["<li>(no SharpSplat rows)</li>"]
     h += [f"<li>{html.escape(n)}</li>" for n in report.notes]
     h.append("</ul>")
+    if views:
+        h += ["<h2>Interactive viewer</h2>", f"<p>{html.escape(_VIEWER_HELP)}</p>"]
+        h.append("<pre>" + html.escape("\n".join(views)) + "</pre>")
     if curves:
         h += ["<h2>Training curves</h2>", _img_tag(curves, "training curves")]
     if sweep:

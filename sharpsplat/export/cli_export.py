@@ -24,6 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--crs", help="las: coordinate reference system to record, e.g. EPSG:32633 (needs pyproj)"
     )
     parser.add_argument(
+        "--no-georef",
+        action="store_true",
+        help="las: keep model coordinates even when the run is georeferenced (georef.json)",
+    )
+    parser.add_argument(
         "--spz-ply-axes",
         action="store_true",
         help="spz: keep the PLY's axes instead of converting to SPZ's RUB frame",
@@ -67,6 +72,12 @@ def run(args: argparse.Namespace) -> int:
         if fmt != "las":
             raise ValueError(f"--crs applies to las export only, not {fmt}")
         options["crs"] = int(args.crs) if args.crs.isdigit() else args.crs
+    georef_note = None
+    if fmt == "las" and not args.no_georef:  # a georeferenced run: CRS coordinates and CRS
+        from sharpsplat.export.las import run_georef_options
+
+        geo_options, georef_note = run_georef_options(run_path, options.get("crs"))
+        options.update(geo_options)
     if args.spz_ply_axes:
         if fmt != "spz":
             raise ValueError(f"--spz-ply-axes applies to spz export only, not {fmt}")
@@ -80,5 +91,7 @@ def run(args: argparse.Namespace) -> int:
     except ModuleNotFoundError as exc:  # laspy / pyproj missing: one line, not a traceback
         raise RuntimeError(str(exc)) from exc
     n = len(gaussians["means"])
+    if georef_note:
+        print(georef_note)
     print(f"wrote {path} ({fmt}, {n} Gaussians, {_format_size(path.stat().st_size)}) from {ply}")
     return 0

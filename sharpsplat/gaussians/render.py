@@ -8,6 +8,7 @@ import torch
 from sharpsplat.gaussians.filter3d import check_filter3d, filtered_opacities, filtered_scales
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.render import RenderOutput, rasterize
+from sharpsplat.render.api import ALPHA_MAX
 from sharpsplat.scene.types import View
 
 
@@ -22,6 +23,7 @@ def render_view(
     antialiased: bool = False,
     eps2d: float = 0.3,
     absgrad: bool = False,
+    alpha_max: float = ALPHA_MAX,
 ) -> RenderOutput:
     """Differentiable render of ``model`` from ``view`` at the view's working resolution.
 
@@ -36,6 +38,9 @@ def render_view(
             Scales and opacities are filtered differentiably before rasterizing.
         antialiased, eps2d, absgrad: as `sharpsplat.render.rasterize` (the 2D Mip filter is
             ``antialiased=True, eps2d=0.1``; ``filter3d.render_settings("mip")`` gives both).
+        alpha_max: the cap on each Gaussian's alpha, as `sharpsplat.render.rasterize`; training
+            passes its config's (``TrainConfig.alpha_max``), so every backend gets the same one
+            (the cuda backend can only do 0.999 and says so).
     Returns:
         RenderOutput with image [H, W, 3], alpha [H, W, 1], depth [H, W, 1], radii [N],
         means2d [N, 2] (pixels; its .grad after backward feeds densification; with
@@ -68,5 +73,6 @@ def render_view(
         eps2d=eps2d,
         antialiased=antialiased,
         absgrad=absgrad,
+        alpha_max=alpha_max,
         backend=backend,
     )

@@ -8,6 +8,7 @@ Conventions are documented in docs/rendering.md.
 from __future__ import annotations
 
 import functools
+import sys
 
 import torch
 
@@ -16,6 +17,9 @@ from sharpsplat.render import cpu, reference
 from sharpsplat.render.types import RenderOutput, num_sh_bases
 
 BACKENDS = ("auto", "cpu", "reference", "cuda")
+# The cap on each Gaussian's alpha (Inria's 0.99): rasterize's default, render_view's, and
+# TrainConfig.alpha_max's (sharpsplat/config.py keeps the same number without importing torch).
+ALPHA_MAX = 0.99
 
 
 @functools.cache
@@ -27,14 +31,80 @@ def _gsplat_importable() -> bool:
     return True
 
 
+# Where the probe's tiny render runs (a test points it at the CPU, with a stand-in gsplat).
+_PROBE_DEVICE = "cuda"
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def _probe_gsplat() -> None:
+    """A tiny render and its backward through the cuda backend: gsplat compiles its kernels on
+    first use (minutes, and it fails without nvcc or for an unsupported GPU), so importing it
+    proves little. Raises whatever that first use raises."""
+    from sharpsplat.render.cuda import rasterize_cuda  # imports gsplat
+
+    dev = torch.device(_PROBE_DEVICE)
+    means = torch.tensor([[0.0, 0.0, 2.0], [0.1, 0.0, 3.0]], device=dev, requires_grad=True)
+    quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2, device=dev)
+    K = torch.tensor([[16.0, 0.0, 8.0], [0.0, 16.0, 8.0], [0.0, 0.0, 1.0]], device=dev)
+    out = rasterize_cuda(
+        means, quats, torch.full((2, 3), 0.2, device=dev), torch.full((2,), 0.5, device=dev),
+        torch.full((2, 3), 0.5, device=dev), torch.eye(4, device=dev), K, 16, 16,
+        sh_degree=None, background=torch.zeros(3, device=dev), alpha_max=0.999,
+        near_plane=0.01, far_plane=1e10, eps2d=0.3,
+    )  # fmt: skip
+    out.image.sum().backward()
+    if means.grad is None or not bool(torch.isfinite(means.grad).all()):
+        raise RuntimeError("the probe render gave no finite gradient")
+
+
+@functools.cache
+def cuda_status() -> tuple[bool, str]:
+    """(whether the ``cuda`` backend works on this machine, why not), probed once per process.
+
+    It works when a CUDA GPU is visible, gsplat imports, and a tiny render with its backward
+    runs (so a gsplat whose kernels cannot be compiled here is not picked by ``auto``). When a
+    GPU is visible but the backend cannot be used, one line on stderr says why, since the
+    ``auto`` choices then fall back to the CPU.
+    """
+    if not torch.cuda.is_available():
+        return False, "no CUDA GPU is visible"
+    if not _gsplat_importable():
+        why = "gsplat is not installed (pip install .[cuda])"
+    else:
+        try:
+            _probe_gsplat()
+        except Exception as exc:
+            why = f"gsplat's CUDA kernels do not run here ({_first_line(exc)})"
+        else:
+            return True, ""
+    print(
+        f"sharpsplat: warning: a CUDA GPU is visible but the cuda backend cannot be used: {why}; "
+        "--backend auto uses the cpu backend",
+        file=sys.stderr,
+    )
+    return False, why
+
+
+def require_cuda() -> None:
+    """Raise a one-line RuntimeError when the ``cuda`` backend cannot run here."""
+    ok, why = cuda_status()
+    if not ok:
+        raise RuntimeError(f"the cuda backend cannot be used: {why}; use --backend cpu")
+
+
 def available_backends() -> list[str]:
     """Backends usable on this machine, best first (``auto`` picks the first).
 
     ``cpu`` is listed when a C++ compiler is found (the extension itself is compiled on first
-    use); ``cuda`` when a CUDA GPU is visible and gsplat imports; ``reference`` always.
+    use); ``cuda`` when a CUDA GPU is visible, gsplat imports and a tiny render through it runs
+    (:func:`cuda_status`, probed once); ``reference`` always.
     """
     out: list[str] = []
-    if torch.cuda.is_available() and _gsplat_importable():
+    if cuda_status()[0]:
         out.append("cuda")
     if extensions.find_compiler() is not None:
         out.append("cpu")
@@ -54,9 +124,10 @@ def _resolve_backend(backend: str, device: torch.device | None) -> str:
             raise ValueError(f"backend 'cuda' needs CUDA tensors, got tensors on {device}")
         return backend
     if device.type == "cuda":
-        if not _gsplat_importable():
+        ok, why = cuda_status()
+        if not ok:
             raise RuntimeError(
-                "tensors are on a CUDA device but gsplat is not installed; "
+                f"tensors are on a CUDA device but the cuda backend cannot be used ({why}); "
                 "install the CUDA extra (pip install .[cuda]) or move the tensors to the CPU"
             )
         return "cuda"
@@ -77,27 +148,29 @@ def _check_tensor(name: str, x: object, shape: tuple[int | None, ...], dtype: to
 
 
 _VALUE_NAMES = ("means", "quats", "scales", "opacities", "colors", "viewmat", "K", "background")
-_BAD_SCALE, _BAD_OPACITY, _ZERO_QUAT = 1 << 8, 1 << 9, 1 << 10
+_BAD_SCALE, _BAD_OPACITY, _ZERO_QUAT, _BAD_FOCAL = 1 << 8, 1 << 9, 1 << 10, 1 << 11
 
 
 def _value_flags(tensors: list[torch.Tensor], fast: bool) -> int:
-    """Bit i: tensors[i] holds NaN/inf; plus the _BAD_* bits. ``fast``: one C++ pass over
-    float32 CPU tensors instead of ~15 torch reductions (each a thread-pool round trip)."""
+    """Bit i: tensors[i] holds NaN/inf; plus the _BAD_* bits (``_BAD_FOCAL`` only when not
+    ``fast``). ``fast``: one C++ pass over float32 CPU tensors instead of ~15 torch reductions
+    (each a thread-pool round trip). Otherwise every check is reduced on the tensors' device
+    into one integer and copied to the host once: a single synchronisation per render on CUDA
+    (one per check would stall the GPU a dozen times a step)."""
     if fast:
         return int(cpu.load_extension().check_values(tensors))
-    flags = 0
-    for i, t in enumerate(tensors):
-        if not bool(torch.isfinite(t).all()):
-            flags |= 1 << i
-    means, quats, scales, opacities = tensors[:4]
-    if means.shape[0]:
-        if bool((scales < 0).any()):
-            flags |= _BAD_SCALE
-        if bool(((opacities < 0) | (opacities > 1)).any()):
-            flags |= _BAD_OPACITY
-        if bool((quats.detach().norm(dim=-1) == 0).any()):
-            flags |= _ZERO_QUAT
-    return flags
+    ts = [t.detach() for t in tensors]
+    quats, scales, opacities, K = ts[1], ts[2], ts[3], ts[6]
+    checks = [~torch.isfinite(t).all() for t in ts]
+    checks += [
+        (scales < 0).any(),
+        ((opacities < 0) | (opacities > 1)).any(),
+        (quats.norm(dim=-1) == 0).any(),
+        (K[0, 0] <= 0) | (K[1, 1] <= 0),
+    ]
+    bits = torch.stack(checks).to(torch.int64)
+    shifts = torch.arange(len(checks), device=bits.device)
+    return int((bits << shifts).sum().item())  # the one device-to-host copy
 
 
 def validate_inputs(
@@ -166,8 +239,8 @@ def validate_inputs(
         raise ValueError("opacities must lie in [0, 1]; got values outside (pass sigmoid(logits))")
     if flags & _ZERO_QUAT:
         raise ValueError("quats contains a zero quaternion (it has no rotation)")
-    fx, fy = float(K[0, 0]), float(K[1, 1])
-    if fx <= 0 or fy <= 0:
+    if flags & _BAD_FOCAL or (fast and not (float(K[0, 0]) > 0 and float(K[1, 1]) > 0)):
+        fx, fy = float(K[0, 0]), float(K[1, 1])  # the error path only: syncs do not matter
         raise ValueError(f"K must have positive focal lengths, got fx={fx}, fy={fy}")
     if not 0.0 < alpha_max < 1.0:
         raise ValueError(f"alpha_max must lie in (0, 1), got {alpha_max}")
@@ -190,7 +263,7 @@ def rasterize(
     *,
     sh_degree: int | None = None,
     background: torch.Tensor | None = None,
-    alpha_max: float = 0.99,
+    alpha_max: float = ALPHA_MAX,
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     eps2d: float = 0.3,

@@ -4,12 +4,16 @@ sharpsplat prepare PHOTOS_DIR OUT_DIR                      # SfM from raw photos
 sharpsplat prepare DATA OUT_DIR --known-poses              # DATA/images + DATA/sparse/0
 sharpsplat prepare PHOTOS_DIR OUT_DIR --known-poses MODEL  # poses from MODEL, triangulate
 sharpsplat prepare DATA OUT_DIR --known-poses --init random   # no matching: random points
+sharpsplat prepare PHOTOS_DIR OUT_DIR --gcp gcp_list.txt   # georeference with GCPs too
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
+
+from .cli_georef import add_gcp_arguments, check_gcp_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,6 +71,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--overwrite", action="store_true", help="replace images/ and sparse/ in OUT_DIR"
     )
     parser.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+    add_gcp_arguments(parser)  # georef.json: from the photos' GPS, and GCPs when given
+    parser.add_argument(
+        "--no-georef", action="store_true", help="do not georeference (no OUT_DIR/georef.json)"
+    )
 
 
 def _known_model(photos: Path, given: str) -> Path:
@@ -98,6 +106,9 @@ def _known_model(photos: Path, given: str) -> Path:
 def run(args: argparse.Namespace) -> int:
     from . import sfm
 
+    check_gcp_arguments(args)
+    if args.gcp is not None and args.no_georef:
+        raise ValueError("--gcp georeferences the dataset; drop --no-georef")
     if args.init == "random" and args.known_poses is None:
         raise ValueError("--init random needs --known-poses (random points need the poses)")
     if args.known_poses is None:
@@ -140,4 +151,26 @@ def run(args: argparse.Namespace) -> int:
                 verbose=args.verbose,
             )
     print(result.summary())
+    if not args.no_georef:
+        _georeference(args, sfm.resolve_photos_dir(args.photos))
     return 0
+
+
+def _georeference(args: argparse.Namespace, photos: Path) -> None:
+    """OUT_DIR/georef.json from the photos' GPS (and --gcp); without either, one note."""
+    from .georef import GEOREF_FILE, georeference_dataset
+
+    try:
+        geo = georeference_dataset(
+            args.out, photos=photos, gcp_file=args.gcp, gcp_pixel_scale=args.gcp_pixel_scale
+        )
+    except ValueError as exc:
+        if args.gcp is not None:  # asked for: an error, though the dataset itself is complete
+            raise ValueError(
+                f"{exc} (the dataset {args.out} is complete; georeference it later with "
+                f"`sharpsplat georef {args.out} --gcp FILE`)"
+            ) from exc
+        print(f"sharpsplat prepare: not georeferenced: {exc}", file=sys.stderr)
+        return
+    print(geo.summary())
+    print(f"wrote {Path(args.out) / GEOREF_FILE}")

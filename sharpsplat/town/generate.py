@@ -8,6 +8,7 @@ it (two oblique orbits plus an oblique lawn-mower grid), ray-casts each view wit
     OUT/masks/0000.png ...          ground-truth building masks, 255 building / 0 other
     OUT/sparse/0/                   COLMAP binary model (PINHOLE cameras, OpenCV poses, points3D)
     OUT/town.json                   seed, parameters, layout, flight plan
+    OUT/gt_mesh.ply                 ground-truth building surfaces (``surface``), world frame
 
 The points3D are sampled where a real SfM run finds them (textured pixels: window corners,
 markings, roof tiles), lifted to their exact 3D hit point, perturbed by a little Gaussian noise
@@ -37,6 +38,7 @@ from tqdm import tqdm
 
 from sharpsplat.options import check_fields, option
 from sharpsplat.town import layout, raycast
+from sharpsplat.town.surface import GT_MESH_FILE, write_gt_mesh
 
 FORMAT_VERSION = 1
 MATCH_ANGLE_DEG = 50.0  # a feature is tracked only in views within this angle of its own
@@ -420,6 +422,7 @@ def _write_dataset(tmp: Path, params: TownParams, workers: int | None, progress:
     }
     with open(tmp / "town.json", "w") as f:
         json.dump(info, f, indent=1)
+    write_gt_mesh(town, tmp / GT_MESH_FILE)  # the building surfaces, for mesh accuracy
     return {
         "views": len(plan), "points": len(xyz), "buildings": len(town.buildings),
         "render_s": t_render, "total_s": time.perf_counter() - t0,

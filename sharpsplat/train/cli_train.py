@@ -73,9 +73,10 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    cfg = build_config(args)  # before torch loads: a bad option is refused at once
+
     from sharpsplat.train.loop import train  # torch and the extensions: only when training
 
-    cfg = build_config(args)
     run_dir = train(cfg)
     evals = (
         (run_dir / "eval.jsonl").read_text().splitlines()

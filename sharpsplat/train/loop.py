@@ -19,9 +19,11 @@ point_cloud/iteration_<N>/point_cloud.ply.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import signal
+import sys
 import threading
 import time
 import warnings
@@ -33,13 +35,15 @@ import torch
 from tqdm import tqdm
 
 from sharpsplat.atomic import atomic_write_text
-from sharpsplat.config import TrainConfig
+from sharpsplat.config import LEFT_SCENE_FACTOR, TrainConfig, warn_unreached_eval_at
 from sharpsplat.gaussians import filter3d as mip
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.gaussians.render import render_view
 from sharpsplat.gaussians.strategy import make_strategy
 from sharpsplat.render import available_backends
+from sharpsplat.render.api import require_cuda
 from sharpsplat.scene import load_scene
+from sharpsplat.scene.georef import copy_into_run as copy_georef_into_run
 from sharpsplat.scene.io import read_mask, read_rgb_u8
 from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.appearance import make_appearance
@@ -78,11 +82,21 @@ def train(config: TrainConfig, scene=None, *, stop_after: int | None = None) -> 
 
 def _pick_device(cfg: TrainConfig) -> torch.device:
     if cfg.device != "auto":
-        return torch.device(cfg.device)
+        try:
+            device = torch.device(cfg.device)
+        except RuntimeError:
+            raise ValueError(f"--device {cfg.device!r}: want auto, cpu, cuda or cuda:N") from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError(f"--device {cfg.device}: no CUDA GPU is visible; use --device cpu")
+        if device.type == "cuda" and cfg.backend in ("auto", "cuda"):
+            require_cuda()
+        return device
     if cfg.backend == "cuda":
+        require_cuda()  # one line (no GPU, no gsplat, kernels that do not build) before any work
         return torch.device("cuda")
     if cfg.backend == "auto":
-        # "cuda" is listed only when a GPU is visible and gsplat imports.
+        # "cuda" is listed only when a GPU is visible and a tiny render through gsplat runs;
+        # a GPU that cannot be used is named in one line (render/api.py cuda_status).
         if "cuda" in available_backends():
             return torch.device("cuda")
     return torch.device("cpu")
@@ -110,6 +124,25 @@ def _load_mask(path: Path, width: int, height: int) -> torch.Tensor:
     (`sharpsplat.scene.io.read_mask`): a mask at the original resolution (``loss_masks/``
     with ``--downscale 2``) is resized to the working ``width`` x ``height`` by its box rule."""
     return torch.from_numpy(read_mask(Path(path), (height, width)))[None, None]
+
+
+def _check_loss_masks(views: list, masks: list[torch.Tensor | None]) -> None:
+    """A loss mask with no pixel on trains nothing from its photo (and logs an infinite
+    PSNR): one line naming them; every training photo masked out is an error."""
+    empty = [v for v, m in zip(views, masks, strict=True) if m is not None and not bool(m.any())]
+    if not empty:
+        return
+    if len(empty) == len(views):
+        raise ValueError(
+            f"every training photo's loss mask is all zero (e.g. {empty[0].loss_mask_path}): "
+            "nothing to train on; a loss mask is 255 where the loss applies"
+        )
+    names = ", ".join(v.name for v in empty[:3]) + (" ..." if len(empty) > 3 else "")
+    print(
+        f"sharpsplat: warning: {len(empty)} of {len(views)} training photos have an all-zero "
+        f"loss mask (e.g. {empty[0].loss_mask_path}); they add nothing to the loss: {names}",
+        file=sys.stderr,
+    )
 
 
 def _logged_step(line: str) -> int | None:
@@ -170,14 +203,13 @@ class Trainer:
             [_load_rgb_u8(v.image_path, v.width, v.height).to(self.device) for v in self.views],
             [255.0] * n,
         )
+        masks = [
+            _load_mask(v.loss_mask_path, v.width, v.height) if v.loss_mask_path else None
+            for v in self.views
+        ]
+        _check_loss_masks(self.views, masks)
         self.loss_masks = CompactViews(
-            [
-                _load_mask(v.loss_mask_path, v.width, v.height).to(self.device)
-                if v.loss_mask_path
-                else None
-                for v in self.views
-            ],
-            [1.0] * n,
+            [m.to(self.device) if m is not None else None for m in masks], [1.0] * n
         )
         self.terms = loss_terms(cfg, self.views, self.device)
         # --appearance affine: a colour transform per training photo, applied to the render
@@ -219,12 +251,17 @@ class Trainer:
         if resume is not None:
             self._restore(*resume)
 
+        warn_unreached_eval_at(cfg.eval_at, cfg.iterations)  # one line: they were silent
         self.eval_steps = sorted({s for s in cfg.eval_at if 0 < s <= cfg.iterations})
         self.eval_steps = sorted(set(self.eval_steps) | {cfg.iterations})
+        # The scene's centre and radius, for the "left the scene" check (_check_model)
+        self.scene_centre = centers.double().mean(dim=0).to(self.device)
+        self.scene_radius = max(self.extent, self._median_distance())
         self.last_good_checkpoint: Path | None = resume_from
         self._stop_signal: int | None = None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         cfg.save(self.run_dir / "config.json")
+        copy_georef_into_run(getattr(scene, "root", None), self.run_dir)  # DATA/georef.json
 
     # ------------------------------------------------------------------ setup helpers
     def _restore(self, path: Path, state: dict[str, Any]) -> None:
@@ -299,7 +336,7 @@ class Trainer:
         try:
             out = render_view(
                 model, view, background=bg, backend=cfg.backend, sh_degree=degree,
-                filter3d=self.filter3d, absgrad=self.absgrad, **self.aa,
+                filter3d=self.filter3d, absgrad=self.absgrad, alpha_max=cfg.alpha_max, **self.aa,
             )  # fmt: skip
         except ValueError:
             # The rasterizer rejects NaN inputs; name the divergence instead of its symptom.
@@ -379,21 +416,52 @@ class Trainer:
             "densify": report,
         }
 
-    def _diverged_message(self, step: int, what: str, view=None) -> str:
+    def _diverged_message(
+        self,
+        step: int,
+        what: str,
+        view=None,
+        hint: str = "Try lower learning rates or another --seed",
+    ) -> str:
         where = f" (view {view.name})" if view is not None else ""
         last = self.last_good_checkpoint
         keep = f"last good checkpoint: {last}" if last else "no checkpoint was written yet"
-        return (
-            f"training diverged at step {step}{where}: {what}; stopped, {keep}. "
-            "Try lower learning rates or another --seed"
-        )
+        return f"training diverged at step {step}{where}: {what}; stopped, {keep}. {hint}"
+
+    @torch.no_grad()
+    def _median_distance(self) -> float:
+        """Median distance of the Gaussian centres from the cameras' centroid (0 if none)."""
+        if self.model.num_gaussians == 0:
+            return 0.0
+        d = (self.model.means.detach().double() - self.scene_centre).norm(dim=-1)  # no overflow
+        return float(d.median())
+
+    def _check_model(self, step: int) -> None:
+        """RuntimeError (nothing saved) when the model is broken: a parameter holds NaN/Inf,
+        or the Gaussians have left the scene (their median distance from the cameras is
+        config.LEFT_SCENE_FACTOR times the scene's radius: run-away positions, whose PLY would
+        hold coordinates like 1e30 and look finished)."""
+        bad = self.model.check_finite()
+        if bad is not None:
+            raise RuntimeError(self._diverged_message(step, f"parameter {bad} holds NaN/Inf"))
+        dist = self._median_distance()
+        if dist > LEFT_SCENE_FACTOR * self.scene_radius:
+            lr = self.cfg.optim.means_lr_init
+            default = type(self.cfg.optim)().means_lr_init
+            what = (
+                f"the Gaussians left the scene (median distance {dist:.3g} from the cameras' centre, "
+                f"over {LEFT_SCENE_FACTOR:g}x the scene's radius {self.scene_radius:.3g})"
+            )
+            hint = (
+                f"Likely cause: the position learning rate --means-lr-init {lr:g} is too high "
+                f"(default {default:g})"
+            )
+            raise RuntimeError(self._diverged_message(step, what, hint=hint))
 
     # ------------------------------------------------------------------ saving
     def save_checkpoint(self, step: int, keep: bool = False) -> Path:
         """Checkpoint of the state after iteration ``step``; prunes old periodic ones."""
-        bad = self.model.check_finite()
-        if bad is not None:
-            raise RuntimeError(self._diverged_message(step, f"parameter {bad} holds NaN/Inf"))
+        self._check_model(step)  # never a checkpoint of a broken model
         path = ckpt.checkpoint_path(self.run_dir, step)
         state = {
             "step": step,
@@ -423,6 +491,7 @@ class Trainer:
     @torch.no_grad()
     def evaluate(self, step: int) -> dict[str, Any]:
         """Save the PLY + a kept checkpoint and write the test views' PSNR to eval.jsonl."""
+        self._check_model(step)  # no PLY of a broken model (NaN, or coordinates of 1e30)
         # With the 3D filter the PLY holds the filtered Gaussians (standard layout, as trained)
         f3d = self.filter3d
         ply_model = self.model if f3d is None else mip.baked_model(self.model, f3d)
@@ -437,7 +506,7 @@ class Trainer:
             gt = _load_rgb(v.image_path, v.width, v.height).to(self.device)
             out = render_view(
                 self.model, v, background=self.background, backend=self.cfg.backend,
-                filter3d=self.filter3d, **self.aa,
+                filter3d=self.filter3d, alpha_max=self.cfg.alpha_max, **self.aa,
             )  # fmt: skip
             per_view[v.name] = psnr(out.image.permute(2, 0, 1)[None].clamp(0, 1), gt)
         record = {
@@ -473,6 +542,7 @@ class Trainer:
             unit="it",
         )
         metrics = open(self.run_dir / "metrics.jsonl", "a")
+        step = self.start_step
         try:
             window_t, window_n = 0.0, 0
             for step in range(self.start_step + 1, end + 1):
@@ -496,11 +566,7 @@ class Trainer:
                         for k in keys:
                             if rec.get(k) is not None:
                                 writer.add_scalar(f"train/{k}", rec[k], step)
-                    bad = self.model.check_finite()
-                    if bad is not None:
-                        raise RuntimeError(
-                            self._diverged_message(step, f"parameter {bad} holds NaN/Inf")
-                        )
+                    self._check_model(step)  # NaN/Inf, or Gaussians that left the scene
                 if step in self.eval_steps:
                     ev = self.evaluate(step)
                     if ev["test_psnr"] is not None:
@@ -524,6 +590,18 @@ class Trainer:
                     raise TrainingInterrupted(msg, self.run_dir, step)
             if end < cfg.iterations and end not in self.eval_steps:
                 self.save_checkpoint(end)  # stop_after: a resumable stopping point
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            # Writes are atomic: nothing half-written is left, the last checkpoint stands. The
+            # generic hint ("run the same command again") would meet "already holds a run".
+            last = self.last_good_checkpoint
+            since = f"from {last.name}" if last else "from step 0 (no checkpoint was written)"
+            raise RuntimeError(
+                f"no space left on device at step {step} ({exc.strerror}); free some space, "
+                f"then continue with `sharpsplat train --resume {self.run_dir}` (it goes on "
+                f"{since})"
+            ) from exc
         finally:
             metrics.close()
             bar.close()

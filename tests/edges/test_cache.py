@@ -168,6 +168,30 @@ def test_check_lists_missing_and_wrong_resolution(make_views, tmp_path: Path) ->
         EdgeCache.open(tmp_path / "nothing")
 
 
+def test_check_refuses_another_datasets_photos_and_edited_ones(make_views, tmp_path) -> None:
+    import os
+
+    views = make_views(3, 40, 30)
+    out = tmp_path / "cache"
+    build_cache(views, NoMasks(), out, progress=False, previews=False)
+    cache = EdgeCache.open(out)
+    cache.check(views)  # the photos it was made from
+    # Touched but unchanged (a copy, a checkout): size + mtime move, the hash does not.
+    st = os.stat(views[0].image_path)
+    os.utime(views[0].image_path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    cache.check(views)
+    # The same names and sizes from another dataset: refused, by name.
+    other = make_views(3, 40, 30, building=False, folder="other")
+    with pytest.raises(ValueError, match=r"3 photo\(s\) differ from the ones the cache was made"):
+        cache.check(other)
+    # One photo edited in place (same size on disk is not needed: the hash decides).
+    img = np.array(Image.open(views[2].image_path))
+    img[:5] = 255 - img[:5]
+    Image.fromarray(img).save(views[2].image_path)
+    with pytest.raises(ValueError, match=r"1 photo\(s\) differ.*0002.png"):
+        EdgeCache.open(out).check(views)
+
+
 def test_image_of_wrong_size_or_unreadable_names_the_file(make_views, tmp_path: Path) -> None:
     views = make_views(2, 40, 30)
     views[1].width = 41

@@ -109,22 +109,7 @@ def project_ortho(
             pos, torch.sqrt(torch.where(pos, det0, torch.ones_like(det0)) / det_s), 0.0
         )
 
-    with torch.no_grad():
-        mid = 0.5 * (a + c)
-        lam = mid + torch.sqrt(torch.clamp_min(mid * mid - det, 0.1))
-        radius = torch.ceil(3.0 * torch.sqrt(lam)).clamp_max(reference.RADIUS_MAX)
-        radius = torch.where(ok, radius, torch.zeros_like(radius))
-        mx, my = means2d[:, 0], means2d[:, 1]
-        tiles_x = math.ceil(width / TILE_SIZE)
-        tiles_y = math.ceil(height / TILE_SIZE)
-        x0 = torch.floor((mx - radius) / TILE_SIZE).clamp(0, tiles_x)
-        x1 = torch.ceil((mx + radius) / TILE_SIZE).clamp(0, tiles_x)
-        y0 = torch.floor((my - radius) / TILE_SIZE).clamp(0, tiles_y)
-        y1 = torch.ceil((my + radius) / TILE_SIZE).clamp(0, tiles_y)
-        hit = ok & (x1 > x0) & (y1 > y0)
-        radius = torch.where(hit, radius, torch.zeros_like(radius))
-        rect = torch.stack([x0, x1, y0, y1], dim=-1).long()
-        rect[~hit] = 0
+    radius, rect = reference.screen_footprint(means2d, a, c, det, ok, width, height)
     return OrthoProjection(means2d, conics, z, radius, rect, comp)
 
 

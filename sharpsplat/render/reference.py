@@ -178,23 +178,43 @@ def _project(
         ones = torch.ones_like(det0)
         comp = torch.where(pos, torch.sqrt(torch.where(pos, det0, ones) / det_s), 0.0)
 
-    with torch.no_grad():
-        mid = 0.5 * (a + c)
-        lam = mid + torch.sqrt(torch.clamp_min(mid * mid - det, 0.1))
-        radius = torch.ceil(3.0 * torch.sqrt(lam)).clamp_max(RADIUS_MAX)
-        radius = torch.where(ok, radius, torch.zeros_like(radius))
-        mx, my = means2d[:, 0], means2d[:, 1]
-        tiles_x = math.ceil(width / TILE_SIZE)
-        tiles_y = math.ceil(height / TILE_SIZE)
-        x0 = torch.floor((mx - radius) / TILE_SIZE).clamp(0, tiles_x)
-        x1 = torch.ceil((mx + radius) / TILE_SIZE).clamp(0, tiles_x)
-        y0 = torch.floor((my - radius) / TILE_SIZE).clamp(0, tiles_y)
-        y1 = torch.ceil((my + radius) / TILE_SIZE).clamp(0, tiles_y)
-        hit = ok & (x1 > x0) & (y1 > y0)
-        radius = torch.where(hit, radius, torch.zeros_like(radius))
-        rect = torch.stack([x0, x1, y0, y1], dim=-1).long()
-        rect[~hit] = 0
+    radius, rect = screen_footprint(means2d, a, c, det, ok, width, height)
     return means2d, conics, z, radius, rect, comp
+
+
+@torch.no_grad()
+def screen_footprint(
+    means2d: torch.Tensor,
+    a: torch.Tensor,
+    c: torch.Tensor,
+    det: torch.Tensor,
+    ok: torch.Tensor,
+    width: int,
+    height: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Screen radius (3 sigma of the larger eigenvalue of the 2D covariance [[a, b], [b, c]]
+    with determinant ``det``) and the tile rectangle of each projected Gaussian.
+
+    Args: means2d [N, 2] pixels; a, c, det [N]; ok [N] bool (kept by the projection).
+    Returns: radius [N] float (0 = culled or off-image), rect [N, 4] long (x0, x1, y0, y1 in
+    tiles, half-open; zeros where culled). Shared by the perspective and orthographic paths.
+    """
+    mid = 0.5 * (a + c)
+    lam = mid + torch.sqrt(torch.clamp_min(mid * mid - det, 0.1))
+    radius = torch.ceil(3.0 * torch.sqrt(lam)).clamp_max(RADIUS_MAX)
+    radius = torch.where(ok, radius, torch.zeros_like(radius))
+    mx, my = means2d[:, 0], means2d[:, 1]
+    tiles_x = math.ceil(width / TILE_SIZE)
+    tiles_y = math.ceil(height / TILE_SIZE)
+    x0 = torch.floor((mx - radius) / TILE_SIZE).clamp(0, tiles_x)
+    x1 = torch.ceil((mx + radius) / TILE_SIZE).clamp(0, tiles_x)
+    y0 = torch.floor((my - radius) / TILE_SIZE).clamp(0, tiles_y)
+    y1 = torch.ceil((my + radius) / TILE_SIZE).clamp(0, tiles_y)
+    hit = ok & (x1 > x0) & (y1 > y0)
+    radius = torch.where(hit, radius, torch.zeros_like(radius))
+    rect = torch.stack([x0, x1, y0, y1], dim=-1).long()
+    rect[~hit] = 0
+    return radius, rect
 
 
 def composite_tile(

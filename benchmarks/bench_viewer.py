@@ -33,6 +33,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import statistics
 import sys
 import tempfile
@@ -152,6 +153,8 @@ def main() -> int:
     )
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args()
+    # A `timeout` or kill: unwind, so the browser and its driver are closed too.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     reason = unavailable_reason()
     if reason:
         print(f"bench_viewer: cannot run: {reason}", file=sys.stderr)

@@ -281,7 +281,7 @@ class Viewer:
         run = self.runs[self._current]
         lines = [f"**{run.label}**", "", run.summary()]
         if run.sh_degree > 0 and np.any(run.gaussians["sh_rest"]):
-            lines.append(f"(SH degree {run.sh_degree} in the file; the viewer shows degree 0)")
+            lines += ["", f"(SH degree {run.sh_degree} in the file; the viewer shows degree 0)"]
         lines += ["", f"`{run.ply}`"]
         return "\n".join(lines)
 

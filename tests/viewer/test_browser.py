@@ -28,6 +28,8 @@ from sharpsplat.viewer.geometry import viewer_intrinsics
 from sharpsplat.viewer.server import serve
 
 SCALE = 5  # the 64x48 view at 320x240 in the browser
+REASON = unavailable_reason()  # selenium, Chromium, chromedriver
+pytestmark = pytest.mark.skipif(REASON is not None, reason=f"browser test: {REASON}")
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -69,9 +71,6 @@ def stable_frame(browser: HeadlessBrowser, timeout: float = 30.0) -> np.ndarray:
 
 
 def test_a_held_out_view_in_chromium_matches_our_rasterizer(tiny_run, tmp_path, record_property):
-    reason = unavailable_reason()
-    if reason:
-        pytest.skip(f"browser test: {reason}")
     with serve([tiny_run], port=0, verbose=False) as viewer:
         view = viewer.test_views[1]
         W, H = view.width * SCALE, view.height * SCALE

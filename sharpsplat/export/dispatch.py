@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import inspect
 import os
-import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -16,6 +15,7 @@ from sharpsplat.export.formats import FORMATS
 from sharpsplat.export.las import write_las
 from sharpsplat.export.splat import write_splat
 from sharpsplat.export.spz import encode_spz, write_spz
+from sharpsplat.gaussians.ply import find_run_ply as ply_of_run
 from sharpsplat.gaussians.ply import read_gaussian_ply, write_gaussian_ply
 
 __all__ = ["FORMATS", "export_model", "find_run_ply"]
@@ -24,34 +24,8 @@ __all__ = ["FORMATS", "export_model", "find_run_ply"]
 
 
 def find_run_ply(run: str | os.PathLike, iteration: int | None = None) -> Path:
-    """The PLY to export: ``run`` itself if a .ply file, else the run folder's
-    ``point_cloud/iteration_<N>/point_cloud.ply`` with the largest N (or the given one).
-
-    Raises:
-        FileNotFoundError: no such file or folder, or no saved iteration in it.
-        ValueError: ``run`` is a file that is not a .ply.
-    """
-    run = Path(run)
-    if run.is_file():
-        if run.suffix.lower() != ".ply":
-            raise ValueError(f"{run} is not a .ply file nor a run folder")
-        return run
-    if not run.exists():
-        raise FileNotFoundError(f"no run folder or PLY file at {run}")
-    found: dict[int, Path] = {}
-    for p in (run / "point_cloud").glob("iteration_*/point_cloud.ply"):
-        m = re.fullmatch(r"iteration_(\d+)", p.parent.name)
-        if m and p.is_file():
-            found[int(m.group(1))] = p
-    if not found:
-        raise FileNotFoundError(f"{run} holds no point_cloud/iteration_<N>/point_cloud.ply")
-    if iteration is None:
-        return found[max(found)]
-    if iteration not in found:
-        raise FileNotFoundError(
-            f"{run} has no iteration {iteration} (saved: {', '.join(map(str, sorted(found)))})"
-        )
-    return found[iteration]
+    """The PLY to export (`sharpsplat.gaussians.ply.find_run_ply`'s rules, path only)."""
+    return ply_of_run(run, iteration)[0]
 
 
 def export_model(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,36 @@ def read_gaussian_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
         "log_scales": cols([f"scale_{i}" for i in range(3)]),
         "quats": cols([f"rot_{i}" for i in range(4)]),
     }
+
+
+def find_run_ply(run: str | os.PathLike, iteration: int | None = None) -> tuple[Path, int | None]:
+    """(PLY path, its iteration): ``run`` itself if a .ply file (iteration from its
+    ``iteration_<N>`` folder, else None), else the run folder's
+    ``point_cloud/iteration_<N>/point_cloud.ply`` with the largest N (or the given one).
+
+    Raises:
+        FileNotFoundError: no such file or folder, or no saved iteration in it.
+        ValueError: ``run`` is a file that is not a .ply.
+    """
+    run = Path(run)
+    if run.is_file():
+        if run.suffix.lower() != ".ply":
+            raise ValueError(f"{run} is not a .ply file nor a run folder")
+        m = re.fullmatch(r"iteration_(\d+)", run.parent.name)
+        return run, int(m.group(1)) if m else None
+    if not run.exists():
+        raise FileNotFoundError(f"no run folder or PLY file at {run}")
+    found: dict[int, Path] = {}
+    for p in (run / "point_cloud").glob("iteration_*/point_cloud.ply"):
+        m = re.fullmatch(r"iteration_(\d+)", p.parent.name)
+        if m and p.is_file():
+            found[int(m.group(1))] = p
+    if not found:
+        raise FileNotFoundError(f"{run} holds no point_cloud/iteration_<N>/point_cloud.ply")
+    if iteration is None:
+        iteration = max(found)
+    if iteration not in found:
+        raise FileNotFoundError(
+            f"{run} has no iteration {iteration} (saved: {', '.join(map(str, sorted(found)))})"
+        )
+    return found[iteration], iteration

@@ -32,7 +32,7 @@ from typing import NamedTuple
 import torch
 
 from sharpsplat.render import cpu, reference
-from sharpsplat.render.api import validate_inputs
+from sharpsplat.render.api import ALPHA_MAX, validate_inputs
 from sharpsplat.render.types import TILE_SIZE, RenderOutput, num_sh_bases
 
 __all__ = ["OrthoProjection", "project_ortho", "rasterize_ortho", "view_direction"]
@@ -205,7 +205,7 @@ def rasterize_ortho(
     *,
     sh_degree: int | None = None,
     background: torch.Tensor | None = None,
-    alpha_max: float = 0.99,
+    alpha_max: float = ALPHA_MAX,
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     eps2d: float = 0.3,

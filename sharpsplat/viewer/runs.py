@@ -9,7 +9,6 @@ machine): the viewer then starts without cameras and says so in one line.
 from __future__ import annotations
 
 import os
-import re
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -18,45 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from sharpsplat.config import TrainConfig, load_config
+from sharpsplat.gaussians.ply import find_run_ply as find_ply
 from sharpsplat.gaussians.ply import read_gaussian_ply
 from sharpsplat.scene.types import View
 
 __all__ = ["Cameras", "ViewerRun", "find_ply", "load_cameras", "load_run", "run_labels"]
-
-
-def find_ply(run: str | os.PathLike, iteration: int | None = None) -> tuple[Path, int | None]:
-    """(PLY path, its iteration): ``run`` itself if a .ply file, else the run folder's
-    ``point_cloud/iteration_<N>/point_cloud.ply`` with the largest N (or the given one).
-
-    The rules and messages of ``sharpsplat.export.dispatch.find_run_ply``, repeated here
-    because that module imports torch (through the exporters), which the viewer does not need.
-
-    Raises:
-        FileNotFoundError: no such file or folder, or no saved iteration in it.
-        ValueError: ``run`` is a file that is not a .ply.
-    """
-    run = Path(run)
-    if run.is_file():
-        if run.suffix.lower() != ".ply":
-            raise ValueError(f"{run} is not a .ply file nor a run folder")
-        m = re.fullmatch(r"iteration_(\d+)", run.parent.name)
-        return run, int(m.group(1)) if m else None
-    if not run.exists():
-        raise FileNotFoundError(f"no run folder or PLY file at {run}")
-    found: dict[int, Path] = {}
-    for p in (run / "point_cloud").glob("iteration_*/point_cloud.ply"):
-        m = re.fullmatch(r"iteration_(\d+)", p.parent.name)
-        if m and p.is_file():
-            found[int(m.group(1))] = p
-    if not found:
-        raise FileNotFoundError(f"{run} holds no point_cloud/iteration_<N>/point_cloud.ply")
-    if iteration is None:
-        iteration = max(found)
-    if iteration not in found:
-        raise FileNotFoundError(
-            f"{run} has no iteration {iteration} (saved: {', '.join(map(str, sorted(found)))})"
-        )
-    return found[iteration], iteration
 
 
 @dataclass

@@ -381,6 +381,12 @@ CASES = [
          "does not exist"),
     Case("compare-test-every-0", "compare", _compare("--test-every", "0"),
          "CompareConfig.test_every must be >= 1, got 0"),
+    # refused before anything slow runs: no edge maps, no town rendered ("out" stays absent)
+    Case("compare-unknown-set-key", "compare", _compare("--masks", "scene", "--set", "densify.nope=3"),
+         "--set: unknown DensifyConfig setting 'nope'"),
+    Case("demo-bad-seeds", "demo",
+         lambda root, f: ["demo", "--quick", "--out", root / "out", "--seeds", "1,x"],
+         "want comma-separated seeds, got '1,x'"),
     Case("town-no-views", "town",
          lambda root, f: ["town", root / "out", "--views", "0", "--quiet"],
          "TownParams.num_views must be >= 1, got 0"),

@@ -145,8 +145,7 @@ def run(args: argparse.Namespace) -> int:
     lambda_edges = _LAMBDAS(args.lambda_edges) if args.lambda_edges else b.lambda_edges
     out = Path(args.out)
     progress = not args.quick
-    print(f"[demo] town: {b.num_views} views at {b.width}x{b.height} -> {out / 'town'}")
-    data = ensure_town(out / "town", b, args.seed, progress)
+    # Every option is checked (CompareConfig validates) before the town takes minutes to render
     cc = CompareConfig(
         iterations=iterations,
         eval_at=eval_at,
@@ -161,6 +160,8 @@ def run(args: argparse.Namespace) -> int:
         lpips=not args.no_lpips,
         progress=progress,
     )
+    print(f"[demo] town: {b.num_views} views at {b.width}x{b.height} -> {out / 'town'}")
+    data = ensure_town(out / "town", b, args.seed, progress)
     settings_note = (
         f"demo budget: {b.num_views} town views at {b.width}x{b.height}, {iterations} iterations, "
         f"evaluated at {', '.join(map(str, eval_at))}, λ_edge {', '.join(f'{w:g}' for w in lambda_edges)}, "

@@ -216,6 +216,9 @@ def compare(
     if not seeds:
         raise ValueError("compare needs at least one seed")
     multi = len(seeds) > 1
+    # --set and every value are checked here, not after minutes of edge maps and training
+    for lam in lambdas:
+        train_config(datasets[0], out / "runs" / "check", lam, None, cc, seed=seeds[0])
 
     rows: list[ReportRow] = []
     runs: dict[str, dict[tuple[float, int], Path]] = {}

@@ -94,6 +94,29 @@ def _plies(run: Path) -> dict[str, bytes]:
     }
 
 
+def _divergence(run: Path, ref: Path) -> str:
+    """Where two runs' states part, for the failure message: per checkpoint step both hold,
+    "same" or the parameters that differ (max |difference|), then the PLYs that differ."""
+    import torch
+
+    parts = []
+    theirs = dict(ckpt.list_checkpoints(ref))
+    for step, path in ckpt.list_checkpoints(run):
+        if step not in theirs:
+            continue
+        a = torch.load(path, map_location="cpu", weights_only=False)["model"]["params"]
+        b = torch.load(theirs[step], map_location="cpu", weights_only=False)["model"]["params"]
+        diff = [
+            f"{k} {float((a[k] - b[k]).abs().max()):.3g}" if a[k].shape == b[k].shape else k
+            for k in a
+            if not torch.equal(a[k], b[k])
+        ]
+        parts.append(f"step {step}: " + (", ".join(diff) if diff else "same"))
+    plies, ref_plies = _plies(run), _plies(ref)
+    parts.append(f"PLYs differing: {[k for k in ref_plies if plies.get(k) != ref_plies[k]]}")
+    return "; ".join(parts)
+
+
 def _steps_logged(run: Path) -> list[int]:
     return [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
 
@@ -137,7 +160,7 @@ def test_train_killed_at_a_random_step_resumes_byte_identical(town, reference_ru
     res = _run("train", "--resume", run, "--no-progress", cwd=tmp_path)
     why = f"killed after step {killed_after} (aimed at {kill_at}): {res.stderr}"
     assert res.returncode == 0, why
-    assert _plies(run) == _plies(reference_run), why
+    assert _plies(run) == _plies(reference_run), f"{why}; {_divergence(run, reference_run)}"
     assert _steps_logged(run) == list(range(1, STEPS + 1)), why  # each step once
     leftovers = [p.name for p in run.rglob(".*.tmp")]
     assert leftovers == [], why  # a killed write's temporary does not outlive the next write
@@ -234,7 +257,10 @@ def test_compare_killed_at_a_random_step_finishes_byte_identical(
     killed_after, code, err = _killed_compare(town, out, run, kill_at)
     why = f"{run} killed after step {killed_after} (aimed at {kill_at}): {err}"
     assert code == 0, why
-    assert _compare_plies(out) == _compare_plies(reference_compare), why
+    assert _compare_plies(out) == _compare_plies(reference_compare), f"{why}; " + "; ".join(
+        f"{r}: {_divergence(out / 'town' / 'runs' / r, reference_compare / 'town' / 'runs' / r)}"
+        for r in RUNS
+    )
     assert (out / "report" / "report.html").is_file(), why
 
 

@@ -39,6 +39,8 @@ sys.path.insert(0, str(REPO))
 
 from sharpsplat.config import LossConfig  # noqa: E402  (light: no torch)
 
+# baseline: 3DGS, the default strategy; sharpsplat: + the edge term; mcmc: 3DGS, MCMC strategy
+MODES = ("baseline", "sharpsplat", "mcmc")
 PHASES = ("render", "loss", "backward", "optimizer", "densify")
 
 
@@ -53,11 +55,12 @@ def ensure_town(width: int, height: int) -> Path:
     return out
 
 
-def edges_dir(data: Path) -> Path:
-    return data.parent / f"{data.name}_edges"
+def edges_dir(data: Path, downscale: int = 1) -> Path:
+    tag = "" if downscale == 1 else f"_d{downscale}"
+    return data.parent / f"{data.name}{tag}_edges"
 
 
-def ensure_edges(data: Path, scene=None) -> Path:
+def ensure_edges(data: Path, scene=None, downscale: int = 1) -> Path:
     """Edge cache from the town's ground-truth building masks (no SAM 3 needed)."""
     from sharpsplat.edges.cache import build_cache
     from sharpsplat.edges.masks import SceneMasks
@@ -65,16 +68,17 @@ def ensure_edges(data: Path, scene=None) -> Path:
     if scene is None:
         from sharpsplat.scene import load_scene
 
-        scene = load_scene(data)
-    out = edges_dir(data)
+        scene = load_scene(data, downscale=downscale)
+    out = edges_dir(data, downscale)
     build_cache(scene.train, SceneMasks(), out, previews=False, progress=False)
     return out
 
 
-def ensure_edges_elsewhere(data: Path) -> Path:
+def ensure_edges_elsewhere(data: Path, downscale: int = 1) -> Path:
     """Build/refresh the cache in a child process, so its memory is not this process's peak."""
-    subprocess.run([sys.executable, __file__, "--build-edges", "--data", str(data)], check=True)
-    return edges_dir(data)
+    cmd = [sys.executable, __file__, "--build-edges", "--data", str(data)]
+    subprocess.run([*cmd, "--downscale", str(downscale)], check=True)
+    return edges_dir(data, downscale)
 
 
 def run_mode(args: argparse.Namespace) -> dict:
@@ -87,9 +91,11 @@ def run_mode(args: argparse.Namespace) -> dict:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.mode not in MODES:
+        raise SystemExit(f"unknown mode {args.mode!r}; modes: {', '.join(MODES)}")
     data = Path(args.data)
-    scene = load_scene(data)
-    edges = ensure_edges_elsewhere(data) if args.mode == "sharpsplat" else None
+    scene = load_scene(data, downscale=args.downscale)
+    edges = ensure_edges_elsewhere(data, args.downscale) if args.mode == "sharpsplat" else None
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(
             data=str(data),
@@ -101,6 +107,8 @@ def run_mode(args: argparse.Namespace) -> dict:
             progress=False,
             checkpoint_every=0,
             seed=args.seed,
+            downscale=args.downscale,
+            strategy="mcmc" if args.mode == "mcmc" else TrainConfig.strategy,
         )
         cfg.loss.lambda_edge = args.lambda_edge if args.mode == "sharpsplat" else 0.0
         tr = Trainer(cfg, scene)
@@ -219,7 +227,8 @@ def main() -> int:
     ap.add_argument("--lambda-edge", type=float, default=LossConfig.lambda_edge)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
-    ap.add_argument("--modes", default="baseline,sharpsplat")
+    ap.add_argument("--modes", default="baseline,sharpsplat", help=f"of {', '.join(MODES)}")
+    ap.add_argument("--downscale", type=int, default=1, help="image downscale of --data")
     ap.add_argument("--mode", help=argparse.SUPPRESS)  # internal: run one mode, print JSON
     ap.add_argument("--build-edges", action="store_true", help=argparse.SUPPRESS)  # internal
     ap.add_argument(
@@ -236,7 +245,7 @@ def main() -> int:
     args = ap.parse_args()
 
     if args.build_edges:
-        ensure_edges(Path(args.data))
+        ensure_edges(Path(args.data), downscale=args.downscale)
         return 0
     if args.mode:
         print("RESULT " + json.dumps(run_mode(args)))
@@ -250,7 +259,15 @@ def main() -> int:
     for mode in args.modes.split(","):
         # A fresh process per mode: its peak RSS is that mode's alone.
         cmd = [sys.executable, __file__, "--mode", mode, "--data", str(data)]
-        for k in ("steps", "backend", "lambda_edge", "seed", "threads", "report_every"):
+        for k in (
+            "steps",
+            "backend",
+            "lambda_edge",
+            "seed",
+            "threads",
+            "report_every",
+            "downscale",
+        ):
             cmd += [f"--{k.replace('_', '-')}", str(getattr(args, k))]
         # stderr (progress lines) passes through; stdout carries the result.
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=os.environ.copy())

@@ -336,9 +336,12 @@ class MaskConfig(Validated):
     score_threshold: float = option(0.5, "keep SAM 3 instances scoring above", ge=0, le=1)
     mask_threshold: float = option(0.5, "SAM 3 mask probability threshold", ge=0, le=1)
     device: str = option("auto", "auto, cpu, cuda, cuda:N")
+    # auto: bfloat16 on a CPU with native bf16 (AMX / AVX512-BF16: ~2.9x faster than float32
+    # for the full-size model, docs/edges.md), float32 elsewhere
     sam3_dtype: str = option(
-        "float32", "SAM 3 weights' dtype", choices=("float32", "bfloat16", "float16")
-    )
+        "auto", "SAM 3 weights' dtype (auto: bfloat16 on CPUs with native bf16, else float32)",
+        choices=("auto", "float32", "bfloat16", "float16"),
+    )  # fmt: skip
     batch_size: int = option(1, "images per SAM 3 / CLIPSeg batch", ge=1)
     clipseg_model: str = option(
         "CIDAS/clipseg-rd64-refined", "CLIPSeg folder or Hub id", metavar="PATH_OR_ID"

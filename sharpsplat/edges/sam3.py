@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +35,21 @@ from sharpsplat.edges.hub import (
 )
 from sharpsplat.edges.masks import MaskSource
 from sharpsplat.scene.types import View
+
+NO_QUERY = -1e4  # union logit of a photo where no query was kept: below any threshold
+SAM3_DTYPES = ("auto", "float32", "bfloat16", "float16")
+
+
+def cpu_has_native_bf16() -> bool:
+    """True when this CPU does bf16 arithmetic natively (AMX-BF16 or AVX512-BF16, read from
+    /proc/cpuinfo), so oneDNN runs bf16 matmuls faster than float32 ones; False elsewhere
+    (other systems included: no detection, no surprise)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return any(f in flags.split() for f in ("amx_bf16", "avx512_bf16"))
+
 
 # PIL resample codes used in preprocessor configs -> torch interpolate modes.
 _RESAMPLE = {0: "nearest", 2: "bilinear", 3: "bicubic"}
@@ -118,7 +134,8 @@ class Sam3Masks(MaskSource):
         score_threshold: keep a query when sigmoid(logit) * sigmoid(presence) exceeds this.
         mask_threshold: a kept query's pixel is building when its mask probability exceeds it.
         device: "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
-        dtype: "float32" (default), "bfloat16" or "float16" (CUDA).
+        dtype: "float32" (default), "bfloat16", "float16" (CUDA) or "auto" (see
+            :meth:`resolved_dtype`).
         batch_size: images per vision-encoder batch.
     """
 
@@ -148,8 +165,8 @@ class Sam3Masks(MaskSource):
         for name, t in (("score_threshold", score_threshold), ("mask_threshold", mask_threshold)):
             if not 0.0 < t < 1.0:
                 raise ValueError(f"{name} must be in (0, 1), got {t}")
-        if dtype not in ("float32", "bfloat16", "float16"):
-            raise ValueError(f"dtype must be float32, bfloat16 or float16, got {dtype!r}")
+        if dtype not in SAM3_DTYPES:
+            raise ValueError(f"dtype must be one of {', '.join(SAM3_DTYPES)}, got {dtype!r}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.model_id = str(model)
@@ -158,6 +175,7 @@ class Sam3Masks(MaskSource):
         self.device_name = device
         self.dtype_name = dtype
         self.batch_size = int(batch_size)
+        self._dtype: str | None = None  # resolved_dtype(), once
         self._loaded: dict[str, Any] | None = None
         self._text: tuple[Any, Any] | None = None
         self.stats: dict[str, dict[str, Any]] = {}
@@ -177,7 +195,7 @@ class Sam3Masks(MaskSource):
             "prompts": self.prompts,
             "score_threshold": self.score_threshold,
             "mask_threshold": self.mask_threshold,
-            "dtype": self.dtype_name,
+            "dtype": self.resolved_dtype(),  # the masks depend on it; "auto" as resolved here
         }
 
     def validate(self, views: Sequence[View]) -> None:
@@ -187,6 +205,37 @@ class Sam3Masks(MaskSource):
                 raise FileNotFoundError(f"SAM 3 model folder not found: {folder}")
             check_model_folder(folder)
 
+    def _device(self) -> str:
+        device = self.device_name
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise RuntimeError("--device cuda requested but no CUDA GPU is available")
+        return device
+
+    def resolved_dtype(self) -> str:
+        """The dtype the model runs in: ``auto`` is bfloat16 on a CPU with native bf16 (AMX or
+        AVX512-BF16), float32 elsewhere (CUDA included, as before). bfloat16 asked of a CPU
+        without native bf16 falls back to float32 with one warning (emulated bf16 is slower
+        than float32 there); float16 needs CUDA."""
+        if self._dtype is not None:
+            return self._dtype
+        want, device = self.dtype_name, self._device()
+        on_cpu = not device.startswith("cuda")
+        if want == "auto":
+            want = "bfloat16" if on_cpu and cpu_has_native_bf16() else "float32"
+        elif want == "bfloat16" and on_cpu and not cpu_has_native_bf16():
+            warnings.warn(
+                "--sam3-dtype bfloat16: this CPU has no native bf16 (AMX or AVX512-BF16), "
+                "where emulated bf16 is slower than float32; using float32",
+                stacklevel=2,
+            )
+            want = "float32"
+        elif want == "float16" and on_cpu:
+            raise ValueError("--sam3-dtype float16 needs CUDA; use bfloat16 or float32 on a CPU")
+        self._dtype = want
+        return want
+
     # ---- loading --------------------------------------------------------------------------
     def load(self) -> dict[str, Any]:
         """Load model, tokenizer and preprocessing (once). Errors are one line with advice."""
@@ -195,14 +244,8 @@ class Sam3Masks(MaskSource):
 
         folder = resolve_model_folder(self.model_id)
         check_model_folder(folder)
-        device = self.device_name
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise RuntimeError("--device cuda requested but no CUDA GPU is available")
-        dtype = getattr(torch, self.dtype_name)
-        if dtype is not torch.float32 and device == "cpu":
-            raise ValueError(f"--sam3-dtype {self.dtype_name} needs CUDA; use float32 on CPU")
+        device = self._device()
+        dtype = getattr(torch, self.resolved_dtype())
         from transformers import AutoTokenizer, Sam3Model
 
         try:
@@ -252,6 +295,12 @@ class Sam3Masks(MaskSource):
 
     # ---- inference ------------------------------------------------------------------------
     def masks(self, images: Sequence[Any], views: Sequence[View]) -> list[np.ndarray]:
+        mask_logit = math.log(self.mask_threshold / (1.0 - self.mask_threshold))
+        return [(u > mask_logit).numpy() for u in self.union_logits(images, views)]
+
+    def union_logits(self, images: Sequence[Any], views: Sequence[View]) -> list[torch.Tensor]:
+        """Per image, the max over prompts and kept queries of the mask logits, upsampled to
+        the photo ([H, W] float32, CPU; NO_QUERY where no query was kept)."""
         from transformers.modeling_outputs import BaseModelOutputWithPooling
         from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
 
@@ -259,8 +308,7 @@ class Sam3Masks(MaskSource):
         model, device = m["model"], m["device"]
         text, att = self._text_embeds()
         n_prompts = text.shape[0]
-        mask_logit = math.log(self.mask_threshold / (1.0 - self.mask_threshold))
-        out: list[np.ndarray] = []
+        out: list[torch.Tensor] = []
         with torch.inference_mode():
             pixels = m["pre"](images, device, m["dtype"])
             vision = model.get_vision_features(pixel_values=pixels)
@@ -289,7 +337,7 @@ class Sam3Masks(MaskSource):
                     "best_score": float(scores.max()) if scores.numel() else 0.0,
                 }
                 if not bool(keep.any()):
-                    out.append(np.zeros((h, w), dtype=bool))
+                    out.append(torch.full((h, w), NO_QUERY))
                     continue
                 logits = res.pred_masks.float()[keep]  # [K, h', w']
                 # Union before upsampling: max of logits over kept queries, one resize, one
@@ -297,7 +345,7 @@ class Sam3Masks(MaskSource):
                 # boundaries interleave within one low-res pixel).
                 union = logits.amax(dim=0)[None, None]
                 union = F.interpolate(union, size=(h, w), mode="bilinear", align_corners=False)
-                out.append((union[0, 0] > mask_logit).cpu().numpy())
+                out.append(union[0, 0].float().cpu())
         return out
 
     def info(self, view: View) -> dict[str, Any]:

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from sharpsplat.config import SAM3_PROMPTS
-from sharpsplat.edges.sam3 import Preprocess, Sam3Masks
+from sharpsplat.edges.sam3 import NO_QUERY, Preprocess, Sam3Masks, cpu_has_native_bf16
 from sharpsplat.scene.types import View
 
 
@@ -59,7 +59,10 @@ def test_tiny_sam3_matches_independent_reference(tiny_sam3: Path) -> None:
     views = [_view("a.png", 32, 32), _view("b.png", 32, 32)]
     prompts = ["building", "roof", "white building facade"]
     # Random weights give scores around 0.25; a low threshold keeps some queries, not all.
-    src = Sam3Masks(str(tiny_sam3), prompts=prompts, score_threshold=0.25, device="cpu")
+    # float32 as the reference (the default, auto, may run bfloat16 on this CPU)
+    src = Sam3Masks(
+        str(tiny_sam3), prompts=prompts, score_threshold=0.25, device="cpu", dtype="float32"
+    )
     ours = src.masks(images, views)
     kept_any = False
     for img, view, mine in zip(images, views, ours, strict=True):
@@ -127,6 +130,45 @@ def test_threshold_high_gives_empty_masks_with_stats(tiny_sam3: Path) -> None:
     (mask,) = src.masks([torch.rand(20, 30, 3)], [_view("x.png", 30, 20)])
     assert mask.shape == (20, 30) and not mask.any()
     assert sum(src.info(_view("x.png", 30, 20))["kept_per_prompt"].values()) == 0
+
+
+@pytest.mark.skipif(not cpu_has_native_bf16(), reason="this CPU has no native bf16")
+def test_bfloat16_on_the_cpu_agrees_with_float32(tiny_sam3: Path) -> None:
+    # Issue "Speed to the next level": mask logits' correlation >= 0.99, masks' IoU >= 0.98.
+    g = torch.Generator().manual_seed(5)
+    images = [torch.rand(48, 64, 3, generator=g) for _ in range(4)]
+    views = [_view(f"{i}.png", 64, 48) for i in range(4)]
+    runs = {}
+    for dtype in ("float32", "bfloat16"):
+        src = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cpu", dtype=dtype)
+        runs[dtype] = (src.union_logits(images, views), src.masks(images, views))
+        assert src.load()["model"].dtype == getattr(torch, dtype)
+    (l32, m32), (l16, m16) = runs["float32"], runs["bfloat16"]
+    for a, b, ma, mb in zip(l32, l16, m32, m16, strict=True):
+        assert a.min() > NO_QUERY  # some query kept: the logits are compared, not the filler
+        corr = float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])
+        iou = (ma & mb).sum() / (ma | mb).sum()
+        assert corr >= 0.99 and iou >= 0.98, (corr, iou)
+        assert not np.array_equal(ma, mb) or not torch.equal(a, b)  # bf16 did run: not fp32
+
+
+def test_dtype_auto_and_the_cpu_fallbacks(tiny_sam3: Path, monkeypatch) -> None:
+    from sharpsplat.edges import sam3
+
+    native = cpu_has_native_bf16()
+    auto = Sam3Masks(str(tiny_sam3), device="cpu", dtype="auto")
+    assert auto.resolved_dtype() == ("bfloat16" if native else "float32")
+    assert auto.key()["dtype"] == auto.resolved_dtype()  # the cache key names what ran
+    monkeypatch.setattr(sam3, "cpu_has_native_bf16", lambda: False)
+    assert Sam3Masks(str(tiny_sam3), device="cpu", dtype="auto").resolved_dtype() == "float32"
+    emulated = Sam3Masks(str(tiny_sam3), device="cpu", dtype="bfloat16")
+    with pytest.warns(UserWarning, match="no native bf16 .* using float32"):
+        assert emulated.resolved_dtype() == "float32"
+    assert emulated.load()["model"].dtype == torch.float32
+    with pytest.raises(ValueError, match="float16 needs CUDA"):
+        Sam3Masks(str(tiny_sam3), device="cpu", dtype="float16").load()
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        Sam3Masks(str(tiny_sam3), dtype="int4")
 
 
 def test_preprocess_reads_config_and_normalises(tmp_path: Path) -> None:
@@ -214,8 +256,9 @@ def test_corrupt_weights_give_one_line_error(tiny_sam3: Path, tmp_path: Path) ->
 def test_tiny_sam3_on_cuda_matches_cpu(tiny_sam3: Path) -> None:
     img = torch.rand(32, 32, 3, generator=torch.Generator().manual_seed(5))
     v = _view("a.png", 32, 32)
-    cpu = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cpu").masks([img], [v])[0]
-    gpu = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cuda").masks([img], [v])[0]
+    both = {"score_threshold": 0.25, "dtype": "float32"}
+    cpu = Sam3Masks(str(tiny_sam3), device="cpu", **both).masks([img], [v])[0]
+    gpu = Sam3Masks(str(tiny_sam3), device="cuda", **both).masks([img], [v])[0]
     assert (cpu != gpu).mean() < 0.01
 
 

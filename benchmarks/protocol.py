@@ -73,6 +73,7 @@ METHODS: dict[str, dict[str, object]] = {
 # What each result keeps: per view, and as means over the test views.
 VIEW_KEYS = ("psnr", "ssim", "lpips", "edge_psnr", "covisible", "psnr_covisible", "edge_loss")
 MEAN_KEYS = (*VIEW_KEYS, "edge_ssim", "edge_f1", "gmsd")
+TRAIN_EDGE_VIEWS = 24  # training views scored for the training-view L_edge, at most
 
 
 def scene_dir(name: str) -> Path:
@@ -169,6 +170,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
             run, iteration=it, scene=scene_obj, save_renders=False, progress=False, edges=cache
         )
         per_view = {r["name"]: {k: r.get(k) for k in VIEW_KEYS} for r in res.per_image}
+        train_edge = train_edge_loss(run, it, scene_obj, cache)
         record = {
             "scene": scene,
             "config": config,
@@ -183,18 +185,77 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
             "test_views": len(scene_obj.test),
             "num_gaussians": res.info.get("num_gaussians"),
             "mean": {k: res.mean.get(k) for k in MEAN_KEYS},
+            "train_edge_loss": train_edge,
+            "train_edge_views": len(train_edge_views(scene_obj)),
             "per_view": per_view,
             "train_wall_s": wall,
             "git": _git_rev(),
             "machine": platform.processor() or platform.machine(),
         }
         path = result_path(scene, config, method, it, seed, iterations)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(record, indent=1, default=_json_default) + "\n")
-        tmp.replace(path)
+        _write_json(path, record)
         written.append(path)
     return written
+
+
+def train_edge_views(scene_obj) -> list:
+    return scene_obj.train[:: math.ceil(len(scene_obj.train) / TRAIN_EDGE_VIEWS)]
+
+
+def train_edge_loss(run: Path, iteration: int, scene_obj, cache: Path) -> float:
+    """Mean L_edge (no gradient) over at most TRAIN_EDGE_VIEWS evenly spaced training views at
+    ``iteration``: where the edge term trains. With the held-out ``edge_loss`` beside it, the report shows
+    whether the term lowers edge error where it trains and whether that carries over."""
+    from sharpsplat.config import load_config
+    from sharpsplat.evaluate.evaluate import evaluate_model
+    from sharpsplat.gaussians.model import GaussianModel
+
+    cfg = load_config(run / "config.json")
+    ply = run / "point_cloud" / f"iteration_{iteration}" / "point_cloud.ply"
+    res = evaluate_model(
+        GaussianModel.from_ply(ply), train_edge_views(scene_obj),
+        background=cfg.background, backend=cfg.backend, antialias=cfg.antialias,
+        edges=cache, alpha_max=cfg.alpha_max, lpips=False,
+    )  # fmt: skip
+    vals = [r["edge_loss"] for r in res.per_image if not math.isnan(r["edge_loss"])]
+    return statistics.fmean(vals) if vals else math.nan
+
+
+def rescore(runs_root: Path, scene: str | None) -> int:
+    """Adds ``train_edge_loss`` to stored results that lack it, from their run folders under
+    ``runs_root`` (``<scene>/<config>/<method>/it<N>_seed<S>``, as `run` lays them out)."""
+    from sharpsplat.scene import load_scene
+
+    done = 0
+    for path in sorted(RESULTS.glob(f"{scene or '*'}/*/*/*.json")):
+        rec = json.loads(path.read_text())
+        if rec.get("train_edge_loss") is not None:
+            continue
+        run = runs_root / rec["scene"] / rec["config"] / rec["method"]
+        run = run / f"it{rec['iterations']}_seed{rec['seed']}"
+        if not (run / "point_cloud" / f"iteration_{rec['iteration']}").is_dir():
+            print(f"{path.relative_to(RESULTS)}: no run folder {run}", file=sys.stderr)
+            continue
+        data = scene_dir(rec["scene"])
+        scene_obj = load_scene(data, downscale=rec["downscale"])
+        rec["train_edge_loss"] = train_edge_loss(
+            run, rec["iteration"], scene_obj, edge_cache(rec["scene"], data)
+        )
+        rec["train_edge_views"] = len(train_edge_views(scene_obj))
+        _write_json(path, rec)
+        done += 1
+        print(
+            f"{path.relative_to(RESULTS)}: train L_edge {rec['train_edge_loss']:.4f}",
+            file=sys.stderr,
+        )
+    return done
+
+
+def _write_json(path: Path, record: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1, default=_json_default) + "\n")
+    tmp.replace(path)
 
 
 def _json_default(x):
@@ -249,6 +310,50 @@ def _welch_ci(a: list[float], b: list[float]) -> tuple[float, float]:
     return lo, hi
 
 
+# The report's metrics: (record key, label). train_edge_loss is a record field, the rest are
+# means over the held-out views.
+REPORT_METRICS = (
+    ("psnr", "PSNR"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("edge_psnr", "edge PSNR"),
+    ("edge_f1", "edge F1"), ("gmsd", "GMSD"), ("edge_loss", "L_edge held-out"),
+    ("train_edge_loss", "L_edge train"),
+)  # fmt: skip
+
+
+def _values(records: list[dict], key: str) -> list[float]:
+    vals = [r.get(key) if key == "train_edge_loss" else r["mean"].get(key) for r in records]
+    return [float(v) for v in vals if v is not None and math.isfinite(float(v))]
+
+
+def verdict(key: str, lo: float, hi: float) -> str:
+    """ "better" / "worse" / "not distinguishable" from the 95 % interval of A − B."""
+    from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
+
+    if math.isnan(lo) or lo <= 0 <= hi:
+        return "not distinguishable"
+    higher = {**HIGHER_IS_BETTER, "edge_loss": False, "train_edge_loss": False}[key]
+    return "better" if (lo > 0) == higher else "worse"
+
+
+def mechanism(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
+    """The edge term's mechanism: L_edge on training views (where it trains) and on held-out
+    views, per method, mean ± sd over seeds; 3DGS's is computed alike, without gradient."""
+    rows = []
+    for key in order:
+        tr = _values(groups[key], "train_edge_loss")
+        te = _values(groups[key], "edge_loss")
+        if not tr and not te:
+            continue
+        cells = [f"{statistics.fmean(v):.4f} ± {statistics.stdev(v) if len(v) > 1 else math.nan:.4f} ({len(v)})"
+                 if v else "–" for v in (tr, te)]  # fmt: skip
+        rows.append(f"| {' | '.join(key)} | {cells[0]} | {cells[1]} |")
+    if not rows:
+        return []
+    head = ["L_edge where the term trains and on new views (mean ± sd over seeds, (runs)):", "",
+            "| scene | config | method | iter | training views | held-out views |",
+            "|---|---|---|---|---|---|"]  # fmt: skip
+    return head + rows
+
+
 def report(scene: str | None) -> str:
     recs = load_results(scene)
     groups: dict[tuple, list[dict]] = {}
@@ -268,11 +373,9 @@ def report(scene: str | None) -> str:
             f"{s['psnr_sd']:.2f} | {s['worst_gap']:.1f} | {s['ssim']:.4f} | {s['lpips']:.4f} | "
             f"{s['edge_psnr']:.2f} | {s['gaussians']:.0f} | {s['wall_s']:.0f} |"
         )
-    lines += [
-        "",
-        "| scene | iter | A − B | seeds | Δ PSNR | 95 % CI | Δ edge PSNR | 95 % CI |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    lines += ["", "| scene | iter | A − B | seeds | metric | Δ (A − B) | 95 % CI | verdict |",
+              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    verdicts = []
     for sc, config, method, it in order:
         group = groups[(sc, config, method, it)]
         refs = []
@@ -283,17 +386,22 @@ def report(scene: str | None) -> str:
         for ref in refs:
             if ref not in groups:
                 continue
-            cells = []
-            for k in ("psnr", "edge_psnr"):
-                a = [r["mean"][k] for r in group]
-                b = [r["mean"][k] for r in groups[ref]]
+            name = f"{config}/{method} − {ref[1]}/{ref[2]}"
+            by_verdict: dict[str, list[str]] = {}
+            for k, label in REPORT_METRICS:
+                a, b = _values(group, k), _values(groups[ref], k)
+                if not a or not b:
+                    continue
                 lo, hi = _welch_ci(a, b)
                 d = statistics.fmean(a) - statistics.fmean(b)
-                cells.append(f"{d:+.2f} | [{lo:+.2f}, {hi:+.2f}]")
-            lines.append(
-                f"| {sc} | {it} | {config}/{method} − {ref[1]}/{ref[2]} | "
-                f"{len(group)}/{len(groups[ref])} | {' | '.join(cells)} |"
-            )
+                v = verdict(k, lo, hi)
+                by_verdict.setdefault(v, []).append(label)
+                lines.append(f"| {sc} | {it} | {name} | {len(a)}/{len(b)} | {label} | {d:+.4g} | "
+                             f"[{lo:+.4g}, {hi:+.4g}] | {v} |")  # fmt: skip
+            parts = [f"{v}: {', '.join(m)}" for v, m in sorted(by_verdict.items())]
+            verdicts.append(f"- {sc} @ {it}, {name}: " + "; ".join(parts))
+    lines += ["", "Verdicts (from the 95 % intervals, never from one run):", *verdicts]
+    lines += ["", *mechanism(groups, order)]
     return "\n".join(lines)
 
 
@@ -308,9 +416,15 @@ def main() -> int:
     r.add_argument("--iterations", type=int, default=2000)
     p = sub.add_parser("report", help="aggregate the stored results")
     p.add_argument("--scene", choices=sorted(SCENES))
+    q = sub.add_parser("rescore", help="add the training-view L_edge to stored results")
+    q.add_argument("--scene", choices=sorted(SCENES))
+    q.add_argument("--runs", type=Path, default=BUILD / "runs", help="the run folders' root")
     args = ap.parse_args()
     if args.cmd == "report":
         print(report(args.scene))
+        return 0
+    if args.cmd == "rescore":
+        print(f"{rescore(args.runs, args.scene)} results rescored", file=sys.stderr)
         return 0
     for seed in (int(s) for s in args.seeds.split(",")):
         if result_path(args.scene, args.config, args.method, args.iterations, seed).is_file():

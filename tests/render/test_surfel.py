@@ -1,0 +1,115 @@
+"""2DGS surfels: the reference renderer against closed forms (a single surfel's alpha, depth,
+median depth and normal, facing the camera and tilted)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from sharpsplat.render.surfel import MEDIAN_T, rasterize_surfels_reference
+
+W = H = 32
+F = 100.0
+
+
+def _camera() -> tuple[torch.Tensor, torch.Tensor]:
+    K = torch.tensor([[F, 0.0, W / 2], [0.0, F, H / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    return torch.eye(4, dtype=torch.float64), K
+
+
+def _pixels() -> tuple[torch.Tensor, torch.Tensor]:
+    ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    return xs.double() + 0.5, ys.double() + 0.5
+
+
+def _one(quat, scales, centre=(0.0, 0.0, 2.0), opacity=0.9):
+    viewmat, K = _camera()
+    d = torch.float64
+    return rasterize_surfels_reference(
+        torch.tensor([centre], dtype=d), torch.tensor([quat], dtype=d),
+        torch.tensor([scales], dtype=d), torch.tensor([opacity], dtype=d),
+        torch.ones(1, 3, dtype=d), viewmat, K, W, H, alpha_max=0.99,
+    )  # fmt: skip
+
+
+def test_a_surfel_facing_the_camera_matches_the_closed_form():
+    su, sv, o, z0 = 0.1, 0.2, 0.9, 2.0
+    out = _one([1.0, 0.0, 0.0, 0.0], [su, sv], opacity=o)
+    x, y = _pixels()
+    # The plane z = z0: a pixel's ray meets it at X = z0 (x - cx) / f, Y = z0 (y - cy) / f.
+    u, v = z0 * (x - W / 2) / F / su, z0 * (y - H / 2) / F / sv
+    rho3 = u * u + v * v
+    rho2 = 2 * ((x - W / 2) ** 2 + (y - H / 2) ** 2)  # low-pass around the projected centre
+    alpha = o * torch.exp(-0.5 * torch.minimum(rho3, rho2))
+    alpha = torch.where(alpha >= 1 / 255, alpha, torch.zeros_like(alpha))
+    torch.testing.assert_close(out["alpha"][..., 0], alpha, atol=1e-12, rtol=1e-10)
+    covered = alpha > 0
+    assert covered.sum() > 50  # the disk covers a real patch of pixels
+    depth = out["depth"][..., 0]
+    torch.testing.assert_close(depth[covered], torch.full_like(depth[covered], z0))
+    median = out["median_depth"][..., 0]
+    assert torch.equal(median > 0, alpha >= 1 - MEDIAN_T)  # T = 1 - alpha <= 0.5
+    torch.testing.assert_close(median[median > 0], torch.full_like(median[median > 0], z0))
+    # the normal, composited like a colour: alpha * (0, 0, -1), facing the camera
+    want = torch.stack([torch.zeros_like(alpha), torch.zeros_like(alpha), -alpha], dim=-1)
+    torch.testing.assert_close(out["normals"], want, atol=1e-12, rtol=1e-10)
+    torch.testing.assert_close(out["feats"], alpha[..., None].expand(H, W, 3))
+
+
+@pytest.mark.parametrize("angle", [30.0, 60.0])
+def test_a_tilted_surfel_gives_the_depth_of_its_plane(angle):
+    # Rotated about the y axis: normal m = (sin, 0, cos); the plane through c = (0, 0, 2).
+    th = math.radians(angle)
+    quat = [math.cos(th / 2), 0.0, math.sin(th / 2), 0.0]
+    out = _one(quat, [0.3, 0.3], opacity=0.95)
+    x, y = _pixels()
+    dx, dy = (x - W / 2) / F, (y - H / 2) / F
+    m = (math.sin(th), 0.0, math.cos(th))
+    lam = (2.0 * m[2]) / (dx * m[0] + dy * m[1] + m[2])  # ray depth at the plane
+    alpha = out["alpha"][..., 0]
+    # where the surfel itself (not the low-pass bound) covers the pixel, the depth is exact
+    far_from_centre = 2 * ((x - W / 2) ** 2 + (y - H / 2) ** 2) > 40
+    sel = (alpha > 0.05) & far_from_centre
+    assert sel.sum() > 20
+    torch.testing.assert_close(out["depth"][..., 0][sel], lam[sel])
+    # normal: (sin, 0, cos) points away from the camera at the origin, so it is flipped
+    n = out["normals"][sel] / alpha[sel][:, None]
+    torch.testing.assert_close(n, torch.tensor([-m[0], 0.0, -m[2]], dtype=n.dtype).expand_as(n))
+
+
+def test_an_edge_on_surfel_still_covers_its_centre_pixel():
+    # Seen exactly edge-on (normal perpendicular to the view direction): the ray never meets
+    # the plane's interior except along a line; the low-pass bound keeps a small blob.
+    quat = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]  # normal along x
+    out = _one(quat, [0.2, 0.2], centre=(0.0, 0.0, 2.0), opacity=0.9)
+    alpha = out["alpha"][..., 0]
+    assert torch.isfinite(alpha).all() and torch.isfinite(out["depth"]).all()
+    assert alpha.max() > 0.3 and alpha[H // 2 - 1 : H // 2 + 1, W // 2 - 1 : W // 2 + 1].min() > 0
+    assert int((alpha > 0).sum()) < 200  # a thin line plus the bound, not the whole disk
+
+
+def test_surfels_behind_the_camera_or_transparent_are_culled():
+    out = _one([1.0, 0.0, 0.0, 0.0], [0.1, 0.1], centre=(0.0, 0.0, -2.0))
+    assert int(out["radii"][0]) == 0 and out["alpha"].max() == 0
+    out = _one([1.0, 0.0, 0.0, 0.0], [0.1, 0.1], opacity=1e-3)  # below 1/255 everywhere
+    assert int(out["radii"][0]) == 0 and out["alpha"].max() == 0
+
+
+def test_gradients_flow_to_every_parameter():
+    g = torch.Generator().manual_seed(0)
+    n = 6
+    means = (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5) * 0.6
+    means[:, 2] += 2.0
+    quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    scales = 0.05 + 0.1 * torch.rand(n, 2, generator=g, dtype=torch.float64)
+    opac = 0.3 + 0.6 * torch.rand(n, generator=g, dtype=torch.float64)
+    cols = torch.rand(n, 3, generator=g, dtype=torch.float64)
+    params = [p.requires_grad_() for p in (means, quats, scales, opac, cols)]
+    viewmat, K = _camera()
+    out = rasterize_surfels_reference(*params, viewmat, K, W, H)
+    loss = out["feats"].sum() + out["depth"].sum() + out["normals"].square().sum()
+    loss.backward()
+    for p in params:
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0

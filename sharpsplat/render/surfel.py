@@ -214,6 +214,60 @@ def composite_surfels(
     return w @ feats, acc, depth, median
 
 
+def rasterize_surfels(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    feats: torch.Tensor,
+    viewmat: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    backend: str = "cpu",
+    background: torch.Tensor | None = None,
+    alpha_max: float = 0.99,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+) -> dict[str, torch.Tensor]:
+    """Surfels rendered by ``backend`` ("cpu": our C++ kernel, float32; "reference": plain
+    PyTorch, any float dtype). Arguments and outputs as `rasterize_surfels_reference`."""
+    if backend == "reference":
+        return rasterize_surfels_reference(
+            means, quats, scales, opacities, feats, viewmat, K, width, height,
+            background=background, alpha_max=alpha_max, near_plane=near_plane,
+            far_plane=far_plane,
+        )  # fmt: skip
+    if backend != "cpu":
+        raise ValueError(f"surfels render on the 'cpu' or 'reference' backend, not {backend!r}")
+    from sharpsplat.render.surfel_cpu import composite_surfels_cpu
+
+    geom, normals = surfel_geometry(means, quats, scales, viewmat, K)
+    radius, rect = surfel_footprint(
+        means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane
+    )
+    allf = torch.cat([feats, normals], dim=-1)
+    f, alpha, depth, median = composite_surfels_cpu(
+        geom, allf, opacities, rect, K, width, height, alpha_max
+    )
+    alpha = alpha[..., None]
+    out_feats = f[..., : feats.shape[1]]
+    if background is not None:
+        bg = torch.zeros(feats.shape[1], dtype=f.dtype, device=f.device)
+        bg[:3] = background
+        out_feats = out_feats + (1 - alpha) * bg
+    return {
+        "feats": out_feats,
+        "alpha": alpha,
+        "depth": depth[..., None],
+        "median_depth": median[..., None],
+        "normals": f[..., feats.shape[1] :],
+        "radii": radius.to(torch.int32),
+        "depths": geom[:, CZ].detach(),
+    }
+
+
 def rasterize_surfels_reference(
     means: torch.Tensor,
     quats: torch.Tensor,

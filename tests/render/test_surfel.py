@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from sharpsplat.render.surfel import MEDIAN_T, rasterize_surfels_reference
+from sharpsplat.render.surfel import MEDIAN_T, rasterize_surfels, rasterize_surfels_reference
 
 W = H = 32
 F = 100.0
@@ -113,3 +113,66 @@ def test_gradients_flow_to_every_parameter():
     loss.backward()
     for p in params:
         assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
+
+
+# --- the cpu backend (C++) against the reference ------------------------------------------------
+
+
+def _scene(n: int, seed: int, w: int = 48, h: int = 40):
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([1.6, 1.2, 1.0])
+    means[:, 2] += 2.5
+    quats = torch.randn(n, 4, generator=g)
+    scales = 0.03 + 0.15 * torch.rand(n, 2, generator=g)
+    opac = 0.2 + 0.75 * torch.rand(n, generator=g)
+    feats = torch.rand(n, 3, generator=g)
+    K = torch.tensor([[60.0, 0, w / 2 + 0.3], [0, 62.0, h / 2 - 0.4], [0, 0, 1]])
+    view = torch.eye(4)
+    view[:3, 3] = torch.tensor([0.05, -0.02, 0.1])
+    return (means, quats, scales, opac, feats), view, K, w, h
+
+
+def _render(backend, params, view, K, w, h, dtype):
+    ps = [p.detach().to(dtype).requires_grad_() for p in params]
+    bg = torch.tensor([0.2, 0.1, 0.3], dtype=dtype)
+    out = rasterize_surfels(*ps, view.to(dtype), K.to(dtype), w, h, backend=backend, background=bg)
+    return ps, out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cpu_matches_the_reference_forward_and_gradients(seed):
+    params, view, K, w, h = _scene(40, seed)
+    p_cpu, o_cpu = _render("cpu", params, view, K, w, h, torch.float32)
+    p_ref, o_ref = _render("reference", params, view, K, w, h, torch.float64)
+    for k in ("feats", "alpha", "depth", "normals", "median_depth"):
+        torch.testing.assert_close(o_cpu[k].double(), o_ref[k], atol=1e-5, rtol=1e-5, msg=k)
+    assert torch.equal(o_cpu["radii"], o_ref["radii"])
+    assert float(o_ref["alpha"].detach().mean()) > 0.1  # the surfels cover a good part of the image
+    g = torch.Generator().manual_seed(100 + seed)
+    weights = {
+        k: torch.rand(o_ref[k].shape, generator=g) for k in ("feats", "alpha", "depth", "normals")
+    }
+
+    def loss(o):
+        return sum((o[k] * weights[k].to(o[k].dtype)).sum() for k in weights)
+
+    loss(o_cpu).backward()
+    loss(o_ref).backward()
+    for name, a, b in zip(
+        ("means", "quats", "scales", "opacities", "feats"), p_cpu, p_ref, strict=True
+    ):
+        scale = b.grad.abs().max()
+        assert scale > 0, name
+        err = (a.grad.double() - b.grad).abs().max() / scale
+        assert err <= 1e-4, f"{name}: relative error {err:.2e}"
+
+
+def test_cpu_gradients_are_reproducible():
+    params, view, K, w, h = _scene(40, 3)
+    grads = []
+    for _ in range(2):
+        ps, out = _render("cpu", params, view, K, w, h, torch.float32)
+        (out["feats"].sum() + out["depth"].sum()).backward()
+        grads.append([p.grad.clone() for p in ps])
+    for a, b in zip(*grads, strict=True):
+        assert torch.equal(a, b)

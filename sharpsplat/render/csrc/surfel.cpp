@@ -1,0 +1,303 @@
+// 2DGS surfel rasterizer for the 'cpu' backend: forward and backward of the compositing of
+// image-space surfel geometry (sharpsplat/render/surfel.py: surfel_geometry, whose formulas
+// this file evaluates per pixel, and whose gradients PyTorch autograd carries on to the means,
+// rotations and scales).
+//
+// Per pixel and surfel (d = ((x - cx) / fx, (y - cy) / fy, 1)):
+//   lambda = c.n / d.n;  u = lambda d.U - c.U;  v = lambda d.V - c.V
+//   rho3 = u^2 + v^2 (inf if |d.n| <= eps or lambda <= 0);  rho2 = 2 |pixel - mu|^2
+//   alpha = min(alpha_max, o exp(-min(rho3, rho2) / 2)), skipped below 1/255
+//   z = lambda (rho3 <= rho2) or c_z
+// Features are composited front to back in the centres' depth order (stable), stopping before
+// transmittance would fall below T_MIN; outputs the features, alpha, expected depth and the
+// median depth (the z where transmittance first falls to 0.5 or below).
+//
+// Tiles run in parallel; the backward accumulates into per-thread buffers (static round-robin
+// tiles) summed in thread order, so gradients are bitwise reproducible for a thread count.
+
+#include <torch/extension.h>
+#include <omp.h>
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+#include <vector>
+
+namespace {
+
+constexpr int TILE = 16;
+constexpr int GD = 15;  // geometry columns: n(3) U(3) V(3) cn cU cV mu(2) cz
+constexpr float ALPHA_MIN = 1.f / 255.f;
+constexpr float T_MIN = 1e-4f;
+constexpr float PARALLEL_EPS = 1e-10f;
+constexpr float MEDIAN_T = 0.5f;
+
+struct Bins {
+  std::vector<int32_t> order;    // [V] surfel id at each depth-sorted position
+  std::vector<int32_t> offsets;  // [n_tiles + 1]
+  std::vector<int32_t> ids;      // depth-sorted positions per tile
+};
+
+// Surfels with a non-empty tile rectangle, sorted by centre depth (stable), binned per tile.
+Bins bin(const float* geom, const int32_t* rect, int64_t N, int tiles_x, int tiles_y) {
+  Bins b;
+  for (int64_t i = 0; i < N; ++i)
+    if (rect[4 * i + 1] > rect[4 * i] && rect[4 * i + 3] > rect[4 * i + 2]) b.order.push_back((int32_t)i);
+  std::stable_sort(b.order.begin(), b.order.end(),
+                   [&](int32_t p, int32_t q) { return geom[p * GD + 14] < geom[q * GD + 14]; });
+  const int n_tiles = tiles_x * tiles_y;
+  std::vector<int64_t> count(n_tiles + 1, 0);
+  for (int32_t i : b.order) {
+    const int32_t* r = rect + 4 * i;
+    for (int ty = r[2]; ty < r[3]; ++ty)
+      for (int tx = r[0]; tx < r[1]; ++tx) ++count[ty * tiles_x + tx + 1];
+  }
+  for (int t = 0; t < n_tiles; ++t) count[t + 1] += count[t];
+  TORCH_CHECK(count[n_tiles] < INT32_MAX, "too many tile-surfel intersections");
+  b.offsets.assign(count.begin(), count.end());
+  b.ids.resize(count[n_tiles]);
+  std::vector<int64_t> cur(count.begin(), count.end() - 1);
+  for (size_t s = 0; s < b.order.size(); ++s) {
+    const int32_t* r = rect + 4 * b.order[s];
+    for (int ty = r[2]; ty < r[3]; ++ty)
+      for (int tx = r[0]; tx < r[1]; ++tx) b.ids[cur[ty * tiles_x + tx]++] = (int32_t)s;
+  }
+  return b;
+}
+
+// One surfel at one pixel: alpha before the cap test (pre), the capped alpha, depth, and
+// what the backward needs to route gradients.
+struct Eval {
+  float alpha, z;
+  bool use3, capped;
+  float lam, dn, dU, dV, u, v, ex, ey, G;
+};
+
+inline Eval eval_at(const float* g, float o, float px, float py, float dx, float dy, float amax) {
+  Eval e;
+  e.dn = dx * g[0] + dy * g[1] + g[2];
+  e.dU = dx * g[3] + dy * g[4] + g[5];
+  e.dV = dx * g[6] + dy * g[7] + g[8];
+  bool hit = std::fabs(e.dn) > PARALLEL_EPS;
+  e.lam = g[9] / (hit ? e.dn : 1.f);
+  hit = hit && e.lam > 0.f;
+  e.u = e.lam * e.dU - g[10];
+  e.v = e.lam * e.dV - g[11];
+  const float rho3 = hit ? e.u * e.u + e.v * e.v : INFINITY;
+  e.ex = px - g[12];
+  e.ey = py - g[13];
+  const float rho2 = 2.f * (e.ex * e.ex + e.ey * e.ey);
+  e.use3 = rho3 <= rho2;
+  const float rho = e.use3 ? rho3 : rho2;
+  e.G = std::exp(-0.5f * rho);
+  const float a = o * e.G;
+  e.capped = a > amax;
+  e.alpha = e.capped ? amax : a;
+  e.z = e.use3 ? e.lam : g[14];
+  return e;
+}
+
+}  // namespace
+
+// -> feats [H, W, F], alpha [H, W], depth [H, W] expected, median [H, W], last [H, W] int32
+// (list entries processed per pixel), tfinal [H, W], offsets, ids, order (for the backward).
+std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feats, torch::Tensor opac,
+                                          torch::Tensor rect, double fx, double fy, double cx, double cy,
+                                          int64_t width, int64_t height, double alpha_max) {
+  const int64_t N = geom.size(0);
+  const int F = (int)feats.size(1);
+  const int W = (int)width, H = (int)height;
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+  const float* gp = geom.data_ptr<float>();
+  const float* fp = feats.data_ptr<float>();
+  const float* op = opac.data_ptr<float>();
+  Bins b = bin(gp, rect.data_ptr<int32_t>(), N, tiles_x, tiles_y);
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto i32 = torch::TensorOptions().dtype(torch::kInt32);
+  auto out = torch::zeros({H, W, F}, f32);
+  auto alpha = torch::zeros({H, W}, f32);
+  auto depth = torch::zeros({H, W}, f32);
+  auto median = torch::zeros({H, W}, f32);
+  auto last = torch::zeros({H, W}, i32);
+  auto tfinal = torch::ones({H, W}, f32);
+  float *oo = out.data_ptr<float>(), *oa = alpha.data_ptr<float>(), *od = depth.data_ptr<float>();
+  float *om = median.data_ptr<float>(), *ot = tfinal.data_ptr<float>();
+  int32_t* ol = last.data_ptr<int32_t>();
+  const float ifx = 1.f / (float)fx, ify = 1.f / (float)fy, fcx = (float)cx, fcy = (float)cy;
+  const float amax = (float)alpha_max;
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
+    const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
+    const int start = b.offsets[tile], n = b.offsets[tile + 1] - start;
+    std::vector<float> acc(F);
+    for (int y = y0; y < std::min(y0 + TILE, H); ++y)
+      for (int x = x0; x < std::min(x0 + TILE, W); ++x) {
+        const float px = (float)x + 0.5f, py = (float)y + 0.5f;
+        const float dx = (px - fcx) * ifx, dy = (py - fcy) * ify;
+        std::fill(acc.begin(), acc.end(), 0.f);
+        float T = 1.f, Z = 0.f, med = 0.f;
+        bool have_med = false;
+        int lst = 0;
+        for (int k = 0; k < n; ++k) {
+          const int32_t i = b.order[b.ids[start + k]];
+          const Eval e = eval_at(gp + (size_t)i * GD, op[i], px, py, dx, dy, amax);
+          if (e.alpha < ALPHA_MIN) continue;
+          const float testT = T * (1.f - e.alpha);
+          if (testT < T_MIN) break;
+          const float w = e.alpha * T;
+          const float* f = fp + (size_t)i * F;
+          for (int c = 0; c < F; ++c) acc[c] += w * f[c];
+          Z += w * e.z;
+          T = testT;
+          lst = k + 1;
+          if (!have_med && T <= MEDIAN_T) {
+            med = e.z;
+            have_med = true;
+          }
+        }
+        const int64_t pix = (int64_t)y * W + x;
+        for (int c = 0; c < F; ++c) oo[pix * F + c] = acc[c];
+        const float A = 1.f - T;
+        oa[pix] = A;
+        od[pix] = A > 0.f ? Z / A : 0.f;
+        om[pix] = med;
+        ol[pix] = lst;
+        ot[pix] = T;
+      }
+  }
+  auto vec = [&](const std::vector<int32_t>& v) {
+    return torch::from_blob((void*)v.data(), {(int64_t)v.size()}, i32).clone();
+  };
+  return {out, alpha, depth, median, last, tfinal, vec(b.offsets), vec(b.ids), vec(b.order)};
+}
+
+// -> v_geom [N, GD], v_feats [N, F], v_opac [N], given the output gradients v_feats_img
+// [H, W, F], v_alpha [H, W], v_depth [H, W] (each may be empty: zeros).
+std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor feats, torch::Tensor opac,
+                                           double fx, double fy, double cx, double cy, int64_t width,
+                                           int64_t height, double alpha_max, torch::Tensor offsets,
+                                           torch::Tensor ids, torch::Tensor order, torch::Tensor last,
+                                           torch::Tensor tfinal, torch::Tensor depth_out,
+                                           torch::Tensor v_img, torch::Tensor v_alpha, torch::Tensor v_depth) {
+  const int64_t N = geom.size(0);
+  const int F = (int)feats.size(1);
+  const int W = (int)width, H = (int)height;
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+  const int64_t V = order.numel();
+  const int NG = GD + F + 1;  // per-surfel slots: geometry, features, opacity
+  const float* gp = geom.data_ptr<float>();
+  const float* fp = feats.data_ptr<float>();
+  const float* op = opac.data_ptr<float>();
+  const int32_t* offs = offsets.data_ptr<int32_t>();
+  const int32_t* pid = ids.data_ptr<int32_t>();
+  const int32_t* pord = order.data_ptr<int32_t>();
+  const int32_t* plast = last.data_ptr<int32_t>();
+  const float* pT = tfinal.data_ptr<float>();
+  const float* pD = depth_out.data_ptr<float>();
+  const float* gimg = v_img.numel() ? v_img.data_ptr<float>() : nullptr;
+  const float* ga = v_alpha.numel() ? v_alpha.data_ptr<float>() : nullptr;
+  const float* gd = v_depth.numel() ? v_depth.data_ptr<float>() : nullptr;
+  const float ifx = 1.f / (float)fx, ify = 1.f / (float)fy, fcx = (float)cx, fcy = (float)cy;
+  const float amax = (float)alpha_max;
+  const int nt = omp_get_max_threads();
+  std::vector<float> buf((size_t)nt * V * NG, 0.f);
+  int team = nt;
+#pragma omp parallel num_threads(nt)
+  {
+#pragma omp single nowait
+    team = omp_get_num_threads();
+    float* mine = buf.data() + (size_t)omp_get_thread_num() * V * NG;
+    std::vector<float> B(F), gC(F);
+#pragma omp for schedule(static, 1)
+    for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
+      const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
+      const int start = offs[tile];
+      for (int y = y0; y < std::min(y0 + TILE, H); ++y)
+        for (int x = x0; x < std::min(x0 + TILE, W); ++x) {
+          const int64_t pix = (int64_t)y * W + x;
+          const int n = plast[pix];
+          if (n == 0) continue;
+          const float px = (float)x + 0.5f, py = (float)y + 0.5f;
+          const float dx = (px - fcx) * ifx, dy = (py - fcy) * ify;
+          const float Tf = pT[pix], A = 1.f - Tf;
+          for (int c = 0; c < F; ++c) gC[c] = gimg ? gimg[pix * F + c] : 0.f;
+          // depth = Z / A: dL/dZ = gD / A; alpha's own gradient gets -gD depth / A
+          const float gD = gd ? gd[pix] : 0.f;
+          const float gZ = A > 0.f ? gD / A : 0.f;
+          const float gA = (ga ? ga[pix] : 0.f) - (A > 0.f ? gD * pD[pix] / A : 0.f);
+          std::fill(B.begin(), B.end(), 0.f);
+          float Bz = 0.f, Ba = 0.f, T = Tf;  // composited behind the current one; T after it
+          for (int k = n - 1; k >= 0; --k) {
+            const int32_t s = pid[start + k];
+            const int32_t i = pord[s];
+            const float* g = gp + (size_t)i * GD;
+            const Eval e = eval_at(g, op[i], px, py, dx, dy, amax);
+            if (e.alpha < ALPHA_MIN) continue;
+            const float om = 1.f - e.alpha;
+            T = T / om;  // transmittance before this surfel
+            const float w = e.alpha * T;
+            const float* f = fp + (size_t)i * F;
+            float* acc = mine + (size_t)s * NG;
+            float g_alpha = 0.f;
+            for (int c = 0; c < F; ++c) {
+              g_alpha += gC[c] * T * (f[c] - B[c]);
+              acc[GD + c] += gC[c] * w;
+              B[c] = e.alpha * f[c] + om * B[c];
+            }
+            g_alpha += gZ * T * (e.z - Bz) + gA * T * (1.f - Ba);
+            const float g_z = gZ * w;
+            Bz = e.alpha * e.z + om * Bz;
+            Ba = e.alpha + om * Ba;
+            // alpha = min(amax, o G), G = exp(-rho / 2)
+            float g_rho = 0.f;
+            if (!e.capped) {
+              acc[GD + F] += g_alpha * e.G;
+              g_rho = -0.5f * g_alpha * e.alpha;
+            }
+            if (e.use3) {
+              const float g_u = g_rho * 2.f * e.u, g_v = g_rho * 2.f * e.v;
+              const float g_lam = g_u * e.dU + g_v * e.dV + g_z;
+              const float g_dU = g_u * e.lam, g_dV = g_v * e.lam;
+              const float g_dn = -g_lam * e.lam / e.dn;
+              acc[0] += g_dn * dx;
+              acc[1] += g_dn * dy;
+              acc[2] += g_dn;
+              acc[3] += g_dU * dx;
+              acc[4] += g_dU * dy;
+              acc[5] += g_dU;
+              acc[6] += g_dV * dx;
+              acc[7] += g_dV * dy;
+              acc[8] += g_dV;
+              acc[9] += g_lam / e.dn;
+              acc[10] -= g_u;
+              acc[11] -= g_v;
+            } else {
+              acc[12] -= g_rho * 4.f * e.ex;
+              acc[13] -= g_rho * 4.f * e.ey;
+              acc[14] += g_z;
+            }
+          }
+        }
+    }
+  }
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto v_geom = torch::zeros({N, GD}, f32);
+  auto v_feats = torch::zeros({N, F}, f32);
+  auto v_opac = torch::zeros({N}, f32);
+  float *og = v_geom.data_ptr<float>(), *of = v_feats.data_ptr<float>(), *oo = v_opac.data_ptr<float>();
+  for (int64_t s = 0; s < V; ++s) {
+    const int64_t i = pord[s];
+    for (int t = 0; t < team; ++t) {
+      const float* b = buf.data() + ((size_t)t * V + s) * NG;
+      for (int c = 0; c < GD; ++c) og[i * GD + c] += b[c];
+      for (int c = 0; c < F; ++c) of[i * F + c] += b[GD + c];
+      oo[i] += b[GD + F];
+    }
+  }
+  return {v_geom, v_feats, v_opac};
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("surfel_forward", &surfel_forward, "2DGS surfel compositing, forward");
+  m.def("surfel_backward", &surfel_backward, "2DGS surfel compositing, backward");
+}

@@ -73,7 +73,9 @@ struct Eval {
   float lam, dn, dU, dV, u, v, ex, ey, G;
 };
 
-inline Eval eval_at(const float* g, float o, float px, float py, float dx, float dy, float amax) {
+// thr = 2 ln(255 o): alpha >= 1/255 exactly when rho <= thr, so larger rho skips the exp
+// (alpha is then set below ALPHA_MIN, as the exp would have made it).
+inline Eval eval_at(const float* g, float o, float thr, float px, float py, float dx, float dy, float amax) {
   Eval e;
   e.dn = dx * g[0] + dy * g[1] + g[2];
   e.dU = dx * g[3] + dy * g[4] + g[5];
@@ -89,11 +91,17 @@ inline Eval eval_at(const float* g, float o, float px, float py, float dx, float
   const float rho2 = 2.f * (e.ex * e.ex + e.ey * e.ey);
   e.use3 = rho3 <= rho2;
   const float rho = e.use3 ? rho3 : rho2;
+  e.z = e.use3 ? e.lam : g[14];
+  if (!(rho <= thr + 1e-3f)) {  // margin: the exp decides near the threshold, as in the reference
+    e.G = 0.f;
+    e.capped = false;
+    e.alpha = 0.f;
+    return e;
+  }
   e.G = std::exp(-0.5f * rho);
   const float a = o * e.G;
   e.capped = a > amax;
   e.alpha = e.capped ? amax : a;
-  e.z = e.use3 ? e.lam : g[14];
   return e;
 }
 
@@ -130,6 +138,14 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
     const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
     const int start = b.offsets[tile], n = b.offsets[tile + 1] - start;
     std::vector<float> acc(F);
+    // The tile's surfels, contiguous: geometry, opacity, threshold (rows of GD + 2).
+    std::vector<float> tg((size_t)n * (GD + 2));
+    for (int k = 0; k < n; ++k) {
+      const int32_t i = b.order[b.ids[start + k]];
+      std::copy(gp + (size_t)i * GD, gp + (size_t)(i + 1) * GD, tg.data() + (size_t)k * (GD + 2));
+      tg[(size_t)k * (GD + 2) + GD] = op[i];
+      tg[(size_t)k * (GD + 2) + GD + 1] = 2.f * std::log(255.f * op[i]);
+    }
     for (int y = y0; y < std::min(y0 + TILE, H); ++y)
       for (int x = x0; x < std::min(x0 + TILE, W); ++x) {
         const float px = (float)x + 0.5f, py = (float)y + 0.5f;
@@ -139,9 +155,10 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
         bool have_med = false;
         int lst = 0;
         for (int k = 0; k < n; ++k) {
-          const int32_t i = b.order[b.ids[start + k]];
-          const Eval e = eval_at(gp + (size_t)i * GD, op[i], px, py, dx, dy, amax);
+          const float* tk = tg.data() + (size_t)k * (GD + 2);
+          const Eval e = eval_at(tk, tk[GD], tk[GD + 1], px, py, dx, dy, amax);
           if (e.alpha < ALPHA_MIN) continue;
+          const int32_t i = b.order[b.ids[start + k]];
           const float testT = T * (1.f - e.alpha);
           if (testT < T_MIN) break;
           const float w = e.alpha * T;
@@ -207,11 +224,21 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
 #pragma omp single nowait
     team = omp_get_num_threads();
     float* mine = buf.data() + (size_t)omp_get_thread_num() * V * NG;
-    std::vector<float> B(F), gC(F);
+    std::vector<float> B(F), gC(F), tg;  // tg: the tile's surfels, as in the forward
 #pragma omp for schedule(static, 1)
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
       const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
       const int start = offs[tile];
+      int n_max = 0;  // entries any pixel of the tile used
+      for (int y = y0; y < std::min(y0 + TILE, H); ++y)
+        for (int x = x0; x < std::min(x0 + TILE, W); ++x) n_max = std::max(n_max, plast[(int64_t)y * W + x]);
+      tg.resize((size_t)n_max * (GD + 2));
+      for (int k = 0; k < n_max; ++k) {
+        const int32_t i = pord[pid[start + k]];
+        std::copy(gp + (size_t)i * GD, gp + (size_t)(i + 1) * GD, tg.data() + (size_t)k * (GD + 2));
+        tg[(size_t)k * (GD + 2) + GD] = op[i];
+        tg[(size_t)k * (GD + 2) + GD + 1] = 2.f * std::log(255.f * op[i]);
+      }
       for (int y = y0; y < std::min(y0 + TILE, H); ++y)
         for (int x = x0; x < std::min(x0 + TILE, W); ++x) {
           const int64_t pix = (int64_t)y * W + x;
@@ -230,8 +257,8 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
           for (int k = n - 1; k >= 0; --k) {
             const int32_t s = pid[start + k];
             const int32_t i = pord[s];
-            const float* g = gp + (size_t)i * GD;
-            const Eval e = eval_at(g, op[i], px, py, dx, dy, amax);
+            const float* tk = tg.data() + (size_t)k * (GD + 2);
+            const Eval e = eval_at(tk, tk[GD], tk[GD + 1], px, py, dx, dy, amax);
             if (e.alpha < ALPHA_MIN) continue;
             const float om = 1.f - e.alpha;
             T = T / om;  // transmittance before this surfel

@@ -23,6 +23,8 @@ from sharpsplat.options import Validated, check_fields, finite_float, option, pa
 
 BACKENDS = ("auto", "cpu", "cuda", "reference")
 STRATEGIES = ("default", "mcmc")
+# 3dgs: Gaussians; 2dgs: planar surfels (Huang et al. 2024; render/surfel.py), cpu/reference
+PRIMITIVES = ("3dgs", "2dgs")
 ANTIALIAS = ("none", "mip")  # Mip-Splatting's filters (gaussians/filter3d.py)
 APPEARANCES = ("none", "affine")  # per-image colour compensation (train/appearance.py)
 
@@ -211,6 +213,13 @@ class LossConfig(Validated):
         0.0, "edge-aware densification: raise the densify statistic by 1 + B * mean E_SAM "
         "under each Gaussian (0 = off)", metavar="B", ge=0,
     )  # fmt: skip
+    # 2DGS only (train/surfel_loss.py): 1 - (rendered normal . normal of the rendered depth),
+    # weighted by alpha. The paper's 0.05 from 7000 of 30000 steps; from a quarter of our
+    # shorter runs' usual budget on (the geometry has settled a little by then).
+    normal_consistency: float = option(
+        0.05, "2DGS: weight of the normal-consistency loss", metavar="W", ge=0
+    )
+    normal_from_iter: int = option(500, "2DGS: add it from this iteration on", ge=0)
 
 
 @dataclass
@@ -412,6 +421,10 @@ class TrainConfig(Validated):
     progress: bool = option(True, "tqdm progress bar")
     # Inria's adaptive density control, or MCMC (relocation, growth to a cap, noise)
     strategy: str = option("default", "densification strategy", choices=STRATEGIES)
+    primitive: str = option(
+        "3dgs", "3dgs (Gaussians) or 2dgs (planar surfels; cpu/reference backends, default "
+        "strategy, no Mip filters)", choices=PRIMITIVES,
+    )  # fmt: skip
     # per-image exposure / white-balance compensation, for auto-exposure flights
     appearance: str = option(
         "none", "per-image colour compensation (affine: a 3x3 matrix + offset per photo)",
@@ -485,6 +498,9 @@ class CompareConfig(Validated):
     backend: str = option(TrainConfig.backend, "rasterizer backend", choices=BACKENDS)
     device: str = option(TrainConfig.device, "training device: auto, cpu, cuda, cuda:N")
     strategy: str = option(TrainConfig.strategy, "densification strategy", choices=STRATEGIES)
+    primitive: str = option(
+        TrainConfig.primitive, "3dgs (Gaussians) or 2dgs (planar surfels)", choices=PRIMITIVES
+    )
     overrides: dict[str, Any] = field(default_factory=dict)
     mask_source: str = option(
         "auto", "masks of the edge maps built here when --edges is not given; auto = the "

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from sharpsplat.atomic import atomic_write_text
-from sharpsplat.config import BACKENDS, STRATEGIES, LossConfig, TrainConfig
+from sharpsplat.config import BACKENDS, PRIMITIVES, STRATEGIES, LossConfig, TrainConfig
 from sharpsplat.options import finite_float, parse_list
 
 _LAMBDAS = parse_list(finite_float, "finite numbers")
@@ -110,6 +110,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=STRATEGIES,
         help=f"densification strategy (default {TrainConfig.strategy})",
     )
+    parser.add_argument(
+        "--primitive",
+        default=TrainConfig.primitive,
+        choices=PRIMITIVES,
+        help=f"3dgs (Gaussians) or 2dgs (planar surfels) (default {TrainConfig.primitive})",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the town and the training")
     parser.add_argument(
         "--seeds",
@@ -155,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         test_every=b.test_every,
         backend=args.backend,
         strategy=args.strategy,
+        primitive=args.primitive,
         overrides=b.overrides(),
         mask_source="scene",
         lpips=not args.no_lpips,

@@ -71,6 +71,7 @@ def train_config(
         backend=cc.backend,
         device=cc.device,
         strategy=cc.strategy,
+        primitive=cc.primitive,
         progress=cc.progress,
     )
     try:

@@ -156,4 +156,4 @@ def baked_model(model: GaussianModel, filter3d: torch.Tensor) -> GaussianModel:
     params["log_scales"] = torch.log(filtered_scales(scales, filter3d))
     op = filtered_opacities(model.opacities, scales, filter3d)
     params["opacity_logits"] = torch.logit(op.clamp(1e-12, 1.0 - 1e-7))
-    return GaussianModel(params, model.sh_degree)
+    return GaussianModel(params, model.sh_degree, primitive=model.primitive)

@@ -27,10 +27,14 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from sharpsplat.gaussians.ply import read_gaussian_ply, write_gaussian_ply
+from sharpsplat.config import PRIMITIVES
+from sharpsplat.gaussians.ply import ply_primitive, read_gaussian_ply, write_gaussian_ply
 from sharpsplat.gaussians.sh import num_sh_bases, rgb_to_sh_dc
 
 PARAM_NAMES = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
+# A surfel's third log-scale: flat along its normal, so splits sample offsets in its plane and
+# a 3DGS viewer shows the PLY as thin disks.
+FLAT_LOG_SCALE = -20.0
 
 
 class GaussianModel:
@@ -40,9 +44,16 @@ class GaussianModel:
         params: name -> ``torch.nn.Parameter`` (see the module docstring for shapes).
         optimizers: name -> Adam, after :meth:`create_optimizers`; empty before.
         sh_degree: maximum SH degree the coefficients are stored for (0..3).
+        primitive: "3dgs" (Gaussians) or "2dgs" (surfels, render/surfel.py: the first two
+            scales span the disk, the third is held at FLAT_LOG_SCALE and unused).
     """
 
-    def __init__(self, params: dict[str, torch.Tensor], sh_degree: int) -> None:
+    def __init__(
+        self, params: dict[str, torch.Tensor], sh_degree: int, primitive: str = "3dgs"
+    ) -> None:
+        if primitive not in PRIMITIVES:
+            raise ValueError(f"primitive must be one of {', '.join(PRIMITIVES)}, got {primitive!r}")
+        self.primitive = primitive
         missing = [k for k in PARAM_NAMES if k not in params]
         if missing:
             raise ValueError(f"GaussianModel needs parameters {missing}")
@@ -174,7 +185,7 @@ class GaussianModel:
             rest = np.concatenate([rest, pad], axis=1)
         params = {name: torch.from_numpy(np.ascontiguousarray(d[name])) for name in PARAM_NAMES}
         params["sh_rest"] = torch.from_numpy(np.ascontiguousarray(rest))
-        return cls(params, degree)
+        return cls(params, degree, primitive=ply_primitive(path))
 
     def save_ply(self, path: str | os.PathLike) -> None:
         """Write the standard 3DGS PLY (atomic; see gaussians/ply.py for the layout)."""
@@ -187,6 +198,7 @@ class GaussianModel:
             opacity_logits=p["opacity_logits"],
             log_scales=p["log_scales"],
             quats=p["quats"],
+            primitive=self.primitive,
         )
 
     # ----------------------------------------------------------------- activations
@@ -256,6 +268,16 @@ class GaussianModel:
             opt.zero_grad(set_to_none=True)
 
     # ----------------------------------------------------------------- state
+    def make_surfels(self) -> GaussianModel:
+        """Turn the model into 2DGS surfels (in place): the third scale flat (FLAT_LOG_SCALE),
+        the disk spanned by the first two. Call before :meth:`create_optimizers`."""
+        if self.optimizers:
+            raise RuntimeError("make the model surfels before creating its optimizers")
+        with torch.no_grad():
+            self.params["log_scales"][:, 2] = FLAT_LOG_SCALE
+        self.primitive = "2dgs"
+        return self
+
     def to(self, device: str | torch.device) -> GaussianModel:
         """Move the parameters (call before :meth:`create_optimizers`)."""
         if self.optimizers:
@@ -267,6 +289,7 @@ class GaussianModel:
         """Parameters and optimizer states (for checkpoints)."""
         return {
             "sh_degree": self.sh_degree,
+            "primitive": self.primitive,
             "params": {k: v.detach().clone() for k, v in self.params.items()},
             "optimizers": {k: opt.state_dict() for k, opt in self.optimizers.items()},
         }
@@ -275,6 +298,7 @@ class GaussianModel:
         """Restore :meth:`state_dict` output; recreates the optimizers when ``optim`` is given."""
         device = self.device
         self.sh_degree = int(state["sh_degree"])
+        self.primitive = str(state.get("primitive", "3dgs"))  # checkpoints before 2DGS
         self.params = {k: torch.nn.Parameter(state["params"][k].to(device)) for k in PARAM_NAMES}
         self.optimizers = {}
         if optim is not None:

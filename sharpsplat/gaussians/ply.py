@@ -20,6 +20,8 @@ from plyfile import PlyData, PlyElement
 
 from sharpsplat.atomic import atomic_save
 
+PRIMITIVE_COMMENT = "sharpsplat primitive"  # "comment sharpsplat primitive 2dgs" in a header
+
 
 def write_gaussian_ply(
     path: str | os.PathLike,
@@ -29,12 +31,15 @@ def write_gaussian_ply(
     opacity_logits: np.ndarray,
     log_scales: np.ndarray,
     quats: np.ndarray,
+    primitive: str = "3dgs",
 ) -> None:
     """Write a 3DGS PLY atomically (temporary file + os.replace).
 
     Args:
         means: [N, 3]; sh_dc: [N, 1, 3] or [N, 3]; sh_rest: [N, K, 3] (K may be 0);
         opacity_logits: [N]; log_scales: [N, 3]; quats: [N, 4] w x y z.
+        primitive: "2dgs" adds the header comment PRIMITIVE_COMMENT (other tools ignore
+            comments and see flat Gaussians); "3dgs" writes none.
     """
 
     n = means.shape[0]
@@ -65,7 +70,8 @@ def write_gaussian_ply(
     vertex = np.empty(n, dtype=[(name, "f4") for name in names])
     for i, name in enumerate(names):
         vertex[name] = columns[:, i]
-    ply = PlyData([PlyElement.describe(vertex, "vertex")])
+    comments = [f"{PRIMITIVE_COMMENT} {primitive}"] if primitive != "3dgs" else []
+    ply = PlyData([PlyElement.describe(vertex, "vertex")], comments=comments)
 
     atomic_save(Path(path), ply.write)
 
@@ -75,7 +81,7 @@ def read_gaussian_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
     Returns:
         dict with means [N, 3], sh_dc [N, 1, 3], sh_rest [N, K, 3], opacity_logits [N],
-        log_scales [N, 3], quats [N, 4] (w x y z), all float32.
+        log_scales [N, 3], quats [N, 4] (w x y z), all float32 (the primitive: `ply_primitive`).
     Raises:
         FileNotFoundError: no such file. ValueError: not a 3DGS PLY (names the missing field).
     """
@@ -115,6 +121,17 @@ def read_gaussian_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
         "log_scales": cols([f"scale_{i}" for i in range(3)]),
         "quats": cols([f"rot_{i}" for i in range(4)]),
     }
+
+
+def ply_primitive(path: str | os.PathLike) -> str:
+    """ "2dgs" when the PLY's header says so (a PRIMITIVE_COMMENT line), else "3dgs"."""
+    with open(path, "rb") as f:
+        header = f.read(65536).split(b"end_header", 1)[0].decode("ascii", "replace")
+    for line in header.splitlines():
+        words = line.split()
+        if words[:3] == ["comment", *PRIMITIVE_COMMENT.split()] and len(words) == 4:
+            return words[3]
+    return "3dgs"
 
 
 def find_run_ply(run: str | os.PathLike, iteration: int | None = None) -> tuple[Path, int | None]:

@@ -48,6 +48,10 @@ def render_view(
     """
     device = model.device
     degree = model.sh_degree if sh_degree is None else sh_degree
+    if model.primitive == "2dgs":
+        if filter3d is not None or antialiased or absgrad:
+            raise ValueError("2DGS surfels render without Mip filters or absgrad")
+        return _render_surfels(model, view, background, backend, degree, alpha_max)
     viewmat = torch.as_tensor(view.viewmat, dtype=torch.float32, device=device)
     K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
     if background is not None:
@@ -75,4 +79,47 @@ def render_view(
         absgrad=absgrad,
         alpha_max=alpha_max,
         backend=backend,
+    )
+
+
+def _render_surfels(
+    model: GaussianModel,
+    view: View,
+    background: torch.Tensor | None,
+    backend: str,
+    degree: int,
+    alpha_max: float,
+) -> RenderOutput:
+    """`render_view` for a 2DGS model (render/surfel.py): SH colours in PyTorch, the disk
+    spanned by the first two scales; depth is the expected depth, plus normals and the
+    median depth."""
+    from sharpsplat.render.reference import sh_colors
+    from sharpsplat.render.surfel import rasterize_surfels
+
+    if backend not in ("auto", "cpu", "reference"):
+        raise ValueError(f"2DGS surfels render on the cpu or reference backend, not {backend!r}")
+    device = model.device
+    viewmat = torch.as_tensor(view.viewmat, dtype=torch.float32, device=device)
+    K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
+    if background is not None:
+        background = background.to(device=device, dtype=torch.float32)
+    colors = sh_colors(degree, model.sh(degree), model.means, viewmat)
+    b = "reference" if backend == "reference" else "cpu"
+    out = rasterize_surfels(
+        model.means, model.params["quats"], model.scales[:, :2], model.opacities, colors,
+        viewmat, K, int(view.width), int(view.height), backend=b, background=background,
+        alpha_max=alpha_max,
+    )  # fmt: skip
+    return RenderOutput(
+        image=out["feats"],
+        alpha=out["alpha"],
+        depth=out["depth"],
+        radii=out["radii"],
+        visible=out["radii"] > 0,
+        means2d=out["means2d"],
+        depths=out["depths"],
+        n_intersections=out["n_intersections"],
+        backend=b,
+        normals=out["normals"],
+        median_depth=out["median_depth"],
     )

@@ -176,7 +176,10 @@ def gaussian_frames(
     for view in views:
         with torch.no_grad():
             out = render_view(model, view, background=bg, backend=backend, **extra)
-        depth = out.depth[..., 0].detach().float().cpu().numpy()
+        # 2DGS: the median depth (the paper meshes from it: the surface where transmittance
+        # halves, not an average over the surfels behind it)
+        d = out.median_depth if out.median_depth is not None else out.depth
+        depth = d[..., 0].detach().float().cpu().numpy()
         alpha = out.alpha[..., 0].detach().float().cpu().numpy()
         depth = np.where(alpha > min_alpha, depth, 0.0).astype(np.float32)
         color = out.image.detach().float().cpu().clamp(0, 1).numpy()

@@ -51,17 +51,24 @@ def surfel_geometry(
     scales: torch.Tensor,
     viewmat: torch.Tensor,
     K: torch.Tensor,
+    screen_shift: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-surfel image-space geometry (differentiable) and the normal facing the camera.
 
     Args: means [N, 3], quats [N, 4] (w, x, y, z), scales [N, 2] (s_u, s_v > 0), viewmat
-        [4, 4] world-to-camera, K [3, 3].
+        [4, 4] world-to-camera, K [3, 3]; screen_shift [N, 2] pixels (zeros): each surfel moved
+        parallel to the image plane so its projected centre moves by it, so its gradient is
+        the screen-space gradient densification thresholds (as 3DGS's means2d).
     Returns: geom [N, GEOM_DIM] (columns above), normals [N, 3] unit, camera frame, turned
         towards the camera (c . normal <= 0).
     """
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     rot = quat_to_rotmat(quats)  # [N, 3, 3], columns t_u, t_v, t_w
     c = means @ R.T + t
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if screen_shift is not None:
+        z = c[:, 2:].detach()
+        c = c + torch.cat([screen_shift * z / torch.stack([fx, fy]), torch.zeros_like(z)], -1)
     a = (rot[:, :, 0] * scales[:, :1]) @ R.T
     b = (rot[:, :, 1] * scales[:, 1:2]) @ R.T
     n = torch.linalg.cross(a, b)
@@ -69,7 +76,6 @@ def surfel_geometry(
     nn = torch.where(nn > 0, nn, torch.ones_like(nn))  # degenerate: culled by the footprint
     U = torch.linalg.cross(b, n) / nn
     V = torch.linalg.cross(n, a) / nn
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     cz = c[:, 2]
     zs = torch.where(cz.abs() > 0, cz, torch.ones_like(cz))
     mu = torch.stack([fx * c[:, 0] / zs + cx, fy * c[:, 1] / zs + cy], dim=-1)
@@ -214,6 +220,16 @@ def composite_surfels(
     return w @ feats, acc, depth, median
 
 
+def _means2d(means: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """[N, 2] projected centres as a leaf that requires grad: `surfel_geometry` moves each
+    surfel by (means2d - its value), zero, so ``means2d.grad`` is the screen-space gradient."""
+    with torch.no_grad():
+        c = means @ viewmat[:3, :3].T + viewmat[:3, 3]
+        z = torch.where(c[:, 2].abs() > 0, c[:, 2], torch.ones_like(c[:, 2]))
+        m = torch.stack([K[0, 0] * c[:, 0] / z + K[0, 2], K[1, 1] * c[:, 1] / z + K[1, 2]], -1)
+    return m.requires_grad_(means.requires_grad)
+
+
 def rasterize_surfels(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -243,7 +259,8 @@ def rasterize_surfels(
         raise ValueError(f"surfels render on the 'cpu' or 'reference' backend, not {backend!r}")
     from sharpsplat.render.surfel_cpu import composite_surfels_cpu
 
-    geom, normals = surfel_geometry(means, quats, scales, viewmat, K)
+    means2d = _means2d(means, viewmat, K)
+    geom, normals = surfel_geometry(means, quats, scales, viewmat, K, means2d - means2d.detach())
     radius, rect = surfel_footprint(
         means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane
     )
@@ -265,6 +282,8 @@ def rasterize_surfels(
         "normals": f[..., feats.shape[1] :],
         "radii": radius.to(torch.int32),
         "depths": geom[:, CZ].detach(),
+        "means2d": means2d,
+        "n_intersections": int(((rect[:, 1] - rect[:, 0]) * (rect[:, 3] - rect[:, 2])).sum()),
     }
 
 
@@ -290,9 +309,11 @@ def rasterize_surfels_reference(
         as they are; the first three get ``background`` [3] behind them when given).
     Returns: {"feats": [H, W, F], "alpha": [H, W, 1], "depth": [H, W, 1] expected,
         "median_depth": [H, W, 1], "normals": [H, W, 3] (camera frame, facing the camera),
-        "radii": [N], "depths": [N] centre depths}.
+        "radii": [N], "depths": [N] centre depths, "means2d": [N, 2] projected centres whose
+        ``.grad`` after backward is the screen-space gradient, "n_intersections"}.
     """
-    geom, normals = surfel_geometry(means, quats, scales, viewmat, K)
+    means2d = _means2d(means, viewmat, K)
+    geom, normals = surfel_geometry(means, quats, scales, viewmat, K, means2d - means2d.detach())
     radius, rect = surfel_footprint(
         means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane
     )
@@ -333,4 +354,6 @@ def rasterize_surfels_reference(
         "normals": f[..., feats.shape[1] :],
         "radii": radius.to(torch.int32),
         "depths": geom[:, CZ].detach(),
+        "means2d": means2d,
+        "n_intersections": int(((rect[:, 1] - rect[:, 0]) * (rect[:, 3] - rect[:, 2])).sum()),
     }

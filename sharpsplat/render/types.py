@@ -30,6 +30,10 @@ class RenderOutput:
         depths: [N] camera-space z of every Gaussian's mean.
         n_intersections: number of (tile, Gaussian) pairs that were rasterized.
         backend: the backend that produced this output.
+        normals: [H, W, 3] composited camera-frame normals facing the camera (2DGS surfels;
+            None for 3DGS).
+        median_depth: [H, W, 1] the depth where transmittance first falls to 0.5 (2DGS; 0
+            where it never does; no gradient); None for 3DGS.
     """
 
     image: torch.Tensor
@@ -41,6 +45,8 @@ class RenderOutput:
     depths: torch.Tensor
     n_intersections: int
     backend: str
+    normals: torch.Tensor | None = None
+    median_depth: torch.Tensor | None = None
 
 
 def num_sh_bases(degree: int) -> int:

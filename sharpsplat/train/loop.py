@@ -50,6 +50,7 @@ from sharpsplat.train.appearance import make_appearance
 from sharpsplat.train.edge_term import loss_terms
 from sharpsplat.train.losses import dssim_loss, l1_loss, psnr
 from sharpsplat.train.schedules import active_sh_degree, exponential_lr
+from sharpsplat.train.surfel_loss import check_primitive, normal_consistency
 from sharpsplat.train.view_data import CompactViews
 
 PHASES = ("render", "loss", "backward", "optimizer", "densify")
@@ -81,6 +82,10 @@ def train(config: TrainConfig, scene=None, *, stop_after: int | None = None) -> 
 
 
 def _pick_device(cfg: TrainConfig) -> torch.device:
+    if cfg.primitive == "2dgs":  # the surfel kernels are CPU code (no gsplat 2DGS path yet)
+        if cfg.device not in ("auto", "cpu"):
+            raise ValueError(f"--primitive 2dgs trains on the CPU; --device {cfg.device} is not")
+        return torch.device("cpu")
     if cfg.device != "auto":
         try:
             device = torch.device(cfg.device)
@@ -211,6 +216,7 @@ class Trainer:
         self.loss_masks = CompactViews(
             [m.to(self.device) if m is not None else None for m in masks], [1.0] * n
         )
+        check_primitive(cfg)  # --primitive 2dgs: the settings surfels train with
         self.terms = loss_terms(cfg, self.views, self.device)
         # --appearance affine: a colour transform per training photo, applied to the render
         # before the loss, its pull to identity one more term; None (the default): no code runs
@@ -233,6 +239,8 @@ class Trainer:
                 seed=cfg.seed,
             )
         self.model.to(self.device)
+        if cfg.primitive == "2dgs" and self.model.primitive != "2dgs":
+            self.model.make_surfels()
         self.model.create_optimizers(cfg.optim, self.extent)
         centers = torch.tensor(np.stack([v.camera_center for v in self.views]), dtype=torch.float32)
         self.strategy = make_strategy(
@@ -365,6 +373,11 @@ class Trainer:
         if reg is not None:
             loss = loss + reg
         terms: dict[str, torch.Tensor] = {}
+        w_n = cfg.loss.normal_consistency
+        if out.normals is not None and w_n > 0 and step >= cfg.loss.normal_from_iter:
+            value = normal_consistency(out, torch.as_tensor(view.K, dtype=torch.float32))
+            loss = loss + w_n * value
+            terms["normal"] = value.detach()
         for term in self.terms:  # the plug-in point: the edge term, when lambda_edge > 0
             value = term.loss(step, idx, img, mask)
             if value is not None:
@@ -613,7 +626,8 @@ class Trainer:
 
     @property
     def term_names(self) -> tuple[str, ...]:
-        return tuple(t.name for t in self.terms)
+        surfel = ("normal",) if self.cfg.primitive == "2dgs" else ()  # 2DGS's own term
+        return (*surfel, *(t.name for t in self.terms))
 
     def _log(self, step: int, res: dict[str, Any], it_per_s: float) -> dict[str, Any]:
         ssim_value = 1.0 - float(res["dssim"])

@@ -158,6 +158,10 @@ def test_cpu_matches_the_reference_forward_and_gradients(seed):
 
     loss(o_cpu).backward()
     loss(o_ref).backward()
+    # the screen-space gradient densification reads
+    m_cpu, m_ref = o_cpu["means2d"].grad, o_ref["means2d"].grad
+    assert m_ref.abs().max() > 0
+    assert (m_cpu.double() - m_ref).abs().max() / m_ref.abs().max() <= 1e-4
     for name, a, b in zip(
         ("means", "quats", "scales", "opacities", "feats"), p_cpu, p_ref, strict=True
     ):

@@ -39,8 +39,9 @@ sys.path.insert(0, str(REPO))
 
 from sharpsplat.config import LossConfig  # noqa: E402  (light: no torch)
 
-# baseline: 3DGS, the default strategy; sharpsplat: + the edge term; mcmc: 3DGS, MCMC strategy
-MODES = ("baseline", "sharpsplat", "mcmc")
+# baseline: 3DGS, the default strategy; sharpsplat: + the edge term; mcmc: 3DGS, MCMC strategy;
+# 2dgs: the baseline with 2DGS surfels
+MODES = ("baseline", "sharpsplat", "mcmc", "2dgs")
 PHASES = ("render", "loss", "backward", "optimizer", "densify")
 
 
@@ -109,6 +110,7 @@ def run_mode(args: argparse.Namespace) -> dict:
             seed=args.seed,
             downscale=args.downscale,
             strategy="mcmc" if args.mode == "mcmc" else TrainConfig.strategy,
+            primitive="2dgs" if args.mode == "2dgs" else TrainConfig.primitive,
         )
         cfg.loss.lambda_edge = args.lambda_edge if args.mode == "sharpsplat" else 0.0
         tr = Trainer(cfg, scene)

@@ -108,7 +108,8 @@ def surfel_footprint(
     the near plane (rare, conservative).
 
     Returns: radius [N] float (half the larger side of the box, 0 = culled), rect [N, 4] long
-    (x0, x1, y0, y1 in tiles, half-open; zeros where culled).
+    (x0, x1, y0, y1 in tiles, half-open; zeros where culled), box [N, 4] float32 (x0, x1, y0,
+    y1 in pixels: no pixel centre outside it gets alpha >= 1/255; the cpu kernel skips them).
     """
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     rot = quat_to_rotmat(quats)
@@ -150,7 +151,8 @@ def surfel_footprint(
     radius = torch.where(hit, radius, torch.zeros_like(radius))
     rect = torch.stack([tx0, tx1, ty0, ty1], dim=-1).long()
     rect[~hit] = 0
-    return radius, rect
+    box = torch.stack([x0, x1, y0, y1], dim=-1).float()  # pixels; a small margin for rounding
+    return radius, rect, box + torch.tensor([-0.01, 0.01, -0.01, 0.01], device=box.device)
 
 
 def surfel_alpha_depth(
@@ -261,12 +263,12 @@ def rasterize_surfels(
 
     means2d = _means2d(means, viewmat, K)
     geom, normals = surfel_geometry(means, quats, scales, viewmat, K, means2d - means2d.detach())
-    radius, rect = surfel_footprint(
+    radius, rect, box = surfel_footprint(
         means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane
     )
     allf = torch.cat([feats, normals], dim=-1)
     f, alpha, depth, median = composite_surfels_cpu(
-        geom, allf, opacities, rect, K, width, height, alpha_max
+        geom, allf, opacities, rect, box, K, width, height, alpha_max
     )
     alpha = alpha[..., None]
     out_feats = f[..., : feats.shape[1]]
@@ -314,7 +316,7 @@ def rasterize_surfels_reference(
     """
     means2d = _means2d(means, viewmat, K)
     geom, normals = surfel_geometry(means, quats, scales, viewmat, K, means2d - means2d.detach())
-    radius, rect = surfel_footprint(
+    radius, rect, box = surfel_footprint(
         means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane
     )
     allf = torch.cat([feats, normals], dim=-1)

@@ -31,26 +31,26 @@ def _dense(g: torch.Tensor | None) -> torch.Tensor:
 
 class _SurfelRaster(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, geom, feats, opac, rect, cam, width, height, alpha_max):
+    def forward(ctx, geom, feats, opac, rect, box, cam, width, height, alpha_max):
         fx, fy, cx, cy = cam
         out = load_extension().surfel_forward(
-            geom, feats, opac, rect, fx, fy, cx, cy, width, height, alpha_max
+            geom, feats, opac, rect, box, fx, fy, cx, cy, width, height, alpha_max
         )
         img, alpha, depth, median, last, tfinal, offsets, ids, order = out
-        ctx.save_for_backward(geom, feats, opac, offsets, ids, order, last, tfinal, depth)
+        ctx.save_for_backward(geom, feats, opac, box, offsets, ids, order, last, tfinal, depth)
         ctx.cfg = (cam, width, height, alpha_max)
         ctx.mark_non_differentiable(median)
         return img, alpha, depth, median
 
     @staticmethod
     def backward(ctx, v_img, v_alpha, v_depth, _v_median):
-        geom, feats, opac, offsets, ids, order, last, tfinal, depth = ctx.saved_tensors
+        geom, feats, opac, box, offsets, ids, order, last, tfinal, depth = ctx.saved_tensors
         (fx, fy, cx, cy), width, height, alpha_max = ctx.cfg
         v_geom, v_feats, v_opac = load_extension().surfel_backward(
-            geom, feats, opac, fx, fy, cx, cy, width, height, alpha_max, offsets, ids, order,
-            last, tfinal, depth, _dense(v_img), _dense(v_alpha), _dense(v_depth),
+            geom, feats, opac, box, fx, fy, cx, cy, width, height, alpha_max, offsets, ids,
+            order, last, tfinal, depth, _dense(v_img), _dense(v_alpha), _dense(v_depth),
         )  # fmt: skip
-        return v_geom, v_feats, v_opac, None, None, None, None, None
+        return v_geom, v_feats, v_opac, None, None, None, None, None, None
 
 
 def composite_surfels_cpu(
@@ -58,15 +58,18 @@ def composite_surfels_cpu(
     feats: torch.Tensor,
     opacities: torch.Tensor,
     rect: torch.Tensor,
+    box: torch.Tensor,
     K: torch.Tensor,
     width: int,
     height: int,
     alpha_max: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """feats [H, W, F], alpha [H, W], expected depth [H, W], median depth [H, W] (float32)."""
+    """feats [H, W, F], alpha [H, W], expected depth [H, W], median depth [H, W] (float32);
+    ``rect`` [N, 4] tiles and ``box`` [N, 4] pixels from `surfel.surfel_footprint`."""
     cam = tuple(float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     f32 = torch.float32
     return _SurfelRaster.apply(
         geom.to(f32).contiguous(), feats.to(f32).contiguous(), opacities.to(f32).contiguous(),
-        rect.to(torch.int32).contiguous(), cam, int(width), int(height), float(alpha_max),
+        rect.to(torch.int32).contiguous(), box.to(f32).contiguous(), cam, int(width),
+        int(height), float(alpha_max),
     )  # fmt: skip

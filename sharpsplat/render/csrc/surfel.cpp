@@ -12,13 +12,16 @@
 // transmittance would fall below T_MIN; outputs the features, alpha, expected depth and the
 // median depth (the z where transmittance first falls to 0.5 or below).
 //
-// Tiles run in parallel; the backward accumulates into per-thread buffers (static round-robin
-// tiles) summed in thread order, so gradients are bitwise reproducible for a thread count.
+// Tiles run in parallel; within a tile each surfel visits the pixels of its box (surfel-major,
+// front to back in the forward, back to front in the backward). The backward accumulates into
+// per-thread buffers (static round-robin tiles) summed in thread order, so gradients are
+// bitwise reproducible for a thread count.
 
 #include <torch/extension.h>
 #include <omp.h>
 
 #include <algorithm>
+#include <cstring>
 #include <cmath>
 #include <numeric>
 #include <vector>
@@ -43,8 +46,26 @@ Bins bin(const float* geom, const int32_t* rect, int64_t N, int tiles_x, int til
   Bins b;
   for (int64_t i = 0; i < N; ++i)
     if (rect[4 * i + 1] > rect[4 * i] && rect[4 * i + 3] > rect[4 * i + 2]) b.order.push_back((int32_t)i);
-  std::stable_sort(b.order.begin(), b.order.end(),
-                   [&](int32_t p, int32_t q) { return geom[p * GD + 14] < geom[q * GD + 14]; });
+  // Stable LSD radix sort on the depth's float bits (monotone: every binned depth is > near > 0),
+  // the order std::stable_sort by depth gives, in O(n).
+  {
+    const size_t n = b.order.size();
+    std::vector<uint32_t> key(n), key2(n);
+    std::vector<int32_t> ids2(n);
+    for (size_t k = 0; k < n; ++k) std::memcpy(&key[k], &geom[(size_t)b.order[k] * GD + 14], 4);
+    for (int shift = 0; shift < 32; shift += 11) {
+      std::vector<size_t> cnt(2049, 0);
+      for (size_t k = 0; k < n; ++k) ++cnt[((key[k] >> shift) & 2047u) + 1];
+      for (int v = 0; v < 2048; ++v) cnt[v + 1] += cnt[v];
+      for (size_t k = 0; k < n; ++k) {
+        const size_t dst = cnt[(key[k] >> shift) & 2047u]++;
+        key2[dst] = key[k];
+        ids2[dst] = b.order[k];
+      }
+      key.swap(key2);
+      b.order.swap(ids2);
+    }
+  }
   const int n_tiles = tiles_x * tiles_y;
   std::vector<int64_t> count(n_tiles + 1, 0);
   for (int32_t i : b.order) {
@@ -105,12 +126,33 @@ inline Eval eval_at(const float* g, float o, float thr, float px, float py, floa
   return e;
 }
 
+// One packed row per surfel of a tile: geometry, opacity, 1/255 threshold, pixel box.
+constexpr int ROW = GD + 6;
+
+inline void pack_row(float* row, int32_t i, const float* gp, const float* op, const float* bx) {
+  std::copy(gp + (size_t)i * GD, gp + (size_t)(i + 1) * GD, row);
+  row[GD] = op[i];
+  row[GD + 1] = 2.f * std::log(255.f * op[i]);
+  std::copy(bx + (size_t)i * 4, bx + (size_t)i * 4 + 4, row + GD + 2);
+}
+
+// The tile pixels [c0, c1) x [r0, r1) whose centres lie in the surfel's box (outside it its
+// alpha is below 1/255), clipped to the tile [x0, xe) x [y0, ye).
+inline void box_span(const float* row, int x0, int xe, int y0, int ye, int& c0, int& c1, int& r0, int& r1) {
+  // pixel centre x + 0.5 in [bx0, bx1]  <=>  x in [ceil(bx0 - 0.5), floor(bx1 - 0.5)]
+  c0 = std::max(x0, (int)std::ceil(std::max(row[GD + 2] - 0.5f, -1e9f)));
+  c1 = std::min(xe, (int)std::floor(std::min(row[GD + 3] - 0.5f, 1e9f)) + 1);
+  r0 = std::max(y0, (int)std::ceil(std::max(row[GD + 4] - 0.5f, -1e9f)));
+  r1 = std::min(ye, (int)std::floor(std::min(row[GD + 5] - 0.5f, 1e9f)) + 1);
+}
+
+
 }  // namespace
 
 // -> feats [H, W, F], alpha [H, W], depth [H, W] expected, median [H, W], last [H, W] int32
 // (list entries processed per pixel), tfinal [H, W], offsets, ids, order (for the backward).
 std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feats, torch::Tensor opac,
-                                          torch::Tensor rect, double fx, double fy, double cx, double cy,
+                                          torch::Tensor rect, torch::Tensor box, double fx, double fy, double cx, double cy,
                                           int64_t width, int64_t height, double alpha_max) {
   const int64_t N = geom.size(0);
   const int F = (int)feats.size(1);
@@ -119,6 +161,7 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
   const float* gp = geom.data_ptr<float>();
   const float* fp = feats.data_ptr<float>();
   const float* op = opac.data_ptr<float>();
+  const float* bx = box.data_ptr<float>();
   Bins b = bin(gp, rect.data_ptr<int32_t>(), N, tiles_x, tiles_y);
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
   auto i32 = torch::TensorOptions().dtype(torch::kInt32);
@@ -137,49 +180,64 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
   for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
     const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
     const int start = b.offsets[tile], n = b.offsets[tile + 1] - start;
-    std::vector<float> acc(F);
-    // The tile's surfels, contiguous: geometry, opacity, threshold (rows of GD + 2).
-    std::vector<float> tg((size_t)n * (GD + 2));
-    for (int k = 0; k < n; ++k) {
+    // The tile's surfels, contiguous: geometry, opacity, threshold, pixel box (rows of ROW).
+    std::vector<float> tg((size_t)n * ROW);
+    for (int k = 0; k < n; ++k) pack_row(tg.data() + (size_t)k * ROW, b.order[b.ids[start + k]], gp, op, bx);
+    // Surfel-major over the tile (each surfel visits only the pixels of its box, in depth
+    // order for every pixel); per-pixel state for the tile's TILE x TILE pixels.
+    const int xe = std::min(x0 + TILE, W), ye = std::min(y0 + TILE, H);
+    const int np = TILE * TILE;
+    std::vector<float> acc((size_t)np * F, 0.f), T(np, 1.f), Z(np, 0.f), med(np, 0.f);
+    std::vector<int32_t> lst(np, 0);
+    std::vector<char> alive(np, 0), have_med(np, 0);
+    int n_alive = 0;
+    for (int y = y0; y < ye; ++y)
+      for (int x = x0; x < xe; ++x) alive[(y - y0) * TILE + (x - x0)] = 1, ++n_alive;
+    for (int k = 0; k < n && n_alive > 0; ++k) {
+      const float* tk = tg.data() + (size_t)k * ROW;
+      int c0, c1, r0, r1;
+      box_span(tk, x0, xe, y0, ye, c0, c1, r0, r1);
+      if (c0 >= c1 || r0 >= r1) continue;
       const int32_t i = b.order[b.ids[start + k]];
-      std::copy(gp + (size_t)i * GD, gp + (size_t)(i + 1) * GD, tg.data() + (size_t)k * (GD + 2));
-      tg[(size_t)k * (GD + 2) + GD] = op[i];
-      tg[(size_t)k * (GD + 2) + GD + 1] = 2.f * std::log(255.f * op[i]);
-    }
-    for (int y = y0; y < std::min(y0 + TILE, H); ++y)
-      for (int x = x0; x < std::min(x0 + TILE, W); ++x) {
-        const float px = (float)x + 0.5f, py = (float)y + 0.5f;
-        const float dx = (px - fcx) * ifx, dy = (py - fcy) * ify;
-        std::fill(acc.begin(), acc.end(), 0.f);
-        float T = 1.f, Z = 0.f, med = 0.f;
-        bool have_med = false;
-        int lst = 0;
-        for (int k = 0; k < n; ++k) {
-          const float* tk = tg.data() + (size_t)k * (GD + 2);
+      const float* f = fp + (size_t)i * F;
+      for (int y = r0; y < r1; ++y) {
+        const float py = (float)y + 0.5f, dy = (py - fcy) * ify;
+        for (int x = c0; x < c1; ++x) {
+          const int p = (y - y0) * TILE + (x - x0);
+          if (!alive[p]) continue;
+          const float px = (float)x + 0.5f, dx = (px - fcx) * ifx;
           const Eval e = eval_at(tk, tk[GD], tk[GD + 1], px, py, dx, dy, amax);
           if (e.alpha < ALPHA_MIN) continue;
-          const int32_t i = b.order[b.ids[start + k]];
-          const float testT = T * (1.f - e.alpha);
-          if (testT < T_MIN) break;
-          const float w = e.alpha * T;
-          const float* f = fp + (size_t)i * F;
-          for (int c = 0; c < F; ++c) acc[c] += w * f[c];
-          Z += w * e.z;
-          T = testT;
-          lst = k + 1;
-          if (!have_med && T <= MEDIAN_T) {
-            med = e.z;
-            have_med = true;
+          const float testT = T[p] * (1.f - e.alpha);
+          if (testT < T_MIN) {  // this pixel is done: nothing behind reaches it
+            alive[p] = 0;
+            --n_alive;
+            continue;
+          }
+          const float w = e.alpha * T[p];
+          float* a = acc.data() + (size_t)p * F;
+          for (int c = 0; c < F; ++c) a[c] += w * f[c];
+          Z[p] += w * e.z;
+          T[p] = testT;
+          lst[p] = k + 1;
+          if (!have_med[p] && testT <= MEDIAN_T) {
+            med[p] = e.z;
+            have_med[p] = 1;
           }
         }
+      }
+    }
+    for (int y = y0; y < ye; ++y)
+      for (int x = x0; x < xe; ++x) {
+        const int p = (y - y0) * TILE + (x - x0);
         const int64_t pix = (int64_t)y * W + x;
-        for (int c = 0; c < F; ++c) oo[pix * F + c] = acc[c];
-        const float A = 1.f - T;
+        for (int c = 0; c < F; ++c) oo[pix * F + c] = acc[(size_t)p * F + c];
+        const float A = 1.f - T[p];
         oa[pix] = A;
-        od[pix] = A > 0.f ? Z / A : 0.f;
-        om[pix] = med;
-        ol[pix] = lst;
-        ot[pix] = T;
+        od[pix] = A > 0.f ? Z[p] / A : 0.f;
+        om[pix] = med[p];
+        ol[pix] = lst[p];
+        ot[pix] = T[p];
       }
   }
   auto vec = [&](const std::vector<int32_t>& v) {
@@ -191,7 +249,7 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
 // -> v_geom [N, GD], v_feats [N, F], v_opac [N], given the output gradients v_feats_img
 // [H, W, F], v_alpha [H, W], v_depth [H, W] (each may be empty: zeros).
 std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor feats, torch::Tensor opac,
-                                           double fx, double fy, double cx, double cy, int64_t width,
+                                           torch::Tensor box, double fx, double fy, double cx, double cy, int64_t width,
                                            int64_t height, double alpha_max, torch::Tensor offsets,
                                            torch::Tensor ids, torch::Tensor order, torch::Tensor last,
                                            torch::Tensor tfinal, torch::Tensor depth_out,
@@ -205,6 +263,7 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
   const float* gp = geom.data_ptr<float>();
   const float* fp = feats.data_ptr<float>();
   const float* op = opac.data_ptr<float>();
+  const float* bx = box.data_ptr<float>();
   const int32_t* offs = offsets.data_ptr<int32_t>();
   const int32_t* pid = ids.data_ptr<int32_t>();
   const int32_t* pord = order.data_ptr<int32_t>();
@@ -224,57 +283,68 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
 #pragma omp single nowait
     team = omp_get_num_threads();
     float* mine = buf.data() + (size_t)omp_get_thread_num() * V * NG;
-    std::vector<float> B(F), gC(F), tg;  // tg: the tile's surfels, as in the forward
+    const int np = TILE * TILE;
+    // per tile: the packed surfels (as the forward) and, per pixel, the output gradients and
+    // the back-to-front state (T after the current surfel, features composited behind it)
+    std::vector<float> tg, gC((size_t)np * F), B((size_t)np * F), T(np), Bz(np), Ba(np), gZ(np), gA(np);
+    std::vector<int32_t> nl(np);
 #pragma omp for schedule(static, 1)
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
       const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
+      const int xe = std::min(x0 + TILE, W), ye = std::min(y0 + TILE, H);
       const int start = offs[tile];
       int n_max = 0;  // entries any pixel of the tile used
-      for (int y = y0; y < std::min(y0 + TILE, H); ++y)
-        for (int x = x0; x < std::min(x0 + TILE, W); ++x) n_max = std::max(n_max, plast[(int64_t)y * W + x]);
-      tg.resize((size_t)n_max * (GD + 2));
-      for (int k = 0; k < n_max; ++k) {
-        const int32_t i = pord[pid[start + k]];
-        std::copy(gp + (size_t)i * GD, gp + (size_t)(i + 1) * GD, tg.data() + (size_t)k * (GD + 2));
-        tg[(size_t)k * (GD + 2) + GD] = op[i];
-        tg[(size_t)k * (GD + 2) + GD + 1] = 2.f * std::log(255.f * op[i]);
-      }
-      for (int y = y0; y < std::min(y0 + TILE, H); ++y)
-        for (int x = x0; x < std::min(x0 + TILE, W); ++x) {
+      for (int y = y0; y < ye; ++y)
+        for (int x = x0; x < xe; ++x) {
+          const int p = (y - y0) * TILE + (x - x0);
           const int64_t pix = (int64_t)y * W + x;
-          const int n = plast[pix];
-          if (n == 0) continue;
-          const float px = (float)x + 0.5f, py = (float)y + 0.5f;
-          const float dx = (px - fcx) * ifx, dy = (py - fcy) * ify;
-          const float Tf = pT[pix], A = 1.f - Tf;
-          for (int c = 0; c < F; ++c) gC[c] = gimg ? gimg[pix * F + c] : 0.f;
+          nl[p] = plast[pix];
+          n_max = std::max(n_max, nl[p]);
+          for (int c = 0; c < F; ++c) {
+            gC[(size_t)p * F + c] = gimg ? gimg[pix * F + c] : 0.f;
+            B[(size_t)p * F + c] = 0.f;
+          }
           // depth = Z / A: dL/dZ = gD / A; alpha's own gradient gets -gD depth / A
-          const float gD = gd ? gd[pix] : 0.f;
-          const float gZ = A > 0.f ? gD / A : 0.f;
-          const float gA = (ga ? ga[pix] : 0.f) - (A > 0.f ? gD * pD[pix] / A : 0.f);
-          std::fill(B.begin(), B.end(), 0.f);
-          float Bz = 0.f, Ba = 0.f, T = Tf;  // composited behind the current one; T after it
-          for (int k = n - 1; k >= 0; --k) {
-            const int32_t s = pid[start + k];
-            const int32_t i = pord[s];
-            const float* tk = tg.data() + (size_t)k * (GD + 2);
+          const float A = 1.f - pT[pix], gD = gd ? gd[pix] : 0.f;
+          gZ[p] = A > 0.f ? gD / A : 0.f;
+          gA[p] = (ga ? ga[pix] : 0.f) - (A > 0.f ? gD * pD[pix] / A : 0.f);
+          T[p] = pT[pix];
+          Bz[p] = Ba[p] = 0.f;
+        }
+      if (n_max == 0) continue;
+      tg.resize((size_t)n_max * ROW);
+      for (int k = 0; k < n_max; ++k) pack_row(tg.data() + (size_t)k * ROW, pord[pid[start + k]], gp, op, bx);
+      for (int k = n_max - 1; k >= 0; --k) {  // back to front, surfel-major
+        const float* tk = tg.data() + (size_t)k * ROW;
+        int c0, c1, r0, r1;
+        box_span(tk, x0, xe, y0, ye, c0, c1, r0, r1);
+        if (c0 >= c1 || r0 >= r1) continue;
+        const int32_t s = pid[start + k];
+        const float* f = fp + (size_t)pord[s] * F;
+        float* acc = mine + (size_t)s * NG;
+        for (int y = r0; y < r1; ++y) {
+          const float py = (float)y + 0.5f, dy = (py - fcy) * ify;
+          for (int x = c0; x < c1; ++x) {
+            const int p = (y - y0) * TILE + (x - x0);
+            if (k >= nl[p]) continue;  // behind this pixel's last contribution
+            const float px = (float)x + 0.5f, dx = (px - fcx) * ifx;
             const Eval e = eval_at(tk, tk[GD], tk[GD + 1], px, py, dx, dy, amax);
             if (e.alpha < ALPHA_MIN) continue;
             const float om = 1.f - e.alpha;
-            T = T / om;  // transmittance before this surfel
-            const float w = e.alpha * T;
-            const float* f = fp + (size_t)i * F;
-            float* acc = mine + (size_t)s * NG;
+            T[p] /= om;  // transmittance before this surfel
+            const float Tp = T[p], w = e.alpha * Tp;
+            float* Bp = B.data() + (size_t)p * F;
+            const float* gCp = gC.data() + (size_t)p * F;
             float g_alpha = 0.f;
             for (int c = 0; c < F; ++c) {
-              g_alpha += gC[c] * T * (f[c] - B[c]);
-              acc[GD + c] += gC[c] * w;
-              B[c] = e.alpha * f[c] + om * B[c];
+              g_alpha += gCp[c] * Tp * (f[c] - Bp[c]);
+              acc[GD + c] += gCp[c] * w;
+              Bp[c] = e.alpha * f[c] + om * Bp[c];
             }
-            g_alpha += gZ * T * (e.z - Bz) + gA * T * (1.f - Ba);
-            const float g_z = gZ * w;
-            Bz = e.alpha * e.z + om * Bz;
-            Ba = e.alpha + om * Ba;
+            g_alpha += gZ[p] * Tp * (e.z - Bz[p]) + gA[p] * Tp * (1.f - Ba[p]);
+            const float g_z = gZ[p] * w;
+            Bz[p] = e.alpha * e.z + om * Bz[p];
+            Ba[p] = e.alpha + om * Ba[p];
             // alpha = min(amax, o G), G = exp(-rho / 2)
             float g_rho = 0.f;
             if (!e.capped) {
@@ -305,6 +375,7 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
             }
           }
         }
+      }
     }
   }
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);

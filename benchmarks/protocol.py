@@ -54,8 +54,12 @@ CONFIGS: dict[str, dict[str, object]] = {
     # the veil's cure (docs/evaluation.md): prune Gaussians a training camera sits inside;
     # the trainer's default since 2026-12-15, pinned here so the name keeps its meaning
     "nearcam": {"densify.prune_near_camera": 5.0},
+    # 2DGS surfels (render/surfel.py) on the nearcam engine; its methods are the same (3dgs =
+    # no edge term), so "2dgs/sharpsplat" is 2DGS + the edge term
+    "2dgs": {"densify.prune_near_camera": 5.0, "primitive": "2dgs"},
 }
 REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
+PRIMITIVE_BASE = {"2dgs": "nearcam"}  # ... and a primitive with its engine's Gaussians
 # Methods: overrides of the paper's layer on top of a configuration (3DGS: no edge term).
 METHODS: dict[str, dict[str, object]] = {
     "3dgs": {"loss.lambda_edge": 0.0},
@@ -171,6 +175,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
         )
         per_view = {r["name"]: {k: r.get(k) for k in VIEW_KEYS} for r in res.per_image}
         train_edge = train_edge_loss(run, it, scene_obj, cache)
+        geometry = mesh_geometry(run, it, data)
         record = {
             "scene": scene,
             "config": config,
@@ -186,6 +191,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
             "num_gaussians": res.info.get("num_gaussians"),
             "mean": {k: res.mean.get(k) for k in MEAN_KEYS},
             "train_edge_loss": train_edge,
+            "geometry": geometry,
             "train_edge_views": len(train_edge_views(scene_obj)),
             "per_view": per_view,
             "train_wall_s": wall,
@@ -196,6 +202,25 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
         _write_json(path, record)
         written.append(path)
     return written
+
+
+GEOMETRY_KEYS = ("accuracy_mean", "completeness_mean", "chamfer", "normal_consistency",
+                 "fscore@0.246", "fscore@0.616", "fscore@1.232")  # fmt: skip
+
+
+def mesh_geometry(run: Path, iteration: int, data: Path) -> dict | None:
+    """The run's TSDF mesh at ``iteration`` (`sharpsplat mesh` defaults; 2DGS from its median
+    depth) scored against the town's ground-truth building surfaces; None for scenes without
+    them (the Strecha facades, the flight)."""
+    if not (data / "gt_mesh.ply").is_file():
+        return None
+    from sharpsplat.mesh.accuracy import evaluate_mesh
+    from sharpsplat.mesh.fusion import extract_run_mesh
+
+    mesh = run / "mesh" / f"iteration_{iteration}.ply"
+    extract_run_mesh(run, mesh, iteration=iteration)
+    res = evaluate_mesh(mesh, data)
+    return {k: res[k] for k in GEOMETRY_KEYS if k in res}
 
 
 def train_edge_views(scene_obj) -> list:
@@ -316,11 +341,21 @@ REPORT_METRICS = (
     ("psnr", "PSNR"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("edge_psnr", "edge PSNR"),
     ("edge_f1", "edge F1"), ("gmsd", "GMSD"), ("edge_loss", "L_edge held-out"),
     ("train_edge_loss", "L_edge train"),
+    ("geometry.chamfer", "Chamfer"), ("geometry.fscore@0.616", "F-score@0.616"),
+    ("geometry.normal_consistency", "mesh normal consistency"),
 )  # fmt: skip
 
 
+def _value(record: dict, key: str) -> float | None:
+    if key == "train_edge_loss":
+        return record.get(key)
+    if key.startswith("geometry."):
+        return (record.get("geometry") or {}).get(key.split(".", 1)[1])
+    return record["mean"].get(key)
+
+
 def _values(records: list[dict], key: str) -> list[float]:
-    vals = [r.get(key) if key == "train_edge_loss" else r["mean"].get(key) for r in records]
+    vals = [_value(r, key) for r in records]
     return [float(v) for v in vals if v is not None and math.isfinite(float(v))]
 
 
@@ -330,7 +365,9 @@ def verdict(key: str, lo: float, hi: float) -> str:
 
     if math.isnan(lo) or lo <= 0 <= hi:
         return "not distinguishable"
-    higher = {**HIGHER_IS_BETTER, "edge_loss": False, "train_edge_loss": False}[key]
+    lower = ("edge_loss", "train_edge_loss", "geometry.chamfer")
+    higher = {**HIGHER_IS_BETTER, **dict.fromkeys(lower, False),
+              "geometry.fscore@0.616": True, "geometry.normal_consistency": True}[key]  # fmt: skip
     return "better" if (lo > 0) == higher else "worse"
 
 
@@ -383,6 +420,8 @@ def report(scene: str | None) -> str:
             refs.append((sc, config, "3dgs", it))
         if config != REFERENCE_CONFIG:
             refs.append((sc, REFERENCE_CONFIG, method, it))
+        if config in PRIMITIVE_BASE:  # a primitive against the same engine with Gaussians
+            refs.append((sc, PRIMITIVE_BASE[config], method, it))
         for ref in refs:
             if ref not in groups:
                 continue
@@ -414,6 +453,12 @@ def main() -> int:
     r.add_argument("--method", choices=sorted(METHODS), default="3dgs")
     r.add_argument("--seeds", default="1,2,3,4,5")
     r.add_argument("--iterations", type=int, default=2000)
+    r.add_argument(
+        "--rerun", action="store_true",
+        help="train runs that have a result again (e.g. to add what newer code scores, such "
+        "as the mesh geometry); the new result replaces the old and keeps its test PSNR as "
+        "previous_psnr",
+    )  # fmt: skip
     p = sub.add_parser("report", help="aggregate the stored results")
     p.add_argument("--scene", choices=sorted(SCENES))
     q = sub.add_parser("rescore", help="add the training-view L_edge to stored results")
@@ -427,12 +472,20 @@ def main() -> int:
         print(f"{rescore(args.runs, args.scene)} results rescored", file=sys.stderr)
         return 0
     for seed in (int(s) for s in args.seeds.split(",")):
-        if result_path(args.scene, args.config, args.method, args.iterations, seed).is_file():
+        path = result_path(args.scene, args.config, args.method, args.iterations, seed)
+        previous = json.loads(path.read_text()) if path.is_file() else None
+        if previous is not None and not args.rerun:
             print(f"seed {seed}: done already", file=sys.stderr)
             continue
         t0 = time.perf_counter()
         files = run_one(args.scene, args.config, args.method, seed, args.iterations)
         rec = json.loads(files[-1].read_text())
+        if previous is not None:  # the same run again: say whether it reproduced
+            rec["previous_psnr"] = previous["mean"]["psnr"]
+            rec["previous_git"] = previous.get("git")
+            _write_json(files[-1], rec)
+            print(f"seed {seed}: test PSNR {rec['mean']['psnr']:.4f} now, "
+                  f"{previous['mean']['psnr']:.4f} before ({previous.get('git')})", file=sys.stderr)  # fmt: skip
         print(
             f"{args.scene} {args.config} {args.method} seed {seed}: test PSNR "
             f"{rec['mean']['psnr']:.2f} dB at {rec['iteration']} "

@@ -13,7 +13,13 @@ from sharpsplat.gaussians.ply import ply_primitive
 from sharpsplat.train.loop import Trainer, train
 from sharpsplat.train.surfel_loss import depth_normals
 
-from .test_loop import assert_resume_exact, read_jsonl, small_config
+from .test_loop import (
+    assert_resume_exact,
+    build_edge_cache,
+    final_params,
+    read_jsonl,
+    small_config,
+)
 
 
 def surfel_config(out, **kw):
@@ -71,3 +77,18 @@ def test_depth_normals_of_a_tilted_plane():
     want = -want / want.norm()  # towards the camera (negative z)
     torch.testing.assert_close(n[1:-1, 1:-1], want.expand(H - 2, W - 2, 3))
     assert n[0].abs().sum() == 0 and n[:, -1].abs().sum() == 0  # no neighbours: no normal
+
+
+def test_the_edge_term_trains_surfels_too(tiny_scene, tmp_path):
+    # The paper's future work: edge supervision on a geometric method. The term sees only the
+    # rendered image, so it reaches surfels as it reaches Gaussians.
+    cache = build_edge_cache(tiny_scene, tmp_path / "edges")
+    sharp = surfel_config(tmp_path / "sharp", edges=str(cache))
+    sharp.loss.lambda_edge = 0.1
+    sharp.log_every = 1
+    train(sharp, tiny_scene)
+    edge = [m["edge"] for m in read_jsonl(tmp_path / "sharp" / "metrics.jsonl")]
+    assert all(e is not None and e > 0 for e in edge)
+    train(surfel_config(tmp_path / "base"), tiny_scene)
+    a, b = final_params(tmp_path / "sharp")["means"], final_params(tmp_path / "base")["means"]
+    assert not (a.shape == b.shape and torch.equal(a, b))

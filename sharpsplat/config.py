@@ -220,6 +220,13 @@ class LossConfig(Validated):
         0.05, "2DGS: weight of the normal-consistency loss", metavar="W", ge=0
     )
     normal_from_iter: int = option(500, "2DGS: add it from this iteration on", ge=0)
+    # 2DGS only: the mean over pixels of sum_{i<j} w_i w_j (z_i - z_j)^2 / extent^2 (depth in
+    # scene extents, so the weight does not depend on the scene's units). Off: the paper's
+    # weights (1000 / 100) are for its NDC-mapped depth, and none has been measured on ours.
+    depth_distortion: float = option(
+        0.0, "2DGS: weight of the depth-distortion loss (0 = off)", metavar="W", ge=0
+    )
+    distortion_from_iter: int = option(500, "2DGS: add it from this iteration on", ge=0)
 
 
 @dataclass

@@ -122,4 +122,5 @@ def _render_surfels(
         backend=b,
         normals=out["normals"],
         median_depth=out["median_depth"],
+        distortion=out["distortion"],
     )

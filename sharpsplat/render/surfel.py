@@ -155,6 +155,15 @@ def surfel_footprint(
     return radius, rect, box + torch.tensor([-0.01, 0.01, -0.01, 0.01], device=box.device)
 
 
+def distortion(alpha: torch.Tensor, depth: torch.Tensor, zz: torch.Tensor) -> torch.Tensor:
+    """The 2DGS depth distortion per pixel, sum over pairs i < j of w_i w_j (z_i - z_j)^2,
+    from three composited sums: A = sum w (alpha), Z = sum w z (= depth * A), Q = sum w z^2:
+    the pair sum is A Q - Z^2 (both sides expand to the same sums), [H, W, 1]. Zero for one
+    surfel; it grows as the weight spreads along the ray."""
+    Z = depth * alpha
+    return alpha * zz - Z * Z
+
+
 def surfel_alpha_depth(
     geom: torch.Tensor,
     opacities: torch.Tensor,
@@ -196,11 +205,11 @@ def composite_surfels(
     pix: torch.Tensor,
     K: torch.Tensor,
     alpha_max: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, ...]:
     """Front-to-back compositing of n depth-sorted surfels over P pixels (no background).
 
     Returns: feats [P, F], alpha [P], expected depth [P] (0 where nothing), median depth [P]
-    (0 where transmittance never falls to MEDIAN_T; no gradient).
+    (0 where transmittance never falls to MEDIAN_T; no gradient), sum(w z^2) [P].
     """
     alpha, z = surfel_alpha_depth(geom, opacities, pix, K, alpha_max)
     keep = torch.cumprod(1 - alpha.detach(), dim=1) >= T_MIN
@@ -219,7 +228,7 @@ def composite_surfels(
             first = torch.where(below.any(1), below.float().argmax(1), -1)
             zm = z.gather(1, first.clamp_min(0)[:, None])[:, 0]
             median = torch.where(first >= 0, zm, median)
-    return w @ feats, acc, depth, median
+    return w @ feats, acc, depth, median, (w * z * z).sum(1)
 
 
 def _means2d(means: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -267,7 +276,7 @@ def rasterize_surfels(
         means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane
     )
     allf = torch.cat([feats, normals], dim=-1)
-    f, alpha, depth, median = composite_surfels_cpu(
+    f, alpha, depth, median, zz = composite_surfels_cpu(
         geom, allf, opacities, rect, box, K, width, height, alpha_max
     )
     alpha = alpha[..., None]
@@ -281,6 +290,7 @@ def rasterize_surfels(
         "alpha": alpha,
         "depth": depth[..., None],
         "median_depth": median[..., None],
+        "distortion": distortion(alpha, depth[..., None], zz[..., None]),
         "normals": f[..., feats.shape[1] :],
         "radii": radius.to(torch.int32),
         "depths": geom[:, CZ].detach(),
@@ -310,7 +320,8 @@ def rasterize_surfels_reference(
     Args: means [N, 3], quats [N, 4], scales [N, 2], opacities [N], feats [N, F] (composited
         as they are; the first three get ``background`` [3] behind them when given).
     Returns: {"feats": [H, W, F], "alpha": [H, W, 1], "depth": [H, W, 1] expected,
-        "median_depth": [H, W, 1], "normals": [H, W, 3] (camera frame, facing the camera),
+        "median_depth": [H, W, 1], "distortion": [H, W, 1] (`distortion`, camera-depth units
+        squared), "normals": [H, W, 3] (camera frame, facing the camera),
         "radii": [N], "depths": [N] centre depths, "means2d": [N, 2] projected centres whose
         ``.grad`` after backward is the screen-space gradient, "n_intersections"}.
     """
@@ -340,7 +351,7 @@ def rasterize_surfels_reference(
             parts.append(composite_surfels(geom[ids], allf[ids], opacities[ids], pix, K, alpha_max))
     inv = torch.empty(height * width, dtype=torch.long, device=dev)
     inv[torch.cat(index)] = torch.arange(height * width, device=dev)
-    f, a, d, m = (torch.cat([p[i] for p in parts])[inv] for i in range(4))
+    f, a, d, m, q = (torch.cat([p[i] for p in parts])[inv] for i in range(5))
     f = f.reshape(height, width, F)
     alpha = a.reshape(height, width, 1)
     out_feats = f[..., : feats.shape[1]]
@@ -353,6 +364,7 @@ def rasterize_surfels_reference(
         "alpha": alpha,
         "depth": d.reshape(height, width, 1),
         "median_depth": m.reshape(height, width, 1),
+        "distortion": distortion(alpha, d.reshape(height, width, 1), q.reshape(height, width, 1)),
         "normals": f[..., feats.shape[1] :],
         "radii": radius.to(torch.int32),
         "depths": geom[:, CZ].detach(),

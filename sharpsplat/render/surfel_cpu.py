@@ -36,19 +36,20 @@ class _SurfelRaster(torch.autograd.Function):
         out = load_extension().surfel_forward(
             geom, feats, opac, rect, box, fx, fy, cx, cy, width, height, alpha_max
         )
-        img, alpha, depth, median, last, tfinal, offsets, ids, order = out
+        img, alpha, depth, median, zz, last, tfinal, offsets, ids, order = out
         ctx.save_for_backward(geom, feats, opac, box, offsets, ids, order, last, tfinal, depth)
         ctx.cfg = (cam, width, height, alpha_max)
         ctx.mark_non_differentiable(median)
-        return img, alpha, depth, median
+        return img, alpha, depth, median, zz
 
     @staticmethod
-    def backward(ctx, v_img, v_alpha, v_depth, _v_median):
+    def backward(ctx, v_img, v_alpha, v_depth, _v_median, v_zz):
         geom, feats, opac, box, offsets, ids, order, last, tfinal, depth = ctx.saved_tensors
         (fx, fy, cx, cy), width, height, alpha_max = ctx.cfg
         v_geom, v_feats, v_opac = load_extension().surfel_backward(
             geom, feats, opac, box, fx, fy, cx, cy, width, height, alpha_max, offsets, ids,
             order, last, tfinal, depth, _dense(v_img), _dense(v_alpha), _dense(v_depth),
+            _dense(v_zz),
         )  # fmt: skip
         return v_geom, v_feats, v_opac, None, None, None, None, None, None
 
@@ -63,8 +64,9 @@ def composite_surfels_cpu(
     width: int,
     height: int,
     alpha_max: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """feats [H, W, F], alpha [H, W], expected depth [H, W], median depth [H, W] (float32);
+) -> tuple[torch.Tensor, ...]:
+    """feats [H, W, F], alpha [H, W], expected depth [H, W], median depth [H, W], sum(w z^2)
+    [H, W] (float32);
     ``rect`` [N, 4] tiles and ``box`` [N, 4] pixels from `surfel.surfel_footprint`."""
     cam = tuple(float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     f32 = torch.float32

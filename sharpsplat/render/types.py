@@ -34,6 +34,8 @@ class RenderOutput:
             None for 3DGS).
         median_depth: [H, W, 1] the depth where transmittance first falls to 0.5 (2DGS; 0
             where it never does; no gradient); None for 3DGS.
+        distortion: [H, W, 1] the 2DGS depth distortion sum_{i<j} w_i w_j (z_i - z_j)^2 per
+            pixel (render/surfel.py, ``distortion``); None for 3DGS.
     """
 
     image: torch.Tensor
@@ -47,6 +49,7 @@ class RenderOutput:
     backend: str
     normals: torch.Tensor | None = None
     median_depth: torch.Tensor | None = None
+    distortion: torch.Tensor | None = None
 
 
 def num_sh_bases(degree: int) -> int:

@@ -378,6 +378,11 @@ class Trainer:
             value = normal_consistency(out, torch.as_tensor(view.K, dtype=torch.float32))
             loss = loss + w_n * value
             terms["normal"] = value.detach()
+        w_d = cfg.loss.depth_distortion
+        if out.distortion is not None and w_d > 0 and step >= cfg.loss.distortion_from_iter:
+            value = out.distortion.mean() / (self.extent * self.extent)
+            loss = loss + w_d * value
+            terms["distortion"] = value.detach()
         for term in self.terms:  # the plug-in point: the edge term, when lambda_edge > 0
             value = term.loss(step, idx, img, mask)
             if value is not None:
@@ -626,7 +631,7 @@ class Trainer:
 
     @property
     def term_names(self) -> tuple[str, ...]:
-        surfel = ("normal",) if self.cfg.primitive == "2dgs" else ()  # 2DGS's own term
+        surfel = ("normal", "distortion") if self.cfg.primitive == "2dgs" else ()  # 2DGS's own
         return (*surfel, *(t.name for t in self.terms))
 
     def _log(self, step: int, res: dict[str, Any], it_per_s: float) -> dict[str, Any]:

@@ -5,7 +5,8 @@
   normal (normalised), N_d the normal of the surface the rendered expected depth describes
   (cross product of its neighbours' back-projections), averaged with alpha as the weight over
   the pixels whose four neighbours exist. It pulls each surfel to lie in the surface it
-  renders. The paper's depth-distortion term is not implemented yet (docs/mesh.md).
+  renders. The depth-distortion term is a mean of the render's ``distortion`` map (the loop
+  adds it; render/surfel.py derives it from three composited sums).
 """
 
 from __future__ import annotations

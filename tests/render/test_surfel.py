@@ -150,7 +150,8 @@ def test_cpu_matches_the_reference_forward_and_gradients(seed):
     assert float(o_ref["alpha"].detach().mean()) > 0.1  # the surfels cover a good part of the image
     g = torch.Generator().manual_seed(100 + seed)
     weights = {
-        k: torch.rand(o_ref[k].shape, generator=g) for k in ("feats", "alpha", "depth", "normals")
+        k: torch.rand(o_ref[k].shape, generator=g)
+        for k in ("feats", "alpha", "depth", "normals", "distortion")
     }
 
     def loss(o):
@@ -180,3 +181,25 @@ def test_cpu_gradients_are_reproducible():
         grads.append([p.grad.clone() for p in ps])
     for a, b in zip(*grads, strict=True):
         assert torch.equal(a, b)
+
+
+def test_distortion_is_the_pairwise_sum():
+    # Two facing surfels, one behind the other, at the centre pixel: the pair sum by hand.
+    viewmat, K = _camera()
+    d = torch.float64
+    means = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 3.0]], dtype=d)
+    quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2, dtype=d)
+    scales = torch.tensor([[0.5, 0.5]] * 2, dtype=d)
+    opac = torch.tensor([0.6, 0.7], dtype=d)
+    out = rasterize_surfels_reference(means, quats, scales, opac, torch.ones(2, 3, dtype=d),
+                                      viewmat, K, W, H)  # fmt: skip
+    # at pixel (16, 16) the centre ray: alphas o exp(-rho/2) with u = z (0.5 / F) / s
+    u = lambda z: z * 0.5 / F / 0.5  # noqa: E731
+    a1 = 0.6 * math.exp(-0.5 * 2 * u(2.0) ** 2)
+    a2 = 0.7 * math.exp(-0.5 * 2 * u(3.0) ** 2)
+    w1, w2 = a1, a2 * (1 - a1)
+    want = w1 * w2 * (3.0 - 2.0) ** 2
+    torch.testing.assert_close(out["distortion"][16, 16, 0], torch.tensor(want, dtype=d))
+    single = rasterize_surfels_reference(means[:1], quats[:1], scales[:1], opac[:1],
+                                         torch.ones(1, 3, dtype=d), viewmat, K, W, H)  # fmt: skip
+    assert single["distortion"].abs().max() < 1e-12  # one surfel: nothing to spread

@@ -92,3 +92,16 @@ def test_the_edge_term_trains_surfels_too(tiny_scene, tmp_path):
     train(surfel_config(tmp_path / "base"), tiny_scene)
     a, b = final_params(tmp_path / "sharp")["means"], final_params(tmp_path / "base")["means"]
     assert not (a.shape == b.shape and torch.equal(a, b))
+
+
+def test_depth_distortion_term_is_logged_and_reaches_the_parameters(tiny_scene, tmp_path):
+    cfg = surfel_config(tmp_path / "on")
+    cfg.loss.depth_distortion = 100.0
+    cfg.loss.distortion_from_iter = 10
+    train(cfg, tiny_scene)
+    logs = read_jsonl(tmp_path / "on" / "metrics.jsonl")
+    assert logs[0]["distortion"] is None  # step 5: not yet
+    assert all(m["distortion"] is not None and m["distortion"] >= -1e-9 for m in logs[2:])
+    train(surfel_config(tmp_path / "off"), tiny_scene)
+    a, b = final_params(tmp_path / "on")["means"], final_params(tmp_path / "off")["means"]
+    assert not (a.shape == b.shape and torch.equal(a, b))

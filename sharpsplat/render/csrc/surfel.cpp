@@ -10,7 +10,8 @@
 //   z = lambda (rho3 <= rho2) or c_z
 // Features are composited front to back in the centres' depth order (stable), stopping before
 // transmittance would fall below T_MIN; outputs the features, alpha, expected depth and the
-// median depth (the z where transmittance first falls to 0.5 or below).
+// median depth (the z where transmittance first falls to 0.5 or below), and sum(w z^2) (with
+// alpha and sum(w z) it gives the depth distortion sum_ij w_i w_j (z_i - z_j)^2 / 2).
 //
 // Tiles run in parallel; within a tile each surfel visits the pixels of its box (surfel-major,
 // front to back in the forward, back to front in the backward). The backward accumulates into
@@ -149,7 +150,8 @@ inline void box_span(const float* row, int x0, int xe, int y0, int ye, int& c0, 
 
 }  // namespace
 
-// -> feats [H, W, F], alpha [H, W], depth [H, W] expected, median [H, W], last [H, W] int32
+// -> feats [H, W, F], alpha [H, W], depth [H, W] expected, median [H, W], zz [H, W] = sum(w z^2),
+// last [H, W] int32
 // (list entries processed per pixel), tfinal [H, W], offsets, ids, order (for the backward).
 std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feats, torch::Tensor opac,
                                           torch::Tensor rect, torch::Tensor box, double fx, double fy, double cx, double cy,
@@ -169,10 +171,11 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
   auto alpha = torch::zeros({H, W}, f32);
   auto depth = torch::zeros({H, W}, f32);
   auto median = torch::zeros({H, W}, f32);
+  auto zz = torch::zeros({H, W}, f32);
   auto last = torch::zeros({H, W}, i32);
   auto tfinal = torch::ones({H, W}, f32);
   float *oo = out.data_ptr<float>(), *oa = alpha.data_ptr<float>(), *od = depth.data_ptr<float>();
-  float *om = median.data_ptr<float>(), *ot = tfinal.data_ptr<float>();
+  float *om = median.data_ptr<float>(), *ot = tfinal.data_ptr<float>(), *oq = zz.data_ptr<float>();
   int32_t* ol = last.data_ptr<int32_t>();
   const float ifx = 1.f / (float)fx, ify = 1.f / (float)fy, fcx = (float)cx, fcy = (float)cy;
   const float amax = (float)alpha_max;
@@ -187,7 +190,7 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
     // order for every pixel); per-pixel state for the tile's TILE x TILE pixels.
     const int xe = std::min(x0 + TILE, W), ye = std::min(y0 + TILE, H);
     const int np = TILE * TILE;
-    std::vector<float> acc((size_t)np * F, 0.f), T(np, 1.f), Z(np, 0.f), med(np, 0.f);
+    std::vector<float> acc((size_t)np * F, 0.f), T(np, 1.f), Z(np, 0.f), Q(np, 0.f), med(np, 0.f);
     std::vector<int32_t> lst(np, 0);
     std::vector<char> alive(np, 0), have_med(np, 0);
     int n_alive = 0;
@@ -218,6 +221,7 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
           float* a = acc.data() + (size_t)p * F;
           for (int c = 0; c < F; ++c) a[c] += w * f[c];
           Z[p] += w * e.z;
+          Q[p] += w * e.z * e.z;
           T[p] = testT;
           lst[p] = k + 1;
           if (!have_med[p] && testT <= MEDIAN_T) {
@@ -236,6 +240,7 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
         oa[pix] = A;
         od[pix] = A > 0.f ? Z[p] / A : 0.f;
         om[pix] = med[p];
+        oq[pix] = Q[p];
         ol[pix] = lst[p];
         ot[pix] = T[p];
       }
@@ -243,7 +248,7 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
   auto vec = [&](const std::vector<int32_t>& v) {
     return torch::from_blob((void*)v.data(), {(int64_t)v.size()}, i32).clone();
   };
-  return {out, alpha, depth, median, last, tfinal, vec(b.offsets), vec(b.ids), vec(b.order)};
+  return {out, alpha, depth, median, zz, last, tfinal, vec(b.offsets), vec(b.ids), vec(b.order)};
 }
 
 // -> v_geom [N, GD], v_feats [N, F], v_opac [N], given the output gradients v_feats_img
@@ -253,7 +258,8 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
                                            int64_t height, double alpha_max, torch::Tensor offsets,
                                            torch::Tensor ids, torch::Tensor order, torch::Tensor last,
                                            torch::Tensor tfinal, torch::Tensor depth_out,
-                                           torch::Tensor v_img, torch::Tensor v_alpha, torch::Tensor v_depth) {
+                                           torch::Tensor v_img, torch::Tensor v_alpha, torch::Tensor v_depth,
+                                           torch::Tensor v_zz) {
   const int64_t N = geom.size(0);
   const int F = (int)feats.size(1);
   const int W = (int)width, H = (int)height;
@@ -273,6 +279,7 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
   const float* gimg = v_img.numel() ? v_img.data_ptr<float>() : nullptr;
   const float* ga = v_alpha.numel() ? v_alpha.data_ptr<float>() : nullptr;
   const float* gd = v_depth.numel() ? v_depth.data_ptr<float>() : nullptr;
+  const float* gq = v_zz.numel() ? v_zz.data_ptr<float>() : nullptr;
   const float ifx = 1.f / (float)fx, ify = 1.f / (float)fy, fcx = (float)cx, fcy = (float)cy;
   const float amax = (float)alpha_max;
   const int nt = omp_get_max_threads();
@@ -286,7 +293,8 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
     const int np = TILE * TILE;
     // per tile: the packed surfels (as the forward) and, per pixel, the output gradients and
     // the back-to-front state (T after the current surfel, features composited behind it)
-    std::vector<float> tg, gC((size_t)np * F), B((size_t)np * F), T(np), Bz(np), Ba(np), gZ(np), gA(np);
+    std::vector<float> tg, gC((size_t)np * F), B((size_t)np * F), T(np), Bz(np), Ba(np), Bq(np), gZ(np), gA(np),
+        gQ(np);
     std::vector<int32_t> nl(np);
 #pragma omp for schedule(static, 1)
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
@@ -309,7 +317,8 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
           gZ[p] = A > 0.f ? gD / A : 0.f;
           gA[p] = (ga ? ga[pix] : 0.f) - (A > 0.f ? gD * pD[pix] / A : 0.f);
           T[p] = pT[pix];
-          Bz[p] = Ba[p] = 0.f;
+          gQ[p] = gq ? gq[pix] : 0.f;
+          Bz[p] = Ba[p] = Bq[p] = 0.f;
         }
       if (n_max == 0) continue;
       tg.resize((size_t)n_max * ROW);
@@ -341,9 +350,11 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
               acc[GD + c] += gCp[c] * w;
               Bp[c] = e.alpha * f[c] + om * Bp[c];
             }
-            g_alpha += gZ[p] * Tp * (e.z - Bz[p]) + gA[p] * Tp * (1.f - Ba[p]);
-            const float g_z = gZ[p] * w;
+            const float z2 = e.z * e.z;
+            g_alpha += gZ[p] * Tp * (e.z - Bz[p]) + gA[p] * Tp * (1.f - Ba[p]) + gQ[p] * Tp * (z2 - Bq[p]);
+            const float g_z = gZ[p] * w + gQ[p] * w * 2.f * e.z;
             Bz[p] = e.alpha * e.z + om * Bz[p];
+            Bq[p] = e.alpha * z2 + om * Bq[p];
             Ba[p] = e.alpha + om * Ba[p];
             // alpha = min(amax, o G), G = exp(-rho / 2)
             float g_rho = 0.f;

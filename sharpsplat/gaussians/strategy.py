@@ -99,7 +99,10 @@ def mahalanobis_to_points(model: Any, points: torch.Tensor, chunk: int = 16) -> 
     """
     mu = model.means.detach()
     rot = quaternion_to_rotation_matrix(model.quats.detach())  # [N, 3, 3], columns = axes
-    inv_s = 1.0 / model.scales.detach().clamp_min(1e-12)
+    scales = model.scales.detach()
+    if model.primitive == "2dgs":  # a flat disk: measure it as the oblate ellipsoid it bounds
+        scales = torch.cat([scales[:, :2], scales[:, :2].min(dim=1, keepdim=True).values], 1)
+    inv_s = 1.0 / scales.clamp_min(1e-12)
     best = torch.full((mu.shape[0],), float("inf"), device=mu.device)
     pts = points.to(mu)
     for i in range(0, len(pts), chunk):

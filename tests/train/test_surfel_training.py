@@ -105,3 +105,23 @@ def test_depth_distortion_term_is_logged_and_reaches_the_parameters(tiny_scene, 
     train(surfel_config(tmp_path / "off"), tiny_scene)
     a, b = final_params(tmp_path / "on")["means"], final_params(tmp_path / "off")["means"]
     assert not (a.shape == b.shape and torch.equal(a, b))
+
+
+def test_a_camera_just_in_front_of_a_big_disk_is_inside_it():
+    # The near-camera prune measures a surfel as the oblate ellipsoid its disk bounds (the
+    # flat third scale would put every camera off the plane infinitely far away).
+    from sharpsplat.gaussians.strategy import mahalanobis_to_points
+
+    params = {
+        "means": torch.zeros(1, 3),
+        "log_scales": torch.tensor([[math.log(10.0), math.log(10.0), FLAT_LOG_SCALE]]),
+        "quats": torch.tensor([[1.0, 0.0, 0.0, 0.0]]),
+        "opacity_logits": torch.zeros(1),
+        "sh_dc": torch.zeros(1, 1, 3),
+        "sh_rest": torch.zeros(1, 0, 3),
+    }
+    cam = torch.tensor([[0.0, 0.0, 1.0]])  # 1 unit off the disk's plane, over its centre
+    flat = GaussianModel(params, 0, primitive="3dgs")  # the same numbers read as a Gaussian
+    disk = GaussianModel(params, 0, primitive="2dgs")
+    assert float(mahalanobis_to_points(flat, cam)[0]) > 1e6
+    torch.testing.assert_close(mahalanobis_to_points(disk, cam), torch.tensor([0.1]))

@@ -60,6 +60,9 @@ CONFIGS: dict[str, dict[str, object]] = {
 }
 REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
 PRIMITIVE_BASE = {"2dgs": "nearcam"}  # ... and a primitive with its engine's Gaussians
+# ... and a method with its controls: edge-aware densification against the same loss without
+# it, and against plain 3DGS densifying to about as many Gaussians
+CONTROLS = {"sharpsplat-edgedens": ("sharpsplat", "3dgs-g0.00016")}
 # Methods: overrides of the paper's layer on top of a configuration (3DGS: no edge term).
 METHODS: dict[str, dict[str, object]] = {
     "3dgs": {"loss.lambda_edge": 0.0},
@@ -71,6 +74,9 @@ METHODS: dict[str, dict[str, object]] = {
     # edge-aware densification (beyond the paper): B = 5 doubles the statistic of a Gaussian
     # whose footprint is ~20 % strong edge (a thin line through a small Gaussian)
     "sharpsplat-edgedens": {"loss.edge_densify": 5.0},
+    # the control for edgedens: plain 3DGS densifying more (a lower clone/split threshold), to
+    # about as many Gaussians, so more Gaussians alone can be told from where they go
+    "3dgs-g0.00016": {"loss.lambda_edge": 0.0, "densify.grad_threshold": 0.00016},
 }
 
 
@@ -420,6 +426,7 @@ def report(scene: str | None) -> str:
             refs.append((sc, config, "3dgs", it))
         if config != REFERENCE_CONFIG:
             refs.append((sc, REFERENCE_CONFIG, method, it))
+        refs += [(sc, config, m, it) for m in CONTROLS.get(method, ())]
         if config in PRIMITIVE_BASE:  # a primitive against the same engine with Gaussians
             refs.append((sc, PRIMITIVE_BASE[config], method, it))
         for ref in refs:

@@ -516,6 +516,11 @@ class CompareConfig(Validated):
     )  # fmt: skip
     mask_dir: str | None = option(None, "mask folder for --masks folder", metavar="DIR")
     lpips: bool = option(True, "compute LPIPS")
+    # the geometry table: each run's TSDF mesh against the dataset's ground-truth buildings
+    mesh: bool = option(
+        False, "also mesh every run and score it against the dataset's ground truth "
+        "(gt_mesh.ply, as the town writes)",
+    )  # fmt: skip
     progress: bool = option(True, "progress bars", cli=False)
 
     def eval_steps(self) -> list[int]:

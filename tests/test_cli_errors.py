@@ -167,6 +167,13 @@ class Case:
         return self.id
 
 
+def _no_ground_truth(f: dict[str, Path], root: Path) -> Path:
+    """A copy of the tiny town without its gt_mesh.ply."""
+    data = _copy(f, root)
+    (data / "gt_mesh.ply").unlink()
+    return data
+
+
 def _copy(f: dict[str, Path], root: Path) -> Path:
     """A copy of the tiny town to damage."""
     return Path(shutil.copytree(f["town"], root / "data"))
@@ -384,6 +391,10 @@ CASES = [
     # refused before anything slow runs: no edge maps, no town rendered ("out" stays absent)
     Case("compare-unknown-set-key", "compare", _compare("--masks", "scene", "--set", "densify.nope=3"),
          "--set: unknown DensifyConfig setting 'nope'"),
+    Case("compare-mesh-without-ground-truth", "compare",
+         lambda root, f: ["compare", _no_ground_truth(f, root), "--out", root / "out",
+                          "--iterations", "2", "--no-lpips", "--masks", "none", "--mesh"],
+         "--mesh scores meshes against ground-truth surfaces"),
     Case("demo-bad-seeds", "demo",
          lambda root, f: ["demo", "--quick", "--out", root / "out", "--seeds", "1,x"],
          "want comma-separated seeds, got '1,x'"),

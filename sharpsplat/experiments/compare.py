@@ -30,6 +30,7 @@ from sharpsplat.config import CompareConfig, TrainConfig, load_config
 from sharpsplat.edges.cache import EdgeCache, build_cache
 from sharpsplat.edges.sources import make_mask_source
 from sharpsplat.evaluate.evaluate import EvalResult, evaluate_run, list_iterations
+from sharpsplat.experiments.geometry import ensure_geometry, has_ground_truth
 from sharpsplat.experiments.report import Report, markdown_table, write_report
 from sharpsplat.experiments.rows import ReportRow
 from sharpsplat.options import with_values
@@ -234,6 +235,13 @@ def compare(
         for n in auto_notes:
             log(f"note: {n}")
         notes += auto_notes
+    if cc.mesh:  # before any training: a dataset without ground truth has no geometry table
+        bare = [str(d) for d in datasets if not has_ground_truth(d)]
+        if bare:
+            raise ValueError(
+                f"--mesh scores meshes against ground-truth surfaces (DATA/gt_mesh.ply, which "
+                f"`sharpsplat town` writes); {', '.join(bare)} has none"
+            )
     for data, cache, label in zip(datasets, edges, labels, strict=True):
         if not data.exists():
             raise FileNotFoundError(f"dataset {data} does not exist")
@@ -267,6 +275,10 @@ def compare(
                 for it in cc.eval_steps():
                     log(f"[{label}] evaluating {what} @ {it}")
                     res = ensure_eval(run, it, scene, cc, Path(cache) if cache else None)
+                    geometry = {}
+                    if cc.mesh:
+                        log(f"[{label}] meshing {what} @ {it}")
+                        geometry = ensure_geometry(run, it, data)
                     rows.append(
                         ReportRow(
                             dataset=label,
@@ -278,6 +290,7 @@ def compare(
                             per_image=res.per_image,
                             run=run,
                             seed=seed,
+                            geometry=geometry,
                         )
                     )
         edge_maps[label] = test_edge_maps(Path(cache) if cache else None, scene.test)

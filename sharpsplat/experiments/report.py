@@ -40,6 +40,7 @@ from sharpsplat.evaluate.tables import (
     write_csv,
 )
 from sharpsplat.experiments import seed_stats
+from sharpsplat.experiments.geometry import geometry_markdown
 from sharpsplat.experiments.rows import (
     ReportRow,
     best_in_group,
@@ -704,6 +705,9 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
         md += ["## Held-out L_edge and covisible pixels", "", _EXTRA_HELP, "", extras]
     if multi:
         md += ["## SharpSplat − 3DGS, paired by seed", "", _DIFF_HELP, "", diff_table]
+    geometry = geometry_markdown(report.rows)
+    if geometry:
+        md += ["## Geometry: the meshes against the ground truth", "", geometry]
     md += ["## Verdict", ""]
     md += [f"- {s}" for s in said] or ["- (no SharpSplat rows to compare)"]
     md += [f"- {n}" for n in report.notes]
@@ -754,6 +758,9 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
             f"<p>{html.escape(_DIFF_HELP)}</p>",
             _html_difference_table(diffs),
         ]
+    if geometry:
+        h += ["<h2>Geometry: the meshes against the ground truth</h2>",
+              f"<pre>{html.escape(geometry)}</pre>"]  # fmt: skip
     h.append("<h2>Verdict</h2><ul>")
     h += [f"<li>{html.escape(s)}</li>" for s in said] or ["<li>(no SharpSplat rows)</li>"]
     h += [f"<li>{html.escape(n)}</li>" for n in report.notes]

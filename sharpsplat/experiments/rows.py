@@ -27,6 +27,8 @@ class ReportRow:
         seed: the training seed; rows of several seeds make the report show means over seeds
             and the differences paired by seed (``sharpsplat.experiments.seed_stats``).
         spread, n_seeds: set on rows that are means over seeds (std per metric, count).
+        geometry: the run's mesh scores (`compare --mesh`: experiments/geometry.py); empty
+            when not measured.
     """
 
     dataset: str
@@ -40,6 +42,7 @@ class ReportRow:
     seed: int | None = None
     spread: dict[str, float] = field(default_factory=dict)
     n_seeds: int = 1
+    geometry: dict[str, float] = field(default_factory=dict)
 
     @property
     def is_baseline(self) -> bool:

@@ -39,8 +39,11 @@ from sharpsplat.train.checkpoint import list_checkpoints
 from sharpsplat.train.loop import train
 
 
-def method_label(lambda_edge: float) -> str:
-    """ "3DGS" for the baseline, "SharpSplat λ=<λ>" otherwise."""
+def method_label(lambda_edge: float, primitive: str = "3dgs") -> str:
+    """ "3DGS" for the baseline, "SharpSplat λ=<λ>" otherwise; with 2DGS surfels "2DGS" and
+    "2DGS + SharpSplat λ=<λ>"."""
+    if primitive == "2dgs":
+        return "2DGS" if lambda_edge == 0 else f"2DGS + SharpSplat λ={lambda_edge:g}"
     return "3DGS" if lambda_edge == 0 else f"SharpSplat λ={lambda_edge:g}"
 
 
@@ -264,13 +267,13 @@ def compare(
             for lam in lambdas:
                 name = run_name(lam, seed if multi else None)
                 cfg = train_config(data, base / "runs" / name, lam, cache, cc, seed=seed)
-                what = method_label(lam) + (f", seed {seed}" if multi else "")
+                what = method_label(lam, cc.primitive) + (f", seed {seed}" if multi else "")
                 log(f"[{label}] training {what}: {cc.iterations} iterations")
                 run = ensure_run(cfg, scene)
                 runs[label][(lam, seed)] = run
                 # Curves of the first seed only: one line per method stays readable.
                 if seed == seeds[0] and (run / "metrics.jsonl").is_file():
-                    key = method_label(lam)
+                    key = method_label(lam, cc.primitive)
                     curves[key if len(datasets) == 1 else f"{label}: {key}"] = run / "metrics.jsonl"
                 for it in cc.eval_steps():
                     log(f"[{label}] evaluating {what} @ {it}")
@@ -282,7 +285,7 @@ def compare(
                     rows.append(
                         ReportRow(
                             dataset=label,
-                            method=method_label(lam),
+                            method=method_label(lam, cc.primitive),
                             lambda_edge=lam,
                             iteration=it,
                             metrics=dict(res.mean),

@@ -1,7 +1,7 @@
 """The geometry table of a comparison (`compare --mesh`): each run's TSDF mesh scored against
 the dataset's ground-truth building surfaces (the town writes them: gt_mesh.ply), means ± std
-over seeds per method, and each method against 3DGS with the 95 % interval of the difference
-and a verdict from it (never from one run)."""
+over seeds per method, and each method against the baseline (3DGS, or 2DGS in a compare of
+surfels) with the 95 % interval of the difference and a verdict from it (never from one run)."""
 
 from __future__ import annotations
 
@@ -93,6 +93,6 @@ def geometry_markdown(rows: list[ReportRow]) -> str:
             _, lo, hi = welch(a, b)
             d = statistics.fmean(a) - statistics.fmean(b)
             ci = "" if math.isnan(lo) else f" [{lo:+.4f}, {hi:+.4f}]"
-            diffs.append(f"- {ds} @ {it}, {method} − 3DGS, {h.rstrip(' ↑↓')}: {d:+.4f}{ci} "
+            diffs.append(f"- {ds} @ {it}, {method} − {base[0].method}, {h.rstrip(' ↑↓')}: {d:+.4f}{ci} "
                          f"({len(a)}/{len(b)} runs): {_verdict(lo, hi, higher)}")  # fmt: skip
     return "\n".join(lines + ([""] + diffs if diffs else [])) + "\n"

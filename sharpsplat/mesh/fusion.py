@@ -162,8 +162,8 @@ def gaussian_frames(
     antialias: str = "none",
 ) -> Iterator[Frame]:
     """Renders each view of ``model`` and yields its :class:`Frame`: the expected depth
-    (``RenderOutput.depth``, already normalised by the accumulated weight) where the alpha
-    exceeds ``min_alpha``, 0 elsewhere, and the rendered colour."""
+    (``RenderOutput.depth``, already normalised by the accumulated weight; for 2DGS surfels the
+    median depth) where the alpha exceeds ``min_alpha``, 0 elsewhere, and the rendered colour."""
     import torch
 
     from sharpsplat.gaussians.filter3d import render_settings

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -106,3 +108,31 @@ def test_mesh_files_round_trip(tmp_path):
 def test_bad_voxel_sizes_are_refused():
     with pytest.raises(ValueError, match="voxel size"):
         fuse_depth_maps([], voxel=0.0)
+
+
+def test_surfel_frames_use_the_median_depth():
+    # Two facing surfels, the near one half transparent: the median depth is the far one's
+    # (transmittance halves only there) where the expected depth lies between them.
+    import torch
+
+    from sharpsplat.gaussians.model import GaussianModel
+    from sharpsplat.mesh.fusion import gaussian_frames
+    from sharpsplat.scene.types import View
+
+    def logit(p: float) -> float:
+        return float(np.log(p / (1 - p)))
+
+    params = {
+        "means": torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 3.0]]),
+        "log_scales": torch.tensor([[0.0, 0.0, -20.0]] * 2),
+        "quats": torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2),
+        "opacity_logits": torch.tensor([logit(0.4), logit(0.9)]),
+        "sh_dc": torch.zeros(2, 1, 3),
+        "sh_rest": torch.zeros(2, 0, 3),
+    }
+    model = GaussianModel(params, 0, primitive="2dgs")
+    K = np.array([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]])
+    view = View("v.png", Path("v.png"), np.eye(4), K, 16, 16)
+    (frame,) = gaussian_frames(model, [view], min_alpha=0.5, backend="cpu")
+    centre = frame.depth[8, 8]
+    assert abs(centre - 3.0) < 1e-3  # the median, not the expected ~2.6

@@ -397,6 +397,27 @@ def mechanism(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
     return head + rows
 
 
+def geometry_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
+    """The meshes against the ground truth, mean ± sd over the runs that have geometry."""
+    keys = [k for k, _ in REPORT_METRICS if k.startswith("geometry.")]
+    rows = []
+    for key in order:
+        cols = [_values(groups[key], k) for k in keys]
+        if not any(cols):
+            continue
+        cells = [f"{statistics.fmean(v):.4f} ± {statistics.stdev(v) if len(v) > 1 else math.nan:.4f} ({len(v)})"
+                 if v else "–" for v in cols]  # fmt: skip
+        rows.append(f"| {' | '.join(key)} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    labels = [label for k, label in REPORT_METRICS if k.startswith("geometry.")]
+    head = ["Meshes (`sharpsplat mesh` defaults) against the town's ground-truth buildings "
+            "(mean ± sd, (runs)):", "",
+            "| scene | config | method | iter | " + " | ".join(labels) + " |",
+            "|---|---|---|---|" + "---|" * len(labels)]  # fmt: skip
+    return head + rows
+
+
 def report(scene: str | None) -> str:
     recs = load_results(scene)
     groups: dict[tuple, list[dict]] = {}
@@ -447,7 +468,7 @@ def report(scene: str | None) -> str:
             parts = [f"{v}: {', '.join(m)}" for v, m in sorted(by_verdict.items())]
             verdicts.append(f"- {sc} @ {it}, {name}: " + "; ".join(parts))
     lines += ["", "Verdicts (from the 95 % intervals, never from one run):", *verdicts]
-    lines += ["", *mechanism(groups, order)]
+    lines += ["", *mechanism(groups, order), "", *geometry_table(groups, order)]
     return "\n".join(lines)
 
 

@@ -352,7 +352,7 @@ class MaskConfig(Validated):
     score_threshold: float = option(0.5, "keep SAM 3 instances scoring above", ge=0, le=1)
     mask_threshold: float = option(0.5, "SAM 3 mask probability threshold", ge=0, le=1)
     device: str = option("auto", "auto, cpu, cuda, cuda:N")
-    # auto: bfloat16 on a CPU with native bf16 (AMX / AVX512-BF16: ~2.9x faster than float32
+    # auto: bfloat16 on a CPU with native bf16 (AMX / AVX512-BF16: ~2.6x faster than float32
     # for the full-size model, docs/edges.md), float32 elsewhere
     sam3_dtype: str = option(
         "auto", "SAM 3 weights' dtype (auto: bfloat16 on CPUs with native bf16, else float32)",

@@ -63,14 +63,7 @@ def model_folder(size: str) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(out)
     helpers._write_tiny_tokenizer(out)  # a character-level vocabulary: ids < 64 of 49408
-    pre = {
-        "size": {"height": 1008, "width": 1008},
-        "image_mean": [0.5, 0.5, 0.5],
-        "image_std": [0.5, 0.5, 0.5],
-        "rescale_factor": 1 / 255,
-        "resample": 2,
-    }
-    (out / "preprocessor_config.json").write_text(json.dumps(pre))
+    helpers.write_sam3_preprocessor(out, 1008)  # the full model's input size
     return out
 
 

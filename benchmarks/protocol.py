@@ -257,6 +257,7 @@ def rescore(runs_root: Path, scene: str | None) -> int:
     ``runs_root`` (``<scene>/<config>/<method>/it<N>_seed<S>``, as `run` lays them out)."""
     from sharpsplat.scene import load_scene
 
+    loaded: dict[tuple[str, int], tuple] = {}  # (scene, downscale) -> (scene, edge cache)
     done = 0
     for path in sorted(RESULTS.glob(f"{scene or '*'}/*/*/*.json")):
         rec = json.loads(path.read_text())
@@ -267,11 +268,15 @@ def rescore(runs_root: Path, scene: str | None) -> int:
         if not (run / "point_cloud" / f"iteration_{rec['iteration']}").is_dir():
             print(f"{path.relative_to(RESULTS)}: no run folder {run}", file=sys.stderr)
             continue
-        data = scene_dir(rec["scene"])
-        scene_obj = load_scene(data, downscale=rec["downscale"])
-        rec["train_edge_loss"] = train_edge_loss(
-            run, rec["iteration"], scene_obj, edge_cache(rec["scene"], data)
-        )
+        key = (rec["scene"], rec["downscale"])
+        if key not in loaded:  # once per scene, not per result
+            data = scene_dir(rec["scene"])
+            loaded[key] = (
+                load_scene(data, downscale=rec["downscale"]),
+                edge_cache(rec["scene"], data),
+            )
+        scene_obj, cache = loaded[key]
+        rec["train_edge_loss"] = train_edge_loss(run, rec["iteration"], scene_obj, cache)
         rec["train_edge_views"] = len(train_edge_views(scene_obj))
         _write_json(path, rec)
         done += 1

@@ -45,77 +45,83 @@ PARALLEL_EPS = 1e-10  # |d . n| below this: the ray runs along the plane (only r
 MEDIAN_T = 0.5  # the median depth is where transmittance first falls to this or below
 
 
-def surfel_geometry(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    viewmat: torch.Tensor,
-    K: torch.Tensor,
-    screen_shift: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-surfel image-space geometry (differentiable) and the normal facing the camera.
+def camera_frame(
+    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, viewmat: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The surfels in the camera frame (differentiable), computed once per render.
 
     Args: means [N, 3], quats [N, 4] (w, x, y, z), scales [N, 2] (s_u, s_v > 0), viewmat
-        [4, 4] world-to-camera, K [3, 3]; screen_shift [N, 2] pixels (zeros): each surfel moved
-        parallel to the image plane so its projected centre moves by it, so its gradient is
-        the screen-space gradient densification thresholds (as 3DGS's means2d).
-    Returns: geom [N, GEOM_DIM] (columns above), normals [N, 3] unit, camera frame, turned
-        towards the camera (c . normal <= 0).
+        [4, 4] world-to-camera.
+    Returns: centres c [N, 3], scaled tangent axes a = s_u R t_u and b = s_v R t_v [N, 3], and
+        the unit normal R t_w [N, 3] (not yet turned towards the camera).
     """
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     rot = quat_to_rotmat(quats)  # [N, 3, 3], columns t_u, t_v, t_w
     c = means @ R.T + t
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if screen_shift is not None:
-        z = c[:, 2:].detach()
-        c = c + torch.cat([screen_shift * z / torch.stack([fx, fy]), torch.zeros_like(z)], -1)
     a = (rot[:, :, 0] * scales[:, :1]) @ R.T
     b = (rot[:, :, 1] * scales[:, 1:2]) @ R.T
+    return c, a, b, rot[:, :, 2] @ R.T
+
+
+def project(c: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """[N, 2] pixel positions of camera-frame points c [N, 3] (z = 0 guarded, culled anyway)."""
+    cz = c[:, 2]
+    zs = torch.where(cz.abs() > 0, cz, torch.ones_like(cz))
+    return torch.stack([K[0, 0] * c[:, 0] / zs + K[0, 2], K[1, 1] * c[:, 1] / zs + K[1, 2]], -1)
+
+
+def surfel_geometry(
+    c: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, K: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-surfel image-space geometry (differentiable) and the normal facing the camera.
+
+    Args: the `camera_frame` of the surfels (c possibly shifted, see `rasterize_surfels`),
+        K [3, 3].
+    Returns: geom [N, GEOM_DIM] (columns above), normals [N, 3] unit, camera frame, turned
+        towards the camera (c . normal <= 0).
+    """
     n = torch.linalg.cross(a, b)
     nn = (n * n).sum(-1, keepdim=True)
     nn = torch.where(nn > 0, nn, torch.ones_like(nn))  # degenerate: culled by the footprint
     U = torch.linalg.cross(b, n) / nn
     V = torch.linalg.cross(n, a) / nn
     cz = c[:, 2]
+    # `project` inline: one cz node for mu and the depth column keeps the gradients' summation
+    # order, so training runs stay bit-identical to those already stored
     zs = torch.where(cz.abs() > 0, cz, torch.ones_like(cz))
-    mu = torch.stack([fx * c[:, 0] / zs + cx, fy * c[:, 1] / zs + cy], dim=-1)
+    mu = torch.stack([K[0, 0] * c[:, 0] / zs + K[0, 2], K[1, 1] * c[:, 1] / zs + K[1, 2]], -1)
     geom = torch.cat(
         [n, U, V, (c * n).sum(-1, keepdim=True), (c * U).sum(-1, keepdim=True),
          (c * V).sum(-1, keepdim=True), mu, cz[:, None]],
         dim=-1,
     )  # fmt: skip
-    w = rot[:, :, 2] @ R.T
     flip = torch.where((w * c).sum(-1, keepdim=True) > 0, -1.0, 1.0)
     return geom, w * flip
 
 
 @torch.no_grad()
 def surfel_footprint(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
+    c: torch.Tensor,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    mu: torch.Tensor,
     opacities: torch.Tensor,
-    viewmat: torch.Tensor,
     K: torch.Tensor,
     width: int,
     height: int,
     near_plane: float,
     far_plane: float,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Screen radius and tile rectangle of each surfel: the bounding box of the projected
     square [-k, k]^2 of its plane, k = sqrt(2 ln(255 o)) (beyond it alpha < 1/255), united
-    with the low-pass disk of radius sqrt(ln(255 o)); the whole image when a corner is behind
-    the near plane (rare, conservative).
+    with the low-pass disk of radius sqrt(ln(255 o)) around its projected centre ``mu``; the
+    whole image when a corner is behind the near plane (rare, conservative).
 
+    Args: the `camera_frame` c, a, b, the projected centres mu [N, 2], opacities [N], K.
     Returns: radius [N] float (half the larger side of the box, 0 = culled), rect [N, 4] long
     (x0, x1, y0, y1 in tiles, half-open; zeros where culled), box [N, 4] float32 (x0, x1, y0,
     y1 in pixels: no pixel centre outside it gets alpha >= 1/255; the cpu kernel skips them).
     """
-    R, t = viewmat[:3, :3], viewmat[:3, 3]
-    rot = quat_to_rotmat(quats)
-    c = means @ R.T + t
-    a = (rot[:, :, 0] * scales[:, :1]) @ R.T
-    b = (rot[:, :, 1] * scales[:, 1:2]) @ R.T
     lg = torch.log(255.0 * opacities.clamp_min(1e-30))
     k = torch.sqrt(2.0 * lg.clamp_min(0.0))
     corners = torch.stack(
@@ -128,8 +134,6 @@ def surfel_footprint(
     px = fx * corners[..., 0] / zs + cx
     py = fy * corners[..., 1] / zs + cy
     cz = c[:, 2]
-    czs = torch.where(cz > 0, cz, torch.ones_like(cz))
-    mu = torch.stack([fx * c[:, 0] / czs + cx, fy * c[:, 1] / czs + cy], dim=-1)
     r2 = torch.sqrt(lg.clamp_min(0.0))
     x0 = torch.minimum(px.min(1).values, mu[:, 0] - r2)
     x1 = torch.maximum(px.max(1).values, mu[:, 0] + r2)
@@ -231,16 +235,6 @@ def composite_surfels(
     return w @ feats, acc, depth, median, (w * z * z).sum(1)
 
 
-def _means2d(means: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """[N, 2] projected centres as a leaf that requires grad: `surfel_geometry` moves each
-    surfel by (means2d - its value), zero, so ``means2d.grad`` is the screen-space gradient."""
-    with torch.no_grad():
-        c = means @ viewmat[:3, :3].T + viewmat[:3, 3]
-        z = torch.where(c[:, 2].abs() > 0, c[:, 2], torch.ones_like(c[:, 2]))
-        m = torch.stack([K[0, 0] * c[:, 0] / z + K[0, 2], K[1, 1] * c[:, 1] / z + K[1, 2]], -1)
-    return m.requires_grad_(means.requires_grad)
-
-
 def rasterize_surfels(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -258,64 +252,9 @@ def rasterize_surfels(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
 ) -> dict[str, torch.Tensor]:
-    """Surfels rendered by ``backend`` ("cpu": our C++ kernel, float32; "reference": plain
-    PyTorch, any float dtype). Arguments and outputs as `rasterize_surfels_reference`."""
-    if backend == "reference":
-        return rasterize_surfels_reference(
-            means, quats, scales, opacities, feats, viewmat, K, width, height,
-            background=background, alpha_max=alpha_max, near_plane=near_plane,
-            far_plane=far_plane,
-        )  # fmt: skip
-    if backend != "cpu":
-        raise ValueError(f"surfels render on the 'cpu' or 'reference' backend, not {backend!r}")
-    from sharpsplat.render.surfel_cpu import composite_surfels_cpu
-
-    means2d = _means2d(means, viewmat, K)
-    geom, normals = surfel_geometry(means, quats, scales, viewmat, K, means2d - means2d.detach())
-    radius, rect, box = surfel_footprint(
-        means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane
-    )
-    allf = torch.cat([feats, normals], dim=-1)
-    f, alpha, depth, median, zz = composite_surfels_cpu(
-        geom, allf, opacities, rect, box, K, width, height, alpha_max
-    )
-    alpha = alpha[..., None]
-    out_feats = f[..., : feats.shape[1]]
-    if background is not None:
-        bg = torch.zeros(feats.shape[1], dtype=f.dtype, device=f.device)
-        bg[:3] = background
-        out_feats = out_feats + (1 - alpha) * bg
-    return {
-        "feats": out_feats,
-        "alpha": alpha,
-        "depth": depth[..., None],
-        "median_depth": median[..., None],
-        "distortion": distortion(alpha, depth[..., None], zz[..., None]),
-        "normals": f[..., feats.shape[1] :],
-        "radii": radius.to(torch.int32),
-        "depths": geom[:, CZ].detach(),
-        "means2d": means2d,
-        "n_intersections": int(((rect[:, 1] - rect[:, 0]) * (rect[:, 3] - rect[:, 2])).sum()),
-    }
-
-
-def rasterize_surfels_reference(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    opacities: torch.Tensor,
-    feats: torch.Tensor,
-    viewmat: torch.Tensor,
-    K: torch.Tensor,
-    width: int,
-    height: int,
-    *,
-    background: torch.Tensor | None = None,
-    alpha_max: float = 0.99,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
-) -> dict[str, torch.Tensor]:
-    """Surfels rendered tile by tile with dense [pixels, surfels] matrices (slow, obvious).
+    """Surfels rendered by ``backend``: "cpu" (our C++ kernel, float32) or "reference" (tile
+    by tile with dense [pixels, surfels] matrices in plain PyTorch: slow, obvious, any float
+    dtype). Both composite the same geometry (`surfel_geometry`, one `camera_frame`).
 
     Args: means [N, 3], quats [N, 4], scales [N, 2], opacities [N], feats [N, F] (composited
         as they are; the first three get ``background`` [3] behind them when given).
@@ -325,17 +264,75 @@ def rasterize_surfels_reference(
         "radii": [N], "depths": [N] centre depths, "means2d": [N, 2] projected centres whose
         ``.grad`` after backward is the screen-space gradient, "n_intersections"}.
     """
-    means2d = _means2d(means, viewmat, K)
-    geom, normals = surfel_geometry(means, quats, scales, viewmat, K, means2d - means2d.detach())
+    if backend not in ("cpu", "reference"):
+        raise ValueError(f"surfels render on the 'cpu' or 'reference' backend, not {backend!r}")
+    c, a, b, w = camera_frame(means, quats, scales, viewmat)
+    with torch.no_grad():
+        mu = project(c, K)
+    # means2d: a leaf holding the projected centres; each surfel is moved parallel to the
+    # image plane by (means2d - mu) = 0 pixels, so means2d.grad is the screen-space gradient
+    # densification thresholds (as 3DGS's means2d).
+    means2d = mu.clone().requires_grad_(means.requires_grad)
+    z = c[:, 2:].detach()
+    shift = (means2d - mu) * z / torch.stack([K[0, 0], K[1, 1]])
+    geom, normals = surfel_geometry(c + torch.cat([shift, torch.zeros_like(z)], -1), a, b, w, K)
     radius, rect, box = surfel_footprint(
-        means, quats, scales, opacities, viewmat, K, width, height, near_plane, far_plane
-    )
+        c.detach(), a.detach(), b.detach(), mu, opacities.detach(), K, width, height,
+        near_plane, far_plane,
+    )  # fmt: skip
     allf = torch.cat([feats, normals], dim=-1)
+    if backend == "cpu":
+        from sharpsplat.render.surfel_cpu import composite_surfels_cpu
+
+        f, alpha, depth, median, zz = composite_surfels_cpu(
+            geom, allf, opacities, rect, box, K, width, height, alpha_max
+        )
+    else:
+        f, alpha, depth, median, zz = _composite_reference(
+            geom, allf, opacities, radius, rect, K, width, height, alpha_max
+        )
+    alpha, depth = alpha[..., None], depth[..., None]
+    out_feats = f[..., : feats.shape[1]]
+    if background is not None:
+        bg = torch.zeros(feats.shape[1], dtype=f.dtype, device=f.device)
+        bg[:3] = background
+        out_feats = out_feats + (1 - alpha) * bg
+    return {
+        "feats": out_feats,
+        "alpha": alpha,
+        "depth": depth,
+        "median_depth": median[..., None],
+        "distortion": distortion(alpha, depth, zz[..., None]),
+        "normals": f[..., feats.shape[1] :],
+        "radii": radius.to(torch.int32),
+        "depths": geom[:, CZ].detach(),
+        "means2d": means2d,
+        "n_intersections": int(((rect[:, 1] - rect[:, 0]) * (rect[:, 3] - rect[:, 2])).sum()),
+    }
+
+
+def rasterize_surfels_reference(*args, **kwargs) -> dict[str, torch.Tensor]:
+    """`rasterize_surfels` on the reference backend."""
+    return rasterize_surfels(*args, backend="reference", **kwargs)
+
+
+def _composite_reference(
+    geom: torch.Tensor,
+    allf: torch.Tensor,
+    opacities: torch.Tensor,
+    radius: torch.Tensor,
+    rect: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    alpha_max: float,
+) -> tuple[torch.Tensor, ...]:
+    """The reference compositing, tile by tile: feats [H, W, F], alpha, expected depth,
+    median depth and sum(w z^2), each [H, W] (the outputs of `composite_surfels_cpu`)."""
     order = torch.sort(geom[:, CZ].detach(), stable=True).indices
     order = order[radius[order] > 0]
     r = rect[order]
-    dev, dt = means.device, means.dtype
-    F = allf.shape[1]
+    dev, dt = geom.device, geom.dtype
     tiles_x, tiles_y = math.ceil(width / TILE_SIZE), math.ceil(height / TILE_SIZE)
     parts: list[tuple[torch.Tensor, ...]] = []
     index = []
@@ -351,23 +348,5 @@ def rasterize_surfels_reference(
             parts.append(composite_surfels(geom[ids], allf[ids], opacities[ids], pix, K, alpha_max))
     inv = torch.empty(height * width, dtype=torch.long, device=dev)
     inv[torch.cat(index)] = torch.arange(height * width, device=dev)
-    f, a, d, m, q = (torch.cat([p[i] for p in parts])[inv] for i in range(5))
-    f = f.reshape(height, width, F)
-    alpha = a.reshape(height, width, 1)
-    out_feats = f[..., : feats.shape[1]]
-    if background is not None:
-        bg = torch.zeros(feats.shape[1], dtype=dt, device=dev)
-        bg[:3] = background
-        out_feats = out_feats + (1 - alpha) * bg
-    return {
-        "feats": out_feats,
-        "alpha": alpha,
-        "depth": d.reshape(height, width, 1),
-        "median_depth": m.reshape(height, width, 1),
-        "distortion": distortion(alpha, d.reshape(height, width, 1), q.reshape(height, width, 1)),
-        "normals": f[..., feats.shape[1] :],
-        "radii": radius.to(torch.int32),
-        "depths": geom[:, CZ].detach(),
-        "means2d": means2d,
-        "n_intersections": int(((rect[:, 1] - rect[:, 0]) * (rect[:, 3] - rect[:, 2])).sum()),
-    }
+    f, *rest = (torch.cat([p[i] for p in parts])[inv] for i in range(5))
+    return (f.reshape(height, width, -1), *(x.reshape(height, width) for x in rest))

@@ -139,6 +139,12 @@ def write_tiny_sam3(folder: Path, image_size: int = 112) -> Path:
     model.save_pretrained(folder)
     # Character-level BPE vocabulary: every letter alone and word-final, no merges.
     _write_tiny_tokenizer(folder)
+    write_sam3_preprocessor(folder, image_size)
+    return folder
+
+
+def write_sam3_preprocessor(folder: Path, image_size: int) -> None:
+    """SAM 3's preprocessor_config.json: square resize, mean = std = 0.5, bilinear."""
     pre = {
         "size": {"height": image_size, "width": image_size},
         "image_mean": [0.5, 0.5, 0.5],
@@ -147,7 +153,6 @@ def write_tiny_sam3(folder: Path, image_size: int = 112) -> Path:
         "resample": 2,
     }
     (folder / "preprocessor_config.json").write_text(json.dumps(pre))
-    return folder
 
 
 @pytest.fixture(scope="session")

@@ -84,6 +84,10 @@ METHODS: dict[str, dict[str, object]] = {
 VIEW_KEYS = ("psnr", "ssim", "lpips", "edge_psnr", "covisible", "psnr_covisible", "edge_loss")
 MEAN_KEYS = (*VIEW_KEYS, "edge_ssim", "edge_f1", "gmsd")
 TRAIN_EDGE_VIEWS = 24  # training views scored for the training-view L_edge, at most
+CURVE_WINDOW = 50  # steps per stored training-curve point (the log's values averaged over it)
+# Phase boundaries (steps) of the report's paired training-L1 table: fine early, where a term
+# that fights the photometric loss would show first (the question behind a λ_edge warm-up).
+CURVE_PHASES = (0, 250, 500, 1000, 2000, 3500, 7000, 15000)
 
 
 def scene_dir(name: str) -> Path:
@@ -181,6 +185,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
         )
         per_view = {r["name"]: {k: r.get(k) for k in VIEW_KEYS} for r in res.per_image}
         train_edge = train_edge_loss(run, it, scene_obj, cache)
+        curve = train_curve(run, it)
         geometry = mesh_geometry(run, it, data)
         record = {
             "scene": scene,
@@ -199,6 +204,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
             "train_edge_loss": train_edge,
             "geometry": geometry,
             "train_edge_views": len(train_edge_views(scene_obj)),
+            "train_curve": curve,
             "per_view": per_view,
             "train_wall_s": wall,
             "git": _git_rev(),
@@ -252,21 +258,55 @@ def train_edge_loss(run: Path, iteration: int, scene_obj, cache: Path) -> float:
     return statistics.fmean(vals) if vals else math.nan
 
 
+def train_curve(run: Path, iteration: int, window: int = CURVE_WINDOW) -> dict | None:
+    """The run's training curve up to ``iteration`` from its metrics.jsonl: point i is the mean
+    of the logged photometric L1 (and L_edge where logged) over steps (i·window, (i+1)·window].
+    Logged values are single training views, so a point is a mean over window / log_every
+    views. None without a log."""
+    from sharpsplat.experiments.report import read_metrics_jsonl
+
+    log = run / "metrics.jsonl"
+    if not log.is_file():
+        return None
+    bins: dict[str, dict[int, list[float]]] = {"l1": {}, "edge": {}}
+    for row in read_metrics_jsonl(log):
+        step = row.get("step")
+        if not isinstance(step, int) or not 0 < step <= iteration:
+            continue
+        for key, vals in bins.items():
+            if isinstance(row.get(key), (int, float)) and math.isfinite(row[key]):
+                vals.setdefault((step - 1) // window, []).append(float(row[key]))
+    n = iteration // window
+    curve: dict = {"window": window}
+    for key, vals in bins.items():
+        if vals:  # a point with no logged step (a gap in the log) is None
+            curve[key] = [statistics.fmean(vals[i]) if i in vals else None for i in range(n)]
+    return curve if "l1" in curve else None
+
+
 def rescore(runs_root: Path, scene: str | None) -> int:
-    """Adds ``train_edge_loss`` to stored results that lack it, from their run folders under
-    ``runs_root`` (``<scene>/<config>/<method>/it<N>_seed<S>``, as `run` lays them out)."""
+    """Adds ``train_edge_loss`` and ``train_curve`` to stored results that lack them, from
+    their run folders under ``runs_root`` (``<scene>/<config>/<method>/it<N>_seed<S>``, as `run`
+    lays them out)."""
     from sharpsplat.scene import load_scene
 
     loaded: dict[tuple[str, int], tuple] = {}  # (scene, downscale) -> (scene, edge cache)
     done = 0
     for path in sorted(RESULTS.glob(f"{scene or '*'}/*/*/*.json")):
         rec = json.loads(path.read_text())
-        if rec.get("train_edge_loss") is not None:
+        if rec.get("train_edge_loss") is not None and rec.get("train_curve") is not None:
             continue
         run = runs_root / rec["scene"] / rec["config"] / rec["method"]
         run = run / f"it{rec['iterations']}_seed{rec['seed']}"
         if not (run / "point_cloud" / f"iteration_{rec['iteration']}").is_dir():
             print(f"{path.relative_to(RESULTS)}: no run folder {run}", file=sys.stderr)
+            continue
+        if rec.get("train_curve") is None:
+            rec["train_curve"] = train_curve(run, rec["iteration"])
+        if rec.get("train_edge_loss") is not None:
+            _write_json(path, rec)
+            done += 1
+            print(f"{path.relative_to(RESULTS)}: training curve added", file=sys.stderr)
             continue
         key = (rec["scene"], rec["downscale"])
         if key not in loaded:  # once per scene, not per result
@@ -423,6 +463,64 @@ def geometry_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[
     return head + rows
 
 
+def _phase_l1(curve: dict, lo: int, hi: int) -> float | None:
+    """Mean training L1 of a stored curve over steps (lo, hi]."""
+    w = curve["window"]
+    vals = [v for v in curve["l1"][lo // w : hi // w] if v is not None]
+    return statistics.fmean(vals) if vals else None
+
+
+def paired_ci(diffs: list[float]) -> tuple[float, float, float]:
+    """(mean, 95 % CI low, high) of paired differences (Student t over seeds); nans below 2."""
+    from scipy.stats import t
+
+    if len(diffs) < 2:
+        return (diffs[0] if diffs else math.nan), math.nan, math.nan
+    m, sd = statistics.fmean(diffs), statistics.stdev(diffs)
+    half = t.ppf(0.975, len(diffs) - 1) * sd / math.sqrt(len(diffs))
+    return m, m - half, m + half
+
+
+def curve_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
+    """Training-view photometric L1 of each method against 3DGS of the same configuration and
+    seed, per phase of training: the relative difference (%), mean and 95 % interval over
+    seeds. A term that fights the photometric loss shows as a positive difference."""
+    blocks: dict[tuple[int, ...], list[str]] = {}  # phase bounds -> rows
+    for key in order:
+        sc, config, method, it = key
+        base = groups.get((sc, config, "3dgs", it))
+        if method == "3dgs" or base is None:
+            continue
+        base_by_seed = {r["seed"]: r for r in base if r.get("train_curve")}
+        pairs = [(r["train_curve"], base_by_seed[r["seed"]]["train_curve"])
+                 for r in groups[key] if r.get("train_curve") and r["seed"] in base_by_seed]  # fmt: skip
+        if not pairs:
+            continue
+        end = min(len(c["l1"]) * c["window"] for pair in pairs for c in pair)
+        bounds = tuple(b for b in CURVE_PHASES if b < end) + (end,)
+        cells = []
+        for lo, hi in zip(bounds, bounds[1:], strict=False):
+            diffs = []
+            for a, b in pairs:
+                va, vb = _phase_l1(a, lo, hi), _phase_l1(b, lo, hi)
+                if va is not None and vb:
+                    diffs.append(100 * (va - vb) / vb)
+            m, clo, chi = paired_ci(diffs)
+            cells.append(f"{m:+.2f} [{clo:+.2f}, {chi:+.2f}]")
+        row = f"| {sc} | {it} | {config}/{method} − {config}/3dgs | {len(pairs)} | "
+        blocks.setdefault(bounds, []).append(row + " | ".join(cells) + " |")
+    if not blocks:
+        return []
+    lines = ["Training-view photometric L1, method − 3DGS of the same seed, relative (%), mean "
+             "[95 % CI] per phase of training (steps); positive = the method fits the training "
+             "photos worse there:"]  # fmt: skip
+    for bounds, rows in blocks.items():
+        phases = [f"{lo}–{hi}" for lo, hi in zip(bounds, bounds[1:], strict=False)]
+        lines += ["", "| scene | iter | A − B | seeds | " + " | ".join(phases) + " |",
+                  "|---|---|---|---|" + "---|" * len(phases), *rows]  # fmt: skip
+    return lines
+
+
 def report(scene: str | None) -> str:
     recs = load_results(scene)
     groups: dict[tuple, list[dict]] = {}
@@ -473,7 +571,8 @@ def report(scene: str | None) -> str:
             parts = [f"{v}: {', '.join(m)}" for v, m in sorted(by_verdict.items())]
             verdicts.append(f"- {sc} @ {it}, {name}: " + "; ".join(parts))
     lines += ["", "Verdicts (from the 95 % intervals, never from one run):", *verdicts]
-    lines += ["", *mechanism(groups, order), "", *geometry_table(groups, order)]
+    lines += ["", *mechanism(groups, order), "", *curve_table(groups, order)]
+    lines += ["", *geometry_table(groups, order)]
     return "\n".join(lines)
 
 
@@ -494,7 +593,9 @@ def main() -> int:
     )  # fmt: skip
     p = sub.add_parser("report", help="aggregate the stored results")
     p.add_argument("--scene", choices=sorted(SCENES))
-    q = sub.add_parser("rescore", help="add the training-view L_edge to stored results")
+    q = sub.add_parser(
+        "rescore", help="add the training-view L_edge and training curve to stored results"
+    )
     q.add_argument("--scene", choices=sorted(SCENES))
     q.add_argument("--runs", type=Path, default=BUILD / "runs", help="the run folders' root")
     args = ap.parse_args()

@@ -1,0 +1,91 @@
+"""benchmarks/protocol.py's training curves: stored per run, compared per phase over seeds."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def protocol():
+    spec = importlib.util.spec_from_file_location("protocol", REPO / "benchmarks" / "protocol.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _log(run: Path, rows: list[dict], torn: bool = False) -> None:
+    run.mkdir(parents=True, exist_ok=True)
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    (run / "metrics.jsonl").write_text(text + ('{"step": 9' if torn else ""))
+
+
+def test_train_curve_bins_logged_steps(protocol, tmp_path):
+    # steps 10..200 every 10; l1 = step, edge only on even tens
+    rows = [{"step": s, "l1": float(s), **({"edge": 1.0} if s % 20 == 0 else {})}
+            for s in range(10, 210, 10)]  # fmt: skip
+    _log(tmp_path / "r", rows, torn=True)  # a torn last line is skipped
+    c = protocol.train_curve(tmp_path / "r", iteration=150, window=50)
+    assert c["window"] == 50
+    # (0, 50]: 10..50 -> 30; (50, 100]: 60..100 -> 80; (100, 150]: 110..150 -> 130
+    assert c["l1"] == [30.0, 80.0, 130.0]
+    assert c["edge"] == [1.0, 1.0, 1.0]
+    assert protocol.train_curve(tmp_path / "none", iteration=150) is None
+
+
+def test_train_curve_gap_is_none(protocol, tmp_path):
+    _log(tmp_path / "r", [{"step": 10, "l1": 1.0}, {"step": 160, "l1": 3.0}])
+    c = protocol.train_curve(tmp_path / "r", iteration=200, window=50)
+    assert c["l1"] == [1.0, None, None, 3.0]
+    assert "edge" not in c  # never logged (a 3DGS run)
+    assert protocol._phase_l1(c, 0, 200) == 2.0
+    assert protocol._phase_l1(c, 50, 150) is None
+
+
+def test_paired_ci(protocol):
+    m, lo, hi = protocol.paired_ci([1.0, 2.0, 3.0])
+    # mean 2, sd 1, t(0.975, 2) = 4.3027 -> half width 4.3027 / sqrt(3)
+    assert m == 2.0 and hi - m == pytest.approx(4.302653 / math.sqrt(3), rel=1e-5)
+    assert m - lo == pytest.approx(hi - m)
+    m, lo, hi = protocol.paired_ci([0.5])
+    assert m == 0.5 and math.isnan(lo) and math.isnan(hi)
+
+
+def _rec(method: str, seed: int, l1: list[float]) -> dict:
+    return {"scene": "s", "config": "c", "method": method, "seed": seed, "iteration": 100,
+            "train_curve": {"window": 50, "l1": l1}}  # fmt: skip
+
+
+def test_curve_table_pairs_seeds(protocol):
+    groups = {
+        ("s", "c", "3dgs", "100"): [_rec("3dgs", 1, [1.0, 2.0]), _rec("3dgs", 2, [1.0, 2.0])],
+        # seed 1: +10 % then -50 %; seed 2: +30 % then -50 %; seed 3 has no baseline
+        ("s", "c", "sharpsplat", "100"): [
+            _rec("sharpsplat", 1, [1.1, 1.0]),
+            _rec("sharpsplat", 2, [1.3, 1.0]),
+            _rec("sharpsplat", 3, [9.0, 9.0]),
+        ],
+    }
+    order = sorted(groups)
+    old = protocol.CURVE_PHASES
+    protocol.CURVE_PHASES = (0, 50, 100)
+    try:
+        lines = protocol.curve_table(groups, order)
+    finally:
+        protocol.CURVE_PHASES = old
+    row = [ln for ln in lines if ln.startswith("| s | 100 | c/sharpsplat")]
+    assert len(row) == 1
+    cells = [x.strip() for x in row[0].strip("|").split("|")]
+    assert cells[3] == "2"  # seeds paired
+    assert cells[4].startswith("+20.00 [") and cells[5] == "-50.00 [-50.00, -50.00]"
+    assert any("0–50 | 50–100" in ln for ln in lines)
+    # nothing to pair: no table
+    assert (
+        protocol.curve_table({k: v for k, v in groups.items() if k[2] == "3dgs"}, order[:1]) == []
+    )

@@ -327,6 +327,85 @@ def rescore(runs_root: Path, scene: str | None) -> int:
     return done
 
 
+def find_run(roots: list[Path], scene: str, config: str, method: str, iterations: int,
+             seed: int) -> Path | None:  # fmt: skip
+    """The first run folder of that run under ``roots`` (layout as `run` writes it)."""
+    for root in roots:
+        run = root / scene / config / method / f"it{iterations}_seed{seed}"
+        if (run / "config.json").is_file():
+            return run
+    return None
+
+
+def crop_figure(
+    scene: str, config: str, methods: list[str], seed: int, iterations: int, iteration: int,
+    roots: list[Path], out: Path, views: int = 2,
+) -> tuple[Path, list[str]]:  # fmt: skip
+    """Zoomed crops of the same building edges, one column per method (and the photo).
+
+    The held-out views shown are the ``views`` with the most E_SAM edge (the scene's edge
+    cache), and in each the two squares with the most edge: chosen from the edge map alone,
+    never from how the methods did. Labels carry each run's stored PSNR / edge PSNR of that
+    view. Writes one PNG to ``out``; returns it and the names of the views shown.
+    """
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from sharpsplat.config import load_config
+    from sharpsplat.edges.cache import EdgeCache
+    from sharpsplat.experiments.report import pick_crops, side_by_side
+    from sharpsplat.gaussians.filter3d import render_settings
+    from sharpsplat.gaussians.model import GaussianModel
+    from sharpsplat.gaussians.render import render_view
+    from sharpsplat.scene import load_scene
+    from sharpsplat.scene.loader import load_image
+
+    runs = {m: find_run(roots, scene, config, m, iterations, seed) for m in methods}
+    missing = [m for m, r in runs.items() if r is None]
+    if missing:
+        raise SystemExit(f"no run folder for {', '.join(missing)} (seed {seed}) under "
+                         f"{', '.join(map(str, roots))}")  # fmt: skip
+    data = scene_dir(scene)
+    scene_obj = load_scene(data, downscale=SCENES[scene]["downscale"])
+    cache = EdgeCache.open(edge_cache(scene, data))
+    ranked = sorted(scene_obj.test, key=lambda v: -float(cache.load(v.name).sum()))[:views]
+    models, records = {}, {}
+    for m, run in runs.items():
+        ply = run / "point_cloud" / f"iteration_{iteration}" / "point_cloud.ply"
+        if not ply.is_file():
+            raise SystemExit(f"{run}: no PLY at iteration {iteration}")
+        models[m] = (GaussianModel.from_ply(ply), load_config(run / "config.json"))
+        rp = result_path(scene, config, m, iteration, seed, iterations)
+        records[m] = json.loads(rp.read_text()) if rp.is_file() else None
+    figures = []
+    for view in ranked:
+        gt = load_image(view)
+        panels = [(f"photo {Path(view.name).stem}", gt)]
+        for m, (model, cfg) in models.items():
+            bg = torch.tensor(list(cfg.background), dtype=torch.float32)
+            with torch.no_grad():
+                img = render_view(model, view, background=bg, backend=cfg.backend,
+                                  alpha_max=cfg.alpha_max, **render_settings(cfg.antialias))  # fmt: skip
+            pv = (records[m] or {}).get("per_view", {}).get(view.name) or {}
+            label = m if pv.get("psnr") is None else (
+                f"{m} {pv['psnr']:.2f} dB, edge {pv['edge_psnr']:.2f}")  # fmt: skip
+            panels.append((label, img.image.clamp(0, 1).numpy()))
+        h, w = gt.shape[:2]
+        size = max(24, min(h, w) // 6)
+        crops = pick_crops(cache.load(view.name).numpy(), size, 2)
+        figures.append(side_by_side(panels, crops, size, panel_width=min(320, w)))
+    width = max(f.shape[1] for f in figures)
+    sheet = np.full((sum(f.shape[0] + 8 for f in figures), width, 3), 255, np.uint8)
+    y = 0
+    for f in figures:
+        sheet[y : y + f.shape[0], : f.shape[1]] = f
+        y += f.shape[0] + 8
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(sheet).save(out)
+    return out, [v.name for v in ranked]
+
+
 def _write_json(path: Path, record: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -598,7 +677,33 @@ def main() -> int:
     )
     q.add_argument("--scene", choices=sorted(SCENES))
     q.add_argument("--runs", type=Path, default=BUILD / "runs", help="the run folders' root")
+    c = sub.add_parser("crops", help="zoomed crops of the same building edges, per method")
+    c.add_argument("--scene", choices=sorted(SCENES), required=True)
+    c.add_argument("--config", choices=sorted(CONFIGS), default="nearcam")
+    c.add_argument("--methods", default="3dgs,sharpsplat", help="comma-separated")
+    c.add_argument("--seed", type=int, default=1)
+    c.add_argument("--iterations", type=int, default=2000, help="the runs' budget")
+    c.add_argument("--iteration", type=int, help="the PLY shown (default: the budget)")
+    c.add_argument("--views", type=int, default=2, help="held-out views (most edge first)")
+    c.add_argument(
+        "--runs", type=Path, action="append",
+        help="run folders' root (repeatable; searched in order; default build/protocol/runs)",
+    )  # fmt: skip
+    c.add_argument("--out", type=Path, help="PNG (default docs/images/protocol_<...>.png)")
     args = ap.parse_args()
+    if args.cmd == "crops":
+        methods = [m for m in args.methods.split(",") if m]
+        bad = [m for m in methods if m not in METHODS]
+        if bad or len(methods) < 1:
+            ap.error(f"--methods: unknown {', '.join(bad)}; choose from {', '.join(METHODS)}")
+        it = args.iteration or args.iterations
+        out = args.out or REPO / "docs" / "images" / (
+            f"protocol_{args.scene}_{args.config}_{'_vs_'.join(methods)}_it{it}_seed{args.seed}.png"
+        )  # fmt: skip
+        path, names = crop_figure(args.scene, args.config, methods, args.seed, args.iterations,
+                                  it, args.runs or [BUILD / "runs"], out, views=args.views)  # fmt: skip
+        print(f"{path} (held-out views {', '.join(names)})")
+        return 0
     if args.cmd == "report":
         print(report(args.scene))
         return 0

@@ -89,3 +89,53 @@ def test_curve_table_pairs_seeds(protocol):
     assert (
         protocol.curve_table({k: v for k, v in groups.items() if k[2] == "3dgs"}, order[:1]) == []
     )
+
+
+def test_crop_figure_shows_the_same_edges_for_each_method(protocol, tmp_path, monkeypatch):
+    import numpy as np
+    from PIL import Image
+
+    from sharpsplat.cli import main
+    from sharpsplat.edges.cache import EdgeCache
+    from sharpsplat.scene import load_scene
+
+    town = tmp_path / "town"
+    args = ["town", str(town), "--views", "12", "--width", "64", "--height", "48", "--quiet"]
+    assert main([*args, "--workers", "1"]) == 0
+    cache = tmp_path / "edges"
+    from sharpsplat.edges.cache import build_cache
+    from sharpsplat.edges.sources import make_mask_source
+
+    # as the protocol builds it: every view, held-out ones included
+    build_cache(load_scene(town).views, make_mask_source("scene"), cache, progress=False)
+    monkeypatch.setattr(protocol, "SCENES", {"tiny": {"downscale": 1}})
+    monkeypatch.setattr(protocol, "scene_dir", lambda name: town)
+    monkeypatch.setattr(protocol, "edge_cache", lambda name, data: cache)
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+    roots = [tmp_path / "empty", tmp_path / "runs"]  # searched in order
+    for method, lam in (("3dgs", "0"), ("sharpsplat", "0.01")):
+        run = roots[1] / "tiny" / "nearcam" / method / "it30_seed1"
+        argv = ["train", str(town), "--out", str(run), "--iterations", "30", "--eval-at", "30",
+                "--lambda-edge", lam, "--seed", "1", "--no-progress"]  # fmt: skip
+        if lam != "0":
+            argv += ["--edges", str(cache)]
+        assert main(argv) == 0
+    scene = load_scene(town)
+    best = max(scene.test, key=lambda v: float(EdgeCache.open(cache).load(v.name).sum()))
+    protocol._write_json(
+        protocol.result_path("tiny", "nearcam", "3dgs", 30, 1),
+        {"per_view": {best.name: {"psnr": 12.345, "edge_psnr": 6.789}}},
+    )
+    out = tmp_path / "fig.png"
+    path, names = protocol.crop_figure("tiny", "nearcam", ["3dgs", "sharpsplat"], 1, 30, 30,
+                                       roots, out, views=2)  # fmt: skip
+    assert path == out and names[0] == best.name and len(names) == 2
+    fig = np.asarray(Image.open(out).convert("RGB"))
+    # two views stacked, each: labels, the whole image, two crops; three columns
+    assert fig.shape[0] > 2 * (48 + 2 * 64) and fig.shape[1] >= 3 * 64
+    col = fig.shape[1] // 3
+    photo, a, b = (fig[:, i * col : (i + 1) * col] for i in range(3))
+    assert not np.array_equal(photo, a) and not np.array_equal(a, b)  # renders, not copies
+    with pytest.raises(SystemExit, match=r"no run folder for sharpsplat-building \(seed 1\)"):
+        protocol.crop_figure("tiny", "nearcam", ["3dgs", "sharpsplat-building"], 1, 30, 30,
+                             roots, out)  # fmt: skip

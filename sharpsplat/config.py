@@ -25,6 +25,15 @@ BACKENDS = ("auto", "cpu", "cuda", "reference")
 STRATEGIES = ("default", "mcmc")
 # 3dgs: Gaussians; 2dgs: planar surfels (Huang et al. 2024; render/surfel.py), cpu/reference
 PRIMITIVES = ("3dgs", "2dgs")
+
+
+def primitive_name(text: str) -> str:
+    """One of PRIMITIVES (for comma-separated --primitive lists); ValueError otherwise."""
+    if text not in PRIMITIVES:
+        raise ValueError(f"unknown primitive {text!r}")
+    return text
+
+
 ANTIALIAS = ("none", "mip")  # Mip-Splatting's filters (gaussians/filter3d.py)
 APPEARANCES = ("none", "affine")  # per-image colour compensation (train/appearance.py)
 
@@ -475,6 +484,7 @@ class CompareConfig(Validated):
         lambda_edges: λ_edge of the SharpSplat runs (the baseline, λ = 0, always runs).
         seeds: training seeds; each method is trained once per seed (the same seeds for all).
         downscale, test_every, backend, device, strategy: passed to every run unchanged.
+        primitives: the primitives trained ("3dgs", "2dgs"); each gets every method.
         overrides: extra TrainConfig fields for every run, dotted keys allowed
             (e.g. {"densify.max_gaussians": 100000, "sh_degree": 1}).
         mask_source: where the edge cache's building masks come from when no cache is given:
@@ -505,9 +515,12 @@ class CompareConfig(Validated):
     backend: str = option(TrainConfig.backend, "rasterizer backend", choices=BACKENDS)
     device: str = option(TrainConfig.device, "training device: auto, cpu, cuda, cuda:N")
     strategy: str = option(TrainConfig.strategy, "densification strategy", choices=STRATEGIES)
-    primitive: str = option(
-        TrainConfig.primitive, "3dgs (Gaussians) or 2dgs (planar surfels)", choices=PRIMITIVES
-    )
+    primitives: tuple[str, ...] = option(
+        (TrainConfig.primitive,), "3dgs (Gaussians), 2dgs (planar surfels), or both (3dgs,2dgs): "
+        "every method is trained on each, each compared with its primitive's baseline and "
+        "2DGS with 3DGS", flag="primitive", metavar="P[,P...]",
+        parse=parse_list(primitive_name, "primitives (3dgs, 2dgs)"), choices=PRIMITIVES,
+    )  # fmt: skip
     overrides: dict[str, Any] = field(default_factory=dict)
     mask_source: str = option(
         "auto", "masks of the edge maps built here when --edges is not given; auto = the "

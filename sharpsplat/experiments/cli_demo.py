@@ -15,11 +15,19 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from sharpsplat.atomic import atomic_write_text
-from sharpsplat.config import BACKENDS, PRIMITIVES, STRATEGIES, LossConfig, TrainConfig
+from sharpsplat.config import (
+    BACKENDS,
+    PRIMITIVES,
+    STRATEGIES,
+    LossConfig,
+    TrainConfig,
+    primitive_name,
+)
 from sharpsplat.options import finite_float, parse_list
 
 _LAMBDAS = parse_list(finite_float, "finite numbers")
 _SEEDS = parse_list(int, "seeds")
+_PRIMITIVES = parse_list(primitive_name, "primitives (3dgs, 2dgs)")
 
 
 @dataclass(frozen=True)
@@ -113,8 +121,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--primitive",
         default=TrainConfig.primitive,
-        choices=PRIMITIVES,
-        help=f"3dgs (Gaussians) or 2dgs (planar surfels) (default {TrainConfig.primitive})",
+        metavar="P[,P...]",
+        help=f"{', '.join(PRIMITIVES)} (planar surfels), or both (every method on each) "
+        f"(default {TrainConfig.primitive})",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the town and the training")
     parser.add_argument(
@@ -161,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
         test_every=b.test_every,
         backend=args.backend,
         strategy=args.strategy,
-        primitive=args.primitive,
+        primitives=_PRIMITIVES(args.primitive),
         overrides=b.overrides(),
         mask_source="scene",
         lpips=not args.no_lpips,

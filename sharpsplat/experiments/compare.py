@@ -47,9 +47,15 @@ def method_label(lambda_edge: float, primitive: str = "3dgs") -> str:
     return "3DGS" if lambda_edge == 0 else f"SharpSplat λ={lambda_edge:g}"
 
 
-def run_name(lambda_edge: float, seed: int | None = None) -> str:
-    """Folder name of a run: ``3dgs`` or ``sharpsplat_l<λ>``, ``_seed<k>`` added when given."""
+def run_name(lambda_edge: float, seed: int | None = None, prefix: str = "") -> str:
+    """Folder name of a run: ``3dgs`` or ``sharpsplat_l<λ>``, ``_seed<k>`` added when given.
+
+    ``prefix`` ("2dgs" for the surfel runs of a compare of both primitives) goes in front:
+    ``2dgs``, ``2dgs_sharpsplat_l<λ>``; a compare of one primitive keeps the plain names, so
+    adding 2DGS to a finished 3DGS compare reuses its runs."""
     name = "3dgs" if lambda_edge == 0 else f"sharpsplat_l{lambda_edge:g}"
+    if prefix:
+        name = prefix if lambda_edge == 0 else f"{prefix}_{name}"
     return name if seed is None else f"{name}_seed{seed}"
 
 
@@ -60,9 +66,10 @@ def train_config(
     edges: Path | None,
     cc: CompareConfig,
     seed: int | None = None,
+    primitive: str | None = None,
 ) -> Any:
     """The TrainConfig of one run: everything from ``cc``, only λ_edge and the cache differ
-    (and the seed, ``cc.seeds[0]`` unless given)."""
+    (and the seed, ``cc.seeds[0]`` unless given, and the primitive, ``cc.primitives[0]``)."""
     cfg = TrainConfig(
         data=str(data),
         out=str(out),
@@ -75,7 +82,7 @@ def train_config(
         backend=cc.backend,
         device=cc.device,
         strategy=cc.strategy,
-        primitive=cc.primitive,
+        primitive=cc.primitives[0] if primitive is None else primitive,
         progress=cc.progress,
     )
     try:
@@ -181,7 +188,8 @@ class CompareResult:
     report: Path  # report.html
     rows: list[ReportRow]
     table: str  # the Markdown table
-    runs: dict[str, dict[tuple[float, int], Path]]  # dataset -> (λ, seed) -> run folder
+    # dataset -> (λ, seed) -> run folder; with several primitives (primitive, λ, seed)
+    runs: dict[str, dict[tuple, Path]]
 
 
 def compare(
@@ -221,12 +229,18 @@ def compare(
     if not seeds:
         raise ValueError("compare needs at least one seed")
     multi = len(seeds) > 1
+    primitives = list(dict.fromkeys(cc.primitives))
+    if not primitives:
+        raise ValueError("compare needs at least one primitive")
+    # the surfel runs get their own folders only beside 3DGS runs (see run_name)
+    prefixes = {p: (p if len(primitives) > 1 and p != "3dgs" else "") for p in primitives}
     # --set and every value are checked here, not after minutes of edge maps and training
-    for lam in lambdas:
-        train_config(datasets[0], out / "runs" / "check", lam, None, cc, seed=seeds[0])
+    for prim in primitives:
+        for lam in lambdas:
+            train_config(datasets[0], out / "runs" / "check", lam, None, cc, seeds[0], prim)
 
     rows: list[ReportRow] = []
-    runs: dict[str, dict[tuple[float, int], Path]] = {}
+    runs: dict[str, dict[tuple, Path]] = {}
     gts: dict[str, dict[str, Path]] = {}
     masks: dict[str, dict[str, Path]] = {}
     edge_maps: dict[str, dict[str, Any]] = {}
@@ -264,38 +278,41 @@ def compare(
         runs[label] = {}
         # Seed-major: after the first seed the report could already be read.
         for seed in seeds:
-            for lam in lambdas:
-                name = run_name(lam, seed if multi else None)
-                cfg = train_config(data, base / "runs" / name, lam, cache, cc, seed=seed)
-                what = method_label(lam, cc.primitive) + (f", seed {seed}" if multi else "")
-                log(f"[{label}] training {what}: {cc.iterations} iterations")
-                run = ensure_run(cfg, scene)
-                runs[label][(lam, seed)] = run
-                # Curves of the first seed only: one line per method stays readable.
-                if seed == seeds[0] and (run / "metrics.jsonl").is_file():
-                    key = method_label(lam, cc.primitive)
-                    curves[key if len(datasets) == 1 else f"{label}: {key}"] = run / "metrics.jsonl"
-                for it in cc.eval_steps():
-                    log(f"[{label}] evaluating {what} @ {it}")
-                    res = ensure_eval(run, it, scene, cc, Path(cache) if cache else None)
-                    geometry = {}
-                    if cc.mesh:
-                        log(f"[{label}] meshing {what} @ {it}")
-                        geometry = ensure_geometry(run, it, data)
-                    rows.append(
-                        ReportRow(
-                            dataset=label,
-                            method=method_label(lam, cc.primitive),
-                            lambda_edge=lam,
-                            iteration=it,
-                            metrics=dict(res.mean),
-                            renders=run / "eval" / f"iteration_{it}" / "renders",
-                            per_image=res.per_image,
-                            run=run,
-                            seed=seed,
-                            geometry=geometry,
+            for prim in primitives:
+                for lam in lambdas:
+                    name = run_name(lam, seed if multi else None, prefixes[prim])
+                    cfg = train_config(data, base / "runs" / name, lam, cache, cc, seed, prim)
+                    method = method_label(lam, prim)
+                    what = method + (f", seed {seed}" if multi else "")
+                    log(f"[{label}] training {what}: {cc.iterations} iterations")
+                    run = ensure_run(cfg, scene)
+                    runs[label][(prim, lam, seed) if len(primitives) > 1 else (lam, seed)] = run
+                    # Curves of the first seed only: one line per method stays readable.
+                    if seed == seeds[0] and (run / "metrics.jsonl").is_file():
+                        key = method if len(datasets) == 1 else f"{label}: {method}"
+                        curves[key] = run / "metrics.jsonl"
+                    for it in cc.eval_steps():
+                        log(f"[{label}] evaluating {what} @ {it}")
+                        res = ensure_eval(run, it, scene, cc, Path(cache) if cache else None)
+                        geometry = {}
+                        if cc.mesh:
+                            log(f"[{label}] meshing {what} @ {it}")
+                            geometry = ensure_geometry(run, it, data)
+                        rows.append(
+                            ReportRow(
+                                dataset=label,
+                                method=method,
+                                lambda_edge=lam,
+                                iteration=it,
+                                metrics=dict(res.mean),
+                                renders=run / "eval" / f"iteration_{it}" / "renders",
+                                per_image=res.per_image,
+                                run=run,
+                                seed=seed,
+                                geometry=geometry,
+                                primitive=prim,
+                            )
                         )
-                    )
         edge_maps[label] = test_edge_maps(Path(cache) if cache else None, scene.test)
         gts[label] = {v.name: Path(v.image_path) for v in scene.test}
         masks[label] = {

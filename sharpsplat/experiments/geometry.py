@@ -1,7 +1,7 @@
 """The geometry table of a comparison (`compare --mesh`): each run's TSDF mesh scored against
 the dataset's ground-truth building surfaces (the town writes them: gt_mesh.ply), means ± std
-over seeds per method, and each method against the baseline (3DGS, or 2DGS in a compare of
-surfels) with the 95 % interval of the difference and a verdict from it (never from one run)."""
+over seeds per method, and each method against its baseline (λ_edge = 0 of its primitive;
+2DGS against 3DGS when both were trained) with the 95 % interval of the difference and a verdict from it (never from one run)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import math
 import statistics
 from pathlib import Path
 
-from sharpsplat.experiments.rows import ReportRow
+from sharpsplat.experiments.rows import ReportRow, reference_of, reference_primitive
 from sharpsplat.experiments.seed_stats import welch
 
 # (key, header, higher is better); "fscore" is the F-score at the middle threshold.
@@ -61,13 +61,17 @@ def _verdict(lo: float, hi: float, higher: bool) -> str:
 
 
 def geometry_markdown(rows: list[ReportRow]) -> str:
-    """The table (one line per dataset, iteration and method) and the differences to 3DGS;
-    empty when no row has geometry."""
+    """The table (one line per dataset, iteration and method) and the differences to each
+    method's baseline (`rows.reference_of`); empty when no row has geometry."""
     rows = [r for r in rows if r.geometry]
     if not rows:
         return ""
     groups: dict[tuple[str, int, str], list[ReportRow]] = {}
-    for r in sorted(rows, key=lambda r: (r.dataset, r.iteration, r.lambda_edge, r.method)):
+
+    def order(r: ReportRow) -> tuple:  # 3DGS's rows first, then 2DGS's
+        return (r.dataset, r.iteration, r.primitive != "3dgs", r.lambda_edge, r.method)
+
+    for r in sorted(rows, key=order):
         groups.setdefault((r.dataset, r.iteration, r.method), []).append(r)
     thr = rows[0].geometry.get("fscore_threshold")
     head = ["dataset", "iteration", "method", "seeds"] + [h for _, h, _ in GEOMETRY_COLUMNS]
@@ -79,11 +83,17 @@ def geometry_markdown(rows: list[ReportRow]) -> str:
         ]
         lines.append(f"| {ds} | {it} | {method} | {len(g)} | " + " | ".join(cells) + " |")
     diffs = []
+    reference = reference_primitive(rows)
     for (ds, it, method), g in groups.items():
+        ref = reference_of(g[0], reference)
         base = [
-            r for (d, i, _), gg in groups.items() if (d, i) == (ds, it) for r in gg if r.is_baseline
+            r
+            for (d, i, _), gg in groups.items()
+            if (d, i) == (ds, it)
+            for r in gg
+            if r.is_baseline and r.primitive == ref
         ]
-        if not base or g[0].is_baseline:
+        if ref is None or not base:
             continue
         for k, h, higher in GEOMETRY_COLUMNS:
             a = [r.geometry[k] for r in g if k in r.geometry]

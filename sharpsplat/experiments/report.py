@@ -45,6 +45,8 @@ from sharpsplat.experiments.rows import (
     ReportRow,
     best_in_group,
     group_rows,
+    reference_of,
+    reference_primitive,
     results_records,
     sorted_rows,
 )
@@ -114,7 +116,8 @@ def _spread_suffix(r: ReportRow, key: str) -> str:
 def verdicts(rows: list[ReportRow]) -> list[str]:
     """Plain sentences: for each SharpSplat row, where it beats, ties or loses to the baseline.
 
-    Compares against the baseline row of the same dataset and iteration; says so plainly when
+    Compares against the baseline row (`rows.reference_of`: λ_edge = 0 of the same primitive;
+    2DGS against 3DGS) of the same dataset and iteration; says so plainly when
     there is none, and when SharpSplat is worse on a metric, with both numbers. With several
     seeds: the sign of each difference across seeds (:func:`seed_stats.seed_verdicts`).
     """
@@ -122,16 +125,17 @@ def verdicts(rows: list[ReportRow]) -> list[str]:
         diffs = seed_stats.seed_differences(rows, [k for k, _ in COLUMNS])
         return seed_stats.seed_verdicts(diffs, COLUMNS)
     out: list[str] = []
+    reference = reference_primitive(rows)
     for (dataset, it), group in group_rows(rows).items():
-        base = [r for r in group if r.is_baseline]
-        others = [r for r in group if not r.is_baseline]
+        base = {r.primitive: r for r in group if r.is_baseline}
+        others = [r for r in group if reference_of(r, reference) is not None]
         if not others:
             continue
-        if not base:
-            out.append(f"{dataset} @ {it}: no baseline evaluated at this iteration.")
-            continue
-        b = base[0]
         for r in others:
+            b = base.get(reference_of(r, reference))
+            if b is None:
+                out.append(f"{dataset} @ {it}: no baseline for {r.method} at this iteration.")
+                continue
             wins, losses, ties = [], [], []
             for k, h in COLUMNS:
                 va, vb = r.metrics.get(k, math.nan), b.metrics.get(k, math.nan)
@@ -476,12 +480,13 @@ def plot_sweep(rows: list[ReportRow], path: Path) -> Path | None:
     if seed_stats.is_multi_seed(rows):
         rows = seed_stats.aggregate_seeds(rows)
     data = {}
-    for dataset in sorted({r.dataset for r in rows}):
-        rs = [r for r in rows if r.dataset == dataset]
+    several = len({r.primitive for r in rows}) > 1
+    for dataset, prim in sorted({(r.dataset, r.primitive) for r in rows}):
+        rs = [r for r in rows if (r.dataset, r.primitive) == (dataset, prim)]
         last = max(r.iteration for r in rs)
         rs = [r for r in rs if r.iteration == last]
-        if len([r for r in rs if not r.is_baseline]) >= 2:
-            data[dataset] = rs
+        if len({r.lambda_edge for r in rs if not r.is_baseline}) >= 2:  # a sweep: 2+ λ
+            data[f"{dataset} ({prim.upper()})" if several else dataset] = rs
     if not data:
         return None
     ncols = 4
@@ -595,7 +600,8 @@ _EXTRA_HELP = (
 
 
 _DIFF_HELP = (
-    "Each cell: the mean over seeds of (SharpSplat − 3DGS) for runs with the same seed, ± its "
+    "Each cell: the mean over seeds of (SharpSplat − 3DGS; with 2DGS: each method − the "
+    "baseline of its primitive, and 2DGS − 3DGS) for runs with the same seed, ± its "
     "standard deviation, in square brackets the 95 % confidence interval of the difference of "
     "the means (Welch's t-test: the runs of a seed drift apart within a few steps, so seeds "
     "are treated as independent samples), and in parentheses on how many seeds SharpSplat "
@@ -665,6 +671,9 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     multi = len(seeds) > 1
     diffs = seed_stats.seed_differences(report.rows, [k for k, _ in COLUMNS]) if multi else []
     diff_table = seed_stats.difference_table(diffs, COLUMNS) if multi else ""
+    only_3dgs = all(d.baseline == "3DGS" for d in diffs)
+    diff_title = ("SharpSplat − 3DGS" if only_3dgs else "Each method − its baseline") + (
+        ", paired by seed")  # fmt: skip
     if multi:
         write_csv(
             out / "differences.csv",
@@ -704,7 +713,7 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     if extras:
         md += ["## Held-out L_edge and covisible pixels", "", _EXTRA_HELP, "", extras]
     if multi:
-        md += ["## SharpSplat − 3DGS, paired by seed", "", _DIFF_HELP, "", diff_table]
+        md += [f"## {diff_title}", "", _DIFF_HELP, "", diff_table]
     geometry = geometry_markdown(report.rows)
     if geometry:
         md += ["## Geometry: the meshes against the ground truth", "", geometry]
@@ -754,7 +763,7 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
         ]
     if multi:
         h += [
-            "<h2>SharpSplat − 3DGS, paired by seed</h2>",
+            f"<h2>{html.escape(diff_title)}</h2>",
             f"<p>{html.escape(_DIFF_HELP)}</p>",
             _html_difference_table(diffs),
         ]

@@ -29,6 +29,8 @@ class ReportRow:
         spread, n_seeds: set on rows that are means over seeds (std per metric, count).
         geometry: the run's mesh scores (`compare --mesh`: experiments/geometry.py); empty
             when not measured.
+        primitive: "3dgs" or "2dgs" (surfels); a compare of both sets each method against
+            the baseline of its own primitive, and 2DGS against 3DGS (`reference_of`).
     """
 
     dataset: str
@@ -43,17 +45,36 @@ class ReportRow:
     spread: dict[str, float] = field(default_factory=dict)
     n_seeds: int = 1
     geometry: dict[str, float] = field(default_factory=dict)
+    primitive: str = "3dgs"
 
     @property
     def is_baseline(self) -> bool:
+        """λ_edge = 0: the plain engine of its primitive."""
         return self.lambda_edge == 0
 
 
+def reference_primitive(rows: list[ReportRow]) -> str:
+    """The primitive the others are compared with: 3DGS when present, else the only one."""
+    prims = {r.primitive for r in rows}
+    return "3dgs" if "3dgs" in prims or not prims else min(prims)
+
+
+def reference_of(row: ReportRow, reference: str) -> str | None:
+    """The primitive of the baseline (λ_edge = 0) that ``row`` is compared with: its own for
+    an edge term (SharpSplat − 3DGS, 2DGS + SharpSplat − 2DGS), ``reference`` for another
+    primitive's baseline (2DGS − 3DGS); None for the reference baseline itself."""
+    if not row.is_baseline:
+        return row.primitive
+    return None if row.primitive == reference else reference
+
+
 def sorted_rows(rows: list[ReportRow]) -> list[ReportRow]:
-    """Rows by dataset, iteration, lambda_edge, method, seed (the tables' order)."""
+    """Rows by dataset, iteration, primitive (3DGS first), lambda_edge, method, seed (the
+    tables' order)."""
 
     def key(r: ReportRow) -> tuple:
-        return (r.dataset, r.iteration, r.lambda_edge, r.method, -1 if r.seed is None else r.seed)
+        seed = -1 if r.seed is None else r.seed
+        return (r.dataset, r.iteration, r.primitive != "3dgs", r.lambda_edge, r.method, seed)
 
     return sorted(rows, key=key)
 

@@ -23,7 +23,7 @@ from scipy.stats import ttest_ind
 
 from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
 from sharpsplat.evaluate.tables import DECIMALS, is_better
-from sharpsplat.experiments.rows import ReportRow
+from sharpsplat.experiments.rows import ReportRow, reference_of, reference_primitive
 
 
 def seeds_of(rows: Sequence[ReportRow]) -> list[int]:
@@ -95,6 +95,7 @@ class SeedDifference:
     p_value: float
     ci_low: float = math.nan
     ci_high: float = math.nan
+    baseline: str = "3DGS"  # the method label of what it is compared with
 
     @property
     def n(self) -> int:
@@ -112,6 +113,7 @@ class SeedDifference:
         return {
             "dataset": self.dataset,
             "method": self.method,
+            "baseline": self.baseline,
             "lambda_edge": self.lambda_edge,
             "iteration": self.iteration,
             "metric": self.metric,
@@ -141,23 +143,26 @@ def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
 
 
 def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[SeedDifference]:
-    """Every non-baseline method against the baseline of the same dataset, iteration and seed.
+    """Every method against its baseline (`rows.reference_of`: the λ_edge = 0 run of its
+    primitive, or 3DGS for another primitive's baseline) of the same dataset, iteration, seed.
 
     Seeds without a baseline row (or with the metric undefined on either side) are skipped.
-    Sorted by dataset, iteration, λ, then the order of ``metrics``.
+    Sorted by dataset, iteration, λ, method, then the order of ``metrics``.
     """
-    base = {(r.dataset, r.iteration, r.seed): r for r in rows if r.is_baseline}
+    reference = reference_primitive(list(rows))
+    base = {(r.dataset, r.iteration, r.seed, r.primitive): r for r in rows if r.is_baseline}
     groups: dict[tuple[str, int, float, str], list[ReportRow]] = {}
     for r in rows:
-        if not r.is_baseline:
+        if reference_of(r, reference) is not None:
             groups.setdefault((r.dataset, r.iteration, r.lambda_edge, r.method), []).append(r)
     out = []
     for (dataset, it, lam, method), group in sorted(groups.items()):
         group = sorted(group, key=lambda r: -1 if r.seed is None else r.seed)
+        ref = reference_of(group[0], reference)
         for k in metrics:
-            seeds, a, b = [], [], []
+            seeds, a, b, names = [], [], [], []
             for r in group:
-                br = base.get((dataset, it, r.seed))
+                br = base.get((dataset, it, r.seed, ref))
                 if br is None:
                     continue
                 va, vb = r.metrics.get(k, math.nan), br.metrics.get(k, math.nan)
@@ -166,6 +171,7 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
                 seeds.append(-1 if r.seed is None else r.seed)
                 a.append(va)
                 b.append(vb)
+                names.append(br.method)
             if not seeds:
                 continue
             p, lo, hi = welch(a, b)
@@ -183,6 +189,7 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
                     p_value=p,
                     ci_low=lo,
                     ci_high=hi,
+                    baseline=names[0],
                 )
             )
     return out
@@ -210,11 +217,14 @@ def difference_rows(
 ) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the difference table: one row per (dataset, method, iteration), one
     cell per metric column (`difference_cell`), for the Markdown and the HTML report alike."""
-    header = ["Dataset", "Method − 3DGS", "Iter", "Seeds"] + [h for _, h in columns]
+    only_3dgs = all(d.baseline == "3DGS" for d in diffs)
+    header = ["Dataset", "Method − 3DGS" if only_3dgs else "A − B", "Iter", "Seeds"]
+    header += [h for _, h in columns]
     rows = []
     for (dataset, method, it), cells in _by_row(diffs).items():
         n = max(d.n for d in cells.values())
-        row = [dataset, method, str(it), str(n)]
+        base = next(iter(cells.values())).baseline
+        row = [dataset, method if only_3dgs else f"{method} − {base}", str(it), str(n)]
         row += [difference_cell(cells[k]) if k in cells else "–" for k, _ in columns]
         rows.append(row)
     return header, rows
@@ -257,7 +267,8 @@ def seed_verdicts(diffs: Sequence[SeedDifference], columns: Sequence[tuple[str, 
             else:
                 mixed.append(f"{name} ({d.better} better, {d.worse} worse)")
         n = max(d.n for d in cells.values())
-        s = f"{dataset} @ {it}: {method} vs 3DGS over {n} seeds (mean difference):"
+        base = next(iter(cells.values())).baseline
+        s = f"{dataset} @ {it}: {method} vs {base} over {n} seeds (mean difference):"
         s += " better on every seed: " + (", ".join(always_better) or "none")
         s += "; worse on every seed: " + (", ".join(always_worse) or "none")
         if mixed:
@@ -288,4 +299,6 @@ def _interval_verdict(
         if k in cells:
             groups[interval_verdict(cells[k])].append(h.rstrip("↑↓"))
     parts = [f"{v}: {', '.join(names)}" for v, names in groups.items() if names]
-    return f"{dataset} @ {it}: {method} vs 3DGS by the 95 % intervals — " + "; ".join(parts) + "."
+    base = next(iter(cells.values())).baseline
+    return (f"{dataset} @ {it}: {method} vs {base} by the 95 % intervals — "
+            + "; ".join(parts) + ".")  # fmt: skip

@@ -139,9 +139,12 @@ def _render(backend, params, view, K, w, h, dtype):
     return ps, out
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_cpu_matches_the_reference_forward_and_gradients(seed):
-    params, view, K, w, h = _scene(40, seed)
+# the last: a width and height that are no multiple of the tile or the vector width (masked
+# columns and rows), and enough surfels for pixels to saturate and stop early
+@pytest.mark.parametrize("seed, n, w, h", [(0, 40, 48, 40), (1, 40, 48, 40), (2, 40, 48, 40),
+                                           (3, 400, 45, 37)])  # fmt: skip
+def test_cpu_matches_the_reference_forward_and_gradients(seed, n, w, h):
+    params, view, K, w, h = _scene(n, seed, w, h)
     p_cpu, o_cpu = _render("cpu", params, view, K, w, h, torch.float32)
     p_ref, o_ref = _render("reference", params, view, K, w, h, torch.float64)
     for k in ("feats", "alpha", "depth", "normals", "median_depth"):

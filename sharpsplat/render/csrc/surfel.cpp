@@ -14,7 +14,9 @@
 // alpha and sum(w z) it gives the depth distortion sum_ij w_i w_j (z_i - z_j)^2 / 2).
 //
 // Tiles run in parallel; within a tile each surfel visits the pixels of its box (surfel-major,
-// front to back in the forward, back to front in the backward). The backward accumulates into
+// front to back in the forward, back to front in the backward), LANES pixels of a tile row at
+// a time (one native vector, simd.h; pixels outside the box or the image are masked off). The
+// backward accumulates per surfel and tile in vectors, sums them horizontally once, into
 // per-thread buffers (static round-robin tiles) summed in thread order, so gradients are
 // bitwise reproducible for a thread count.
 
@@ -26,6 +28,9 @@
 #include <cmath>
 #include <numeric>
 #include <vector>
+
+#define SHARPSPLAT_SIMD 1  // native vectors (GCC/Clang vector extensions) for the pixel loops
+#include "simd.h"
 
 namespace {
 
@@ -87,45 +92,61 @@ Bins bin(const float* geom, const int32_t* rect, int64_t N, int tiles_x, int til
   return b;
 }
 
-// One surfel at one pixel: alpha before the cap test (pre), the capped alpha, depth, and
-// what the backward needs to route gradients.
+constexpr int SEGS = TILE / LANES;  // vectors per tile row
+constexpr int MAXSEG = TILE * SEGS;
+constexpr int FMAX = 16;  // feature channels composited at most (colour + normal = 6 here)
+
+// One surfel at a segment of LANES pixels of one row: the capped alpha, depth, and what the
+// backward needs to route gradients; masks are -1 / 0 lanes.
 struct Eval {
-  float alpha, z;
-  bool use3, capped;
-  float lam, dn, dU, dV, u, v, ex, ey, G;
+  vf alpha, z, lam, dn, dU, dV, u, v, ex, G;
+  vi use3, capped;
 };
 
-// thr = 2 ln(255 o): alpha >= 1/255 exactly when rho <= thr, so larger rho skips the exp
-// (alpha is then set below ALPHA_MIN, as the exp would have made it).
-inline Eval eval_at(const float* g, float o, float thr, float px, float py, float dx, float dy, float amax) {
+// thr = 2 ln(255 o): alpha >= 1/255 exactly when rho <= thr, so larger rho gets G = 0 (alpha
+// below ALPHA_MIN, as the exp would have made it). px, dx per lane; py, dy the row's.
+inline Eval eval_at(const float* g, float o, float thr, vf px, float py, vf dx, float dy, float amax) {
   Eval e;
   e.dn = dx * g[0] + dy * g[1] + g[2];
   e.dU = dx * g[3] + dy * g[4] + g[5];
   e.dV = dx * g[6] + dy * g[7] + g[8];
-  bool hit = std::fabs(e.dn) > PARALLEL_EPS;
-  e.lam = g[9] / (hit ? e.dn : 1.f);
-  hit = hit && e.lam > 0.f;
+  vi hit = vabs(e.dn) > PARALLEL_EPS;
+  e.lam = g[9] / sel(hit, e.dn, splat(1.f));
+  hit = hit & (e.lam > 0.f);
   e.u = e.lam * e.dU - g[10];
   e.v = e.lam * e.dV - g[11];
-  const float rho3 = hit ? e.u * e.u + e.v * e.v : INFINITY;
+  const vf rho3 = sel(hit, e.u * e.u + e.v * e.v, splat(INFINITY));
   e.ex = px - g[12];
-  e.ey = py - g[13];
-  const float rho2 = 2.f * (e.ex * e.ex + e.ey * e.ey);
+  const float ey = py - g[13];
+  const vf rho2 = 2.f * (e.ex * e.ex + ey * ey);
   e.use3 = rho3 <= rho2;
-  const float rho = e.use3 ? rho3 : rho2;
-  e.z = e.use3 ? e.lam : g[14];
-  if (!(rho <= thr + 1e-3f)) {  // margin: the exp decides near the threshold, as in the reference
-    e.G = 0.f;
-    e.capped = false;
-    e.alpha = 0.f;
-    return e;
-  }
-  e.G = std::exp(-0.5f * rho);
-  const float a = o * e.G;
-  e.capped = a > amax;
-  e.alpha = e.capped ? amax : a;
+  const vf rho = sel(e.use3, rho3, rho2);
+  e.z = sel(e.use3, e.lam, splat(g[14]));
+  const vi in = rho <= thr + 1e-3f;  // margin: the exp decides near the threshold, as in the reference
+  e.G = sel(in, vexp(-0.5f * rho), splat(0.f));
+  const vf a = o * e.G;
+  e.capped = in & (a > amax);
+  e.alpha = sel(e.capped, splat(amax), a);
   return e;
 }
+
+// Pixel columns of the tile's segments: centres, camera-ray x, column index, inside the image.
+struct Columns {
+  vf px[SEGS], dx[SEGS];
+  vi xi[SEGS], inside[SEGS];
+  Columns(int x0, int W, float fcx, float ifx) {
+    for (int q = 0; q < SEGS; ++q)
+      for (int l = 0; l < LANES; ++l) {
+        const int x = x0 + q * LANES + l;
+        px[q][l] = (float)x + 0.5f;
+        dx[q][l] = (px[q][l] - fcx) * ifx;
+        xi[q][l] = x;
+        inside[q][l] = x < W ? -1 : 0;
+      }
+  }
+  // lanes of segment q with a column in [c0, c1)
+  vi span(int q, int c0, int c1) const { return (xi[q] >= c0) & (xi[q] < c1); }
+};
 
 // One packed row per surfel of a tile: geometry, opacity, 1/255 threshold, pixel box.
 constexpr int ROW = GD + 6;
@@ -179,71 +200,88 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
   int32_t* ol = last.data_ptr<int32_t>();
   const float ifx = 1.f / (float)fx, ify = 1.f / (float)fy, fcx = (float)cx, fcy = (float)cy;
   const float amax = (float)alpha_max;
-#pragma omp parallel for schedule(dynamic, 1)
-  for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
-    const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
-    const int start = b.offsets[tile], n = b.offsets[tile + 1] - start;
-    // The tile's surfels, contiguous: geometry, opacity, threshold, pixel box (rows of ROW).
-    std::vector<float> tg((size_t)n * ROW);
-    for (int k = 0; k < n; ++k) pack_row(tg.data() + (size_t)k * ROW, b.order[b.ids[start + k]], gp, op, bx);
-    // Surfel-major over the tile (each surfel visits only the pixels of its box, in depth
-    // order for every pixel); per-pixel state for the tile's TILE x TILE pixels.
-    const int xe = std::min(x0 + TILE, W), ye = std::min(y0 + TILE, H);
-    const int np = TILE * TILE;
-    std::vector<float> acc((size_t)np * F, 0.f), T(np, 1.f), Z(np, 0.f), Q(np, 0.f), med(np, 0.f);
-    std::vector<int32_t> lst(np, 0);
-    std::vector<char> alive(np, 0), have_med(np, 0);
-    int n_alive = 0;
-    for (int y = y0; y < ye; ++y)
-      for (int x = x0; x < xe; ++x) alive[(y - y0) * TILE + (x - x0)] = 1, ++n_alive;
-    for (int k = 0; k < n && n_alive > 0; ++k) {
-      const float* tk = tg.data() + (size_t)k * ROW;
-      int c0, c1, r0, r1;
-      box_span(tk, x0, xe, y0, ye, c0, c1, r0, r1);
-      if (c0 >= c1 || r0 >= r1) continue;
-      const int32_t i = b.order[b.ids[start + k]];
-      const float* f = fp + (size_t)i * F;
-      for (int y = r0; y < r1; ++y) {
-        const float py = (float)y + 0.5f, dy = (py - fcy) * ify;
-        for (int x = c0; x < c1; ++x) {
-          const int p = (y - y0) * TILE + (x - x0);
-          if (!alive[p]) continue;
-          const float px = (float)x + 0.5f, dx = (px - fcx) * ifx;
-          const Eval e = eval_at(tk, tk[GD], tk[GD + 1], px, py, dx, dy, amax);
-          if (e.alpha < ALPHA_MIN) continue;
-          const float testT = T[p] * (1.f - e.alpha);
-          if (testT < T_MIN) {  // this pixel is done: nothing behind reaches it
-            alive[p] = 0;
-            --n_alive;
-            continue;
-          }
-          const float w = e.alpha * T[p];
-          float* a = acc.data() + (size_t)p * F;
-          for (int c = 0; c < F; ++c) a[c] += w * f[c];
-          Z[p] += w * e.z;
-          Q[p] += w * e.z * e.z;
-          T[p] = testT;
-          lst[p] = k + 1;
-          if (!have_med[p] && testT <= MEDIAN_T) {
-            med[p] = e.z;
-            have_med[p] = 1;
+  TORCH_CHECK(F <= FMAX, "at most ", FMAX, " surfel feature channels, got ", F);
+#pragma omp parallel
+  {
+    std::vector<float> tg;
+#pragma omp for schedule(dynamic, 1)
+    for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
+      const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
+      const int start = b.offsets[tile], n = b.offsets[tile + 1] - start;
+      // The tile's surfels, contiguous: geometry, opacity, threshold, pixel box (rows of ROW).
+      tg.resize((size_t)n * ROW);
+      for (int k = 0; k < n; ++k) pack_row(tg.data() + (size_t)k * ROW, b.order[b.ids[start + k]], gp, op, bx);
+      const int xe = std::min(x0 + TILE, W), ye = std::min(y0 + TILE, H), rows = ye - y0;
+      const Columns col(x0, W, fcx, ifx);
+      // Per segment (row (s / SEGS), columns of segment s % SEGS): the compositing state.
+      vf T[MAXSEG], Z[MAXSEG], Q[MAXSEG], med[MAXSEG], acc[MAXSEG * FMAX];
+      vi lst[MAXSEG], alive[MAXSEG], have_med[MAXSEG];
+      bool seg_alive[MAXSEG];
+      int n_alive = 0;
+      for (int sg = 0; sg < rows * SEGS; ++sg) {
+        T[sg] = splat(1.f);
+        Z[sg] = Q[sg] = med[sg] = splat(0.f);
+        for (int c = 0; c < F; ++c) acc[sg * FMAX + c] = splat(0.f);
+        lst[sg] = have_med[sg] = splati(0);
+        alive[sg] = col.inside[sg % SEGS];
+        seg_alive[sg] = any(alive[sg]);
+        n_alive += seg_alive[sg];
+      }
+      // Surfel-major over the tile: each surfel visits only the segments of its box, in depth
+      // order for every pixel.
+      for (int k = 0; k < n && n_alive > 0; ++k) {
+        const float* tk = tg.data() + (size_t)k * ROW;
+        int c0, c1, r0, r1;
+        box_span(tk, x0, xe, y0, ye, c0, c1, r0, r1);
+        if (c0 >= c1 || r0 >= r1) continue;
+        const float* f = fp + (size_t)b.order[b.ids[start + k]] * F;
+        const int q0 = (c0 - x0) / LANES, q1 = (c1 - 1 - x0) / LANES;
+        for (int y = r0; y < r1; ++y) {
+          const float py = (float)y + 0.5f, dy = (py - fcy) * ify;
+          for (int q = q0; q <= q1; ++q) {
+            const int sg = (y - y0) * SEGS + q;
+            if (!seg_alive[sg]) continue;
+            const Eval e = eval_at(tk, tk[GD], tk[GD + 1], col.px[q], py, col.dx[q], dy, amax);
+            const vi valid = alive[sg] & col.span(q, c0, c1) & (e.alpha >= ALPHA_MIN);
+            if (!any(valid)) continue;
+            const vf testT = T[sg] * (1.f - e.alpha);
+            const vi stop = valid & (testT < T_MIN);  // these pixels are done: nothing behind reaches them
+            const vi contrib = valid & ~stop;
+            const vf w = sel(contrib, e.alpha * T[sg], splat(0.f));
+            const vf z = sel(contrib, e.z, splat(0.f));  // 0 where w is (never 0 * a huge z)
+            for (int c = 0; c < F; ++c) acc[sg * FMAX + c] += w * f[c];
+            Z[sg] += w * z;
+            Q[sg] += w * z * z;
+            T[sg] = sel(contrib, testT, T[sg]);
+            lst[sg] = sel(contrib, splati(k + 1), lst[sg]);
+            const vi first_med = contrib & ~have_med[sg] & (testT <= MEDIAN_T);
+            med[sg] = sel(first_med, e.z, med[sg]);
+            have_med[sg] |= first_med;
+            if (any(stop)) {
+              alive[sg] &= ~stop;
+              if (!any(alive[sg])) {
+                seg_alive[sg] = false;
+                --n_alive;
+              }
+            }
           }
         }
       }
-    }
-    for (int y = y0; y < ye; ++y)
-      for (int x = x0; x < xe; ++x) {
-        const int p = (y - y0) * TILE + (x - x0);
-        const int64_t pix = (int64_t)y * W + x;
-        for (int c = 0; c < F; ++c) oo[pix * F + c] = acc[(size_t)p * F + c];
-        const float A = 1.f - T[p];
-        oa[pix] = A;
-        od[pix] = A > 0.f ? Z[p] / A : 0.f;
-        om[pix] = med[p];
-        oq[pix] = Q[p];
-        ol[pix] = lst[p];
-        ot[pix] = T[p];
+      for (int sg = 0; sg < rows * SEGS; ++sg) {
+        const int y = y0 + sg / SEGS, xs = x0 + (sg % SEGS) * LANES;
+        for (int l = 0; l < LANES && xs + l < xe; ++l) {
+          const int64_t pix = (int64_t)y * W + xs + l;
+          for (int c = 0; c < F; ++c) oo[pix * F + c] = acc[sg * FMAX + c][l];
+          const float A = 1.f - T[sg][l];
+          oa[pix] = A;
+          od[pix] = A > 0.f ? Z[sg][l] / A : 0.f;
+          om[pix] = med[sg][l];
+          oq[pix] = Q[sg][l];
+          ol[pix] = lst[sg][l];
+          ot[pix] = T[sg][l];
+        }
       }
+    }
   }
   auto vec = [&](const std::vector<int32_t>& v) {
     return torch::from_blob((void*)v.data(), {(int64_t)v.size()}, i32).clone();
@@ -265,7 +303,8 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
   const int W = (int)width, H = (int)height;
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
   const int64_t V = order.numel();
-  const int NG = GD + F + 1;  // per-surfel slots: geometry, features, opacity
+  TORCH_CHECK(F <= FMAX, "at most ", FMAX, " surfel feature channels, got ", F);
+  const int NG = GD + 1 + F;  // per-surfel slots: geometry, opacity, features
   const float* gp = geom.data_ptr<float>();
   const float* fp = feats.data_ptr<float>();
   const float* op = opac.data_ptr<float>();
@@ -283,43 +322,56 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
   const float ifx = 1.f / (float)fx, ify = 1.f / (float)fy, fcx = (float)cx, fcy = (float)cy;
   const float amax = (float)alpha_max;
   const int nt = omp_get_max_threads();
-  std::vector<float> buf((size_t)nt * V * NG, 0.f);
+  // Per-thread accumulators, reused across calls (fresh pages cost more than zeroing; the
+  // parallel region uses the pointer, thread_local belongs to the calling thread).
+  static thread_local std::vector<float> buf_store;
+  buf_store.resize((size_t)nt * V * NG);
+  float* bufp = buf_store.data();
   int team = nt;
 #pragma omp parallel num_threads(nt)
   {
 #pragma omp single nowait
     team = omp_get_num_threads();
-    float* mine = buf.data() + (size_t)omp_get_thread_num() * V * NG;
-    const int np = TILE * TILE;
-    // per tile: the packed surfels (as the forward) and, per pixel, the output gradients and
-    // the back-to-front state (T after the current surfel, features composited behind it)
-    std::vector<float> tg, gC((size_t)np * F), B((size_t)np * F), T(np), Bz(np), Ba(np), Bq(np), gZ(np), gA(np),
-        gQ(np);
-    std::vector<int32_t> nl(np);
+    float* mine = bufp + (size_t)omp_get_thread_num() * V * NG;
+    std::fill(mine, mine + (size_t)V * NG, 0.f);
+    std::vector<float> tg;
 #pragma omp for schedule(static, 1)
     for (int tile = 0; tile < tiles_x * tiles_y; ++tile) {
       const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
-      const int xe = std::min(x0 + TILE, W), ye = std::min(y0 + TILE, H);
+      const int xe = std::min(x0 + TILE, W), ye = std::min(y0 + TILE, H), rows = ye - y0;
       const int start = offs[tile];
+      const Columns col(x0, W, fcx, ifx);
+      // per segment: the output gradients and the back-to-front state (T after the current
+      // surfel, features / depth / alpha composited behind it)
+      vf gC[MAXSEG * FMAX], B[MAXSEG * FMAX], T[MAXSEG], Bz[MAXSEG], Ba[MAXSEG], Bq[MAXSEG], gZ[MAXSEG],
+          gA[MAXSEG], gQ[MAXSEG];
+      vi nl[MAXSEG];
       int n_max = 0;  // entries any pixel of the tile used
-      for (int y = y0; y < ye; ++y)
-        for (int x = x0; x < xe; ++x) {
-          const int p = (y - y0) * TILE + (x - x0);
-          const int64_t pix = (int64_t)y * W + x;
-          nl[p] = plast[pix];
-          n_max = std::max(n_max, nl[p]);
-          for (int c = 0; c < F; ++c) {
-            gC[(size_t)p * F + c] = gimg ? gimg[pix * F + c] : 0.f;
-            B[(size_t)p * F + c] = 0.f;
+      for (int sg = 0; sg < rows * SEGS; ++sg) {
+        const int y = y0 + sg / SEGS, xs = x0 + (sg % SEGS) * LANES;
+        for (int l = 0; l < LANES; ++l) {
+          const int x = xs + l;
+          for (int c = 0; c < F; ++c) B[sg * FMAX + c][l] = 0.f;
+          Bz[sg][l] = Ba[sg][l] = Bq[sg][l] = 0.f;
+          if (x >= xe) {  // outside the image: never valid
+            nl[sg][l] = 0;
+            T[sg][l] = 1.f;
+            gZ[sg][l] = gA[sg][l] = gQ[sg][l] = 0.f;
+            for (int c = 0; c < F; ++c) gC[sg * FMAX + c][l] = 0.f;
+            continue;
           }
+          const int64_t pix = (int64_t)y * W + x;
+          nl[sg][l] = plast[pix];
+          n_max = std::max(n_max, (int)plast[pix]);
+          for (int c = 0; c < F; ++c) gC[sg * FMAX + c][l] = gimg ? gimg[pix * F + c] : 0.f;
           // depth = Z / A: dL/dZ = gD / A; alpha's own gradient gets -gD depth / A
-          const float A = 1.f - pT[pix], gD = gd ? gd[pix] : 0.f;
-          gZ[p] = A > 0.f ? gD / A : 0.f;
-          gA[p] = (ga ? ga[pix] : 0.f) - (A > 0.f ? gD * pD[pix] / A : 0.f);
-          T[p] = pT[pix];
-          gQ[p] = gq ? gq[pix] : 0.f;
-          Bz[p] = Ba[p] = Bq[p] = 0.f;
+          const float A = 1.f - pT[pix], gDp = gd ? gd[pix] : 0.f;
+          gZ[sg][l] = A > 0.f ? gDp / A : 0.f;
+          gA[sg][l] = (ga ? ga[pix] : 0.f) - (A > 0.f ? gDp * pD[pix] / A : 0.f);
+          T[sg][l] = pT[pix];
+          gQ[sg][l] = gq ? gq[pix] : 0.f;
         }
+      }
       if (n_max == 0) continue;
       tg.resize((size_t)n_max * ROW);
       for (int k = 0; k < n_max; ++k) pack_row(tg.data() + (size_t)k * ROW, pord[pid[start + k]], gp, op, bx);
@@ -330,62 +382,73 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
         if (c0 >= c1 || r0 >= r1) continue;
         const int32_t s = pid[start + k];
         const float* f = fp + (size_t)pord[s] * F;
-        float* acc = mine + (size_t)s * NG;
+        const int q0 = (c0 - x0) / LANES, q1 = (c1 - 1 - x0) / LANES;
+        // this surfel's sums over the tile, by lane: geometry (15), opacity, features
+        vf acc[GD + 1], accf[FMAX];
+        for (int j = 0; j <= GD; ++j) acc[j] = splat(0.f);
+        for (int c = 0; c < F; ++c) accf[c] = splat(0.f);
+        bool touched = false;
         for (int y = r0; y < r1; ++y) {
           const float py = (float)y + 0.5f, dy = (py - fcy) * ify;
-          for (int x = c0; x < c1; ++x) {
-            const int p = (y - y0) * TILE + (x - x0);
-            if (k >= nl[p]) continue;  // behind this pixel's last contribution
-            const float px = (float)x + 0.5f, dx = (px - fcx) * ifx;
-            const Eval e = eval_at(tk, tk[GD], tk[GD + 1], px, py, dx, dy, amax);
-            if (e.alpha < ALPHA_MIN) continue;
-            const float om = 1.f - e.alpha;
-            T[p] /= om;  // transmittance before this surfel
-            const float Tp = T[p], w = e.alpha * Tp;
-            float* Bp = B.data() + (size_t)p * F;
-            const float* gCp = gC.data() + (size_t)p * F;
-            float g_alpha = 0.f;
+          for (int q = q0; q <= q1; ++q) {
+            const int sg = (y - y0) * SEGS + q;
+            const Eval e = eval_at(tk, tk[GD], tk[GD + 1], col.px[q], py, col.dx[q], dy, amax);
+            const vi valid = col.span(q, c0, c1) & (splati(k) < nl[sg]) & (e.alpha >= ALPHA_MIN);
+            if (!any(valid)) continue;
+            touched = true;
+            const vf om = 1.f - e.alpha;
+            T[sg] = sel(valid, T[sg] / om, T[sg]);  // transmittance before this surfel
+            const vf Tp = T[sg], w = sel(valid, e.alpha * Tp, splat(0.f));
+            vf g_alpha = splat(0.f);
             for (int c = 0; c < F; ++c) {
-              g_alpha += gCp[c] * Tp * (f[c] - Bp[c]);
-              acc[GD + c] += gCp[c] * w;
-              Bp[c] = e.alpha * f[c] + om * Bp[c];
+              vf& Bc = B[sg * FMAX + c];
+              const vf gc = gC[sg * FMAX + c];
+              g_alpha += gc * Tp * (f[c] - Bc);
+              accf[c] += gc * w;
+              Bc = sel(valid, e.alpha * f[c] + om * Bc, Bc);
             }
-            const float z2 = e.z * e.z;
-            g_alpha += gZ[p] * Tp * (e.z - Bz[p]) + gA[p] * Tp * (1.f - Ba[p]) + gQ[p] * Tp * (z2 - Bq[p]);
-            const float g_z = gZ[p] * w + gQ[p] * w * 2.f * e.z;
-            Bz[p] = e.alpha * e.z + om * Bz[p];
-            Bq[p] = e.alpha * z2 + om * Bq[p];
-            Ba[p] = e.alpha + om * Ba[p];
-            // alpha = min(amax, o G), G = exp(-rho / 2)
-            float g_rho = 0.f;
-            if (!e.capped) {
-              acc[GD + F] += g_alpha * e.G;
-              g_rho = -0.5f * g_alpha * e.alpha;
-            }
-            if (e.use3) {
-              const float g_u = g_rho * 2.f * e.u, g_v = g_rho * 2.f * e.v;
-              const float g_lam = g_u * e.dU + g_v * e.dV + g_z;
-              const float g_dU = g_u * e.lam, g_dV = g_v * e.lam;
-              const float g_dn = -g_lam * e.lam / e.dn;
-              acc[0] += g_dn * dx;
-              acc[1] += g_dn * dy;
-              acc[2] += g_dn;
-              acc[3] += g_dU * dx;
-              acc[4] += g_dU * dy;
-              acc[5] += g_dU;
-              acc[6] += g_dV * dx;
-              acc[7] += g_dV * dy;
-              acc[8] += g_dV;
-              acc[9] += g_lam / e.dn;
-              acc[10] -= g_u;
-              acc[11] -= g_v;
-            } else {
-              acc[12] -= g_rho * 4.f * e.ex;
-              acc[13] -= g_rho * 4.f * e.ey;
-              acc[14] += g_z;
-            }
+            const vf z = sel(valid, e.z, splat(0.f)), z2 = z * z;
+            g_alpha += gZ[sg] * Tp * (z - Bz[sg]) + gA[sg] * Tp * (1.f - Ba[sg]) + gQ[sg] * Tp * (z2 - Bq[sg]);
+            g_alpha = sel(valid, g_alpha, splat(0.f));
+            const vf g_z = gZ[sg] * w + gQ[sg] * w * 2.f * z;
+            Bz[sg] = sel(valid, e.alpha * z + om * Bz[sg], Bz[sg]);
+            Bq[sg] = sel(valid, e.alpha * z2 + om * Bq[sg], Bq[sg]);
+            Ba[sg] = sel(valid, e.alpha + om * Ba[sg], Ba[sg]);
+            // alpha = min(amax, o G), G = exp(-rho / 2): a capped alpha passes no gradient
+            const vf g_free = sel(e.capped, splat(0.f), g_alpha);
+            acc[GD] += g_free * e.G;
+            const vf g_rho = -0.5f * g_free * e.alpha;
+            // rho = u^2 + v^2 where the ray-plane value wins (use3), else the low-pass 2|px - mu|^2;
+            // each branch's factors are zeroed on the other's lanes (never 0 * inf there)
+            const vi m3 = valid & e.use3, m2 = valid & ~e.use3;
+            const vf g_u = sel(m3, g_rho * 2.f * e.u, splat(0.f)), g_v = sel(m3, g_rho * 2.f * e.v, splat(0.f));
+            const vf g_lam = g_u * e.dU + g_v * e.dV + sel(m3, g_z, splat(0.f));
+            const vf g_dU = g_u * e.lam, g_dV = g_v * e.lam;
+            const vf dn = sel(m3, e.dn, splat(1.f));
+            const vf g_dn = -g_lam * e.lam / dn;
+            const vf dx = col.dx[q];
+            acc[0] += g_dn * dx;
+            acc[1] += g_dn * dy;
+            acc[2] += g_dn;
+            acc[3] += g_dU * dx;
+            acc[4] += g_dU * dy;
+            acc[5] += g_dU;
+            acc[6] += g_dV * dx;
+            acc[7] += g_dV * dy;
+            acc[8] += g_dV;
+            acc[9] += g_lam / dn;
+            acc[10] -= g_u;
+            acc[11] -= g_v;
+            const vf g_r2 = sel(m2, g_rho, splat(0.f));
+            acc[12] -= g_r2 * 4.f * e.ex;
+            acc[13] -= g_r2 * 4.f * (py - tk[13]);
+            acc[14] += sel(m2, g_z, splat(0.f));
           }
         }
+        if (!touched) continue;
+        float* dst = mine + (size_t)s * NG;
+        add_hsums<GD + 1>(dst, acc);
+        for (int c = 0; c < F; ++c) dst[GD + 1 + c] += hsum(accf[c]);
       }
     }
   }
@@ -394,13 +457,14 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
   auto v_feats = torch::zeros({N, F}, f32);
   auto v_opac = torch::zeros({N}, f32);
   float *og = v_geom.data_ptr<float>(), *of = v_feats.data_ptr<float>(), *oo = v_opac.data_ptr<float>();
+#pragma omp parallel for schedule(static) if (V > 20000)
   for (int64_t s = 0; s < V; ++s) {
     const int64_t i = pord[s];
-    for (int t = 0; t < team; ++t) {
-      const float* b = buf.data() + ((size_t)t * V + s) * NG;
+    for (int t = 0; t < team; ++t) {  // in thread order: the same sums every run
+      const float* b = bufp + ((size_t)t * V + s) * NG;
       for (int c = 0; c < GD; ++c) og[i * GD + c] += b[c];
-      for (int c = 0; c < F; ++c) of[i * F + c] += b[GD + c];
-      oo[i] += b[GD + F];
+      oo[i] += b[GD];
+      for (int c = 0; c < F; ++c) of[i * F + c] += b[GD + 1 + c];
     }
   }
   return {v_geom, v_feats, v_opac};

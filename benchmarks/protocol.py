@@ -57,9 +57,16 @@ CONFIGS: dict[str, dict[str, object]] = {
     # 2DGS surfels (render/surfel.py) on the nearcam engine; its methods are the same (3dgs =
     # no edge term), so "2dgs/sharpsplat" is 2DGS + the edge term
     "2dgs": {"densify.prune_near_camera": 5.0, "primitive": "2dgs"},
+    # ... each with a far-field shell of 10 000 points (gaussians/far_field.py; SfM gives the
+    # town ~15 000 points), for the empty horizon of 2DGS and the weakest views of 3DGS
+    "nearcam-far": {"densify.prune_near_camera": 5.0, "init.far_points": 10000},
+    "2dgs-far": {"densify.prune_near_camera": 5.0, "primitive": "2dgs", "init.far_points": 10000},
 }
 REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
-PRIMITIVE_BASE = {"2dgs": "nearcam"}  # ... and a primitive with its engine's Gaussians
+# ... and a primitive with its engine's Gaussians
+PRIMITIVE_BASE = {"2dgs": "nearcam", "2dgs-far": "nearcam-far"}
+# ... and a variant with the configuration it varies
+CONFIG_BASE = {"nearcam-far": "nearcam", "2dgs-far": "2dgs"}
 # ... and a method with its controls: edge-aware densification against the same loss without
 # it, and against plain 3DGS densifying to about as many Gaussians
 CONTROLS = {"sharpsplat-edgedens": ("sharpsplat", "3dgs-g0.00016")}
@@ -632,6 +639,8 @@ def report(scene: str | None) -> str:
         refs += [(sc, config, m, it) for m in CONTROLS.get(method, ())]
         if config in PRIMITIVE_BASE:  # a primitive against the same engine with Gaussians
             refs.append((sc, PRIMITIVE_BASE[config], method, it))
+        if config in CONFIG_BASE:
+            refs.append((sc, CONFIG_BASE[config], method, it))
         for ref in refs:
             if ref not in groups:
                 continue

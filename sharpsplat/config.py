@@ -266,6 +266,16 @@ class InitConfig(Validated):
     )
     # start from a PLY (e.g. trained elsewhere) instead of the points
     ply: str | None = option(None, "start from a 3DGS PLY", flag="init-ply", metavar="PLY")
+    # A backdrop beyond the SfM points (gaussians/far_field.py): on the town 2DGS surfels never
+    # fill the far field by themselves (views over the horizon stay black). 0 = off.
+    far_points: int = option(
+        0, "extra points on a far shell around the cameras, coloured from the photos (0 = none)",
+        flag="init-far-points", ge=0,
+    )  # fmt: skip
+    far_radius: float = option(
+        3.0, "radius of that shell in scene extents (> 1: outside every camera)",
+        flag="init-far-radius", gt=1,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -129,13 +129,34 @@ class GaussianModel:
         opacity: float = 0.1,
         random_points: int = 20000,
         seed: int = 0,
+        far_points: int = 0,
+        far_radius: float = 3.0,
     ) -> GaussianModel:
         """Init from ``scene.points``; with no points, random points in the view frusta + warning.
 
         Random init draws, for each point, a training view, a pixel and a depth uniform in
         [0.05, 2] * scene.extent along that pixel's ray, with a random colour: every point is
         seen by at least one camera, unlike Inria's fixed cube.
+
+        ``far_points`` > 0 adds that many points on a shell of ``far_radius`` x the extent
+        around the cameras, coloured from the photos and facing their cameras
+        (gaussians/far_field.py): a backdrop for what lies beyond the SfM points.
         """
+        if far_points > 0 and len(scene.points) > 0:
+            from sharpsplat.gaussians.far_field import quats_facing, shell_points
+
+            pts, cols, normals = shell_points(
+                scene.train, far_points, far_radius * scene.extent, seed=seed
+            )
+            model = cls.from_points(
+                np.concatenate([scene.points, pts]), np.concatenate([scene.colors, cols]),
+                sh_degree=sh_degree, opacity=opacity,
+            )  # fmt: skip
+            with torch.no_grad():
+                model.params["quats"][len(scene.points) :] = torch.from_numpy(
+                    quats_facing(normals).astype(np.float32)
+                )
+            return model
         if len(scene.points) > 0:
             return cls.from_points(scene.points, scene.colors, sh_degree=sh_degree, opacity=opacity)
         if not scene.train:

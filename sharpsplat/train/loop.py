@@ -237,6 +237,8 @@ class Trainer:
                 opacity=cfg.init.opacity,
                 random_points=cfg.init.random_points,
                 seed=cfg.seed,
+                far_points=cfg.init.far_points,
+                far_radius=cfg.init.far_radius,
             )
         self.model.to(self.device)
         if cfg.primitive == "2dgs" and self.model.primitive != "2dgs":

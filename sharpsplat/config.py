@@ -273,7 +273,8 @@ class InitConfig(Validated):
         flag="init-far-points", ge=0,
     )  # fmt: skip
     far_radius: float = option(
-        3.0, "radius of that shell in scene extents (> 1: outside every camera)",
+        3.0, "radius of that shell in scene sizes (the camera extent, or 95 %% of the SfM "
+        "points' distances if larger; > 1: outside every camera)",
         flag="init-far-radius", gt=1,
     )  # fmt: skip
 

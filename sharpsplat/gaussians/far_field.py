@@ -19,6 +19,16 @@ from collections.abc import Sequence
 import numpy as np
 
 
+def scene_radius(views: Sequence, points: np.ndarray, extent: float) -> float:
+    """The scene's size seen from the cameras' centroid: ``extent`` (1.1 x the cameras'
+    largest distance from it) or, when larger, the 95th percentile of the SfM points'
+    distances from it (a facade photographed from close by lies beyond its cameras' spread;
+    the top 5 % leaves stray points out)."""
+    origin = np.stack([v.camera_center for v in views]).astype(np.float64).mean(0)
+    dist = np.linalg.norm(np.asarray(points, np.float64) - origin, axis=1)
+    return max(float(extent), float(np.percentile(dist, 95)) if len(dist) else 0.0)
+
+
 def shell_points(
     views: Sequence, n: int, radius: float, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

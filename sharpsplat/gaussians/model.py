@@ -138,16 +138,16 @@ class GaussianModel:
         [0.05, 2] * scene.extent along that pixel's ray, with a random colour: every point is
         seen by at least one camera, unlike Inria's fixed cube.
 
-        ``far_points`` > 0 adds that many points on a shell of ``far_radius`` x the extent
-        around the cameras, coloured from the photos and facing their cameras
-        (gaussians/far_field.py): a backdrop for what lies beyond the SfM points.
+        ``far_points`` > 0 adds that many points on a shell around the cameras, coloured from
+        the photos and facing their cameras (gaussians/far_field.py): a backdrop for what lies
+        beyond the SfM points. Its radius is ``far_radius`` x the scene's size
+        (`far_field.scene_radius`: the camera extent, or the SfM points' spread if larger).
         """
         if far_points > 0 and len(scene.points) > 0:
-            from sharpsplat.gaussians.far_field import quats_facing, shell_points
+            from sharpsplat.gaussians.far_field import quats_facing, scene_radius, shell_points
 
-            pts, cols, normals = shell_points(
-                scene.train, far_points, far_radius * scene.extent, seed=seed
-            )
+            radius = far_radius * scene_radius(scene.train, scene.points, scene.extent)
+            pts, cols, normals = shell_points(scene.train, far_points, radius, seed=seed)
             model = cls.from_points(
                 np.concatenate([scene.points, pts]), np.concatenate([scene.colors, cols]),
                 sh_degree=sh_degree, opacity=opacity,

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from sharpsplat.cli import main
-from sharpsplat.gaussians.far_field import quats_facing, shell_points
+from sharpsplat.gaussians.far_field import quats_facing, scene_radius, shell_points
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.render.reference import quat_to_rotmat
 from sharpsplat.scene import load_scene
@@ -68,7 +68,8 @@ def test_from_scene_adds_the_shell_facing_the_cameras(town):
     assert torch.equal(far.params["means"][:P], base.params["means"])
     assert torch.equal(far.params["quats"][:P], base.params["quats"])  # SfM points untouched
     R = quat_to_rotmat(far.params["quats"][P:].detach().double()).numpy()
-    _, _, normals = shell_points(town.train, 120, 3.0 * town.extent, seed=2)
+    radius = 3.0 * scene_radius(town.train, town.points, town.extent)
+    _, _, normals = shell_points(town.train, 120, radius, seed=2)
     assert np.allclose(R[:, :, 2], normals, atol=1e-5)
 
 
@@ -79,3 +80,14 @@ def test_train_with_far_points(town, tmp_path):
     assert main(argv) == 0
     model = GaussianModel.from_ply(run / "point_cloud" / "iteration_5" / "point_cloud.ply")
     assert len(model.params["means"]) >= len(town.points) + 50 - 5  # a few may be pruned
+
+
+def test_scene_radius_reaches_beyond_the_points(town):
+    origin = np.stack([v.camera_center for v in town.train]).mean(0)
+    # points inside the cameras' spread: the extent decides
+    near = origin + np.random.default_rng(0).normal(size=(100, 3)) * 1e-3 * town.extent
+    assert scene_radius(town.train, near, town.extent) == town.extent
+    # a facade far beyond the cameras (and 2 stray points farther still): its 95th percentile
+    d = np.concatenate([np.full(98, 10.0), [1e6, 1e6]]) * town.extent
+    far = origin + d[:, None] * np.array([[0.0, 0.6, 0.8]])
+    assert scene_radius(town.train, far, town.extent) == pytest.approx(10.0 * town.extent)

@@ -237,7 +237,7 @@ def mesh_geometry(run: Path, iteration: int, data: Path) -> dict | None:
     from sharpsplat.mesh.fusion import extract_run_mesh
 
     mesh = run / "mesh" / f"iteration_{iteration}.ply"
-    extract_run_mesh(run, mesh, iteration=iteration)
+    extract_run_mesh(run, mesh, iteration=iteration, data=data)
     res = evaluate_mesh(mesh, data)
     return {k: res[k] for k in GEOMETRY_KEYS if k in res}
 
@@ -291,16 +291,33 @@ def train_curve(run: Path, iteration: int, window: int = CURVE_WINDOW) -> dict |
     return curve if "l1" in curve else None
 
 
-def rescore(runs_root: Path, scene: str | None) -> int:
+def rescore(
+    runs_root: Path, scene: str | None, geometry: bool = False, configs: list[str] | None = None
+) -> int:
     """Adds ``train_edge_loss`` and ``train_curve`` to stored results that lack them, from
     their run folders under ``runs_root`` (``<scene>/<config>/<method>/it<N>_seed<S>``, as `run`
-    lays them out)."""
+    lays them out). ``geometry``: also mesh the run again with today's `sharpsplat mesh` and
+    replace ``geometry`` (``geometry_git`` records the code), for scenes with ground truth.
+    ``configs``: only these configurations."""
     from sharpsplat.scene import load_scene
 
     loaded: dict[tuple[str, int], tuple] = {}  # (scene, downscale) -> (scene, edge cache)
     done = 0
     for path in sorted(RESULTS.glob(f"{scene or '*'}/*/*/*.json")):
         rec = json.loads(path.read_text())
+        if configs and rec["config"] not in configs:
+            continue
+        if geometry and rec.get("geometry") is not None:
+            run = runs_root / rec["scene"] / rec["config"] / rec["method"]
+            run = run / f"it{rec['iterations']}_seed{rec['seed']}"
+            if (run / "point_cloud" / f"iteration_{rec['iteration']}").is_dir():
+                rec["geometry"] = mesh_geometry(run, rec["iteration"], scene_dir(rec["scene"]))
+                rec["geometry_git"] = _git_rev()
+                _write_json(path, rec)
+                done += 1
+                chamfer = rec["geometry"]["chamfer"]
+                print(f"{path.relative_to(RESULTS)}: geometry again, Chamfer {chamfer:.4f}",
+                      file=sys.stderr)  # fmt: skip
         if rec.get("train_edge_loss") is not None and rec.get("train_curve") is not None:
             continue
         run = runs_root / rec["scene"] / rec["config"] / rec["method"]
@@ -686,6 +703,8 @@ def main() -> int:
     )
     q.add_argument("--scene", choices=sorted(SCENES))
     q.add_argument("--runs", type=Path, default=BUILD / "runs", help="the run folders' root")
+    q.add_argument("--geometry", action="store_true", help="mesh again with today's code")
+    q.add_argument("--configs", help="only these configurations (comma-separated)")
     c = sub.add_parser("crops", help="zoomed crops of the same building edges, per method")
     c.add_argument("--scene", choices=sorted(SCENES), required=True)
     c.add_argument("--config", choices=sorted(CONFIGS), default="nearcam")
@@ -717,7 +736,9 @@ def main() -> int:
         print(report(args.scene))
         return 0
     if args.cmd == "rescore":
-        print(f"{rescore(args.runs, args.scene)} results rescored", file=sys.stderr)
+        configs = args.configs.split(",") if args.configs else None
+        n = rescore(args.runs, args.scene, geometry=args.geometry, configs=configs)
+        print(f"{n} results rescored", file=sys.stderr)
         return 0
     for seed in (int(s) for s in args.seeds.split(",")):
         path = result_path(args.scene, args.config, args.method, args.iterations, seed)

@@ -283,6 +283,17 @@ def extract_run_mesh(
     out = Path(out)
 
     model = GaussianModel.from_ply(ply)
+    if radius is not None:
+        # What lies beyond the fused sphere is left out of the depth renders too: a far
+        # backdrop (init.far_points) would otherwise pull the expected depth of every pixel
+        # that is not fully opaque back towards it.
+        far = torch.linalg.norm(
+            model.params["means"].detach().double() - torch.from_numpy(center), dim=1
+        )
+        keep = far <= radius
+        if not bool(keep.all()):
+            params = {k: v.detach()[keep] for k, v in model.params.items()}
+            model = GaussianModel(params, model.sh_degree, primitive=model.primitive)
     if backend in ("auto", "cuda") and torch.cuda.is_available():
         model = model.to("cuda")
     frames = gaussian_frames(

@@ -60,3 +60,37 @@ def test_one_line_errors(tiny_run, tmp_path, capsys):
     assert "unknown mesh format '.stl'" in err and len(err.strip().splitlines()) == 1
     assert main(["eval", str(tiny_run), "--mesh", str(tmp_path / "none.ply")]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_far_backdrop_leaves_the_mesh_alone(tiny_run, tmp_path):
+    """Gaussians beyond the fused sphere (a far-field shell) are left out of the depth renders,
+    so they cannot pull the expected depth of a half-opaque pixel back: the mesh is the same."""
+    import shutil
+
+    import torch
+
+    from sharpsplat.gaussians.model import GaussianModel
+    from sharpsplat.mesh.fusion import extract_run_mesh
+    from sharpsplat.scene import load_scene
+
+    run2 = tmp_path / "run"
+    shutil.copytree(tiny_run, run2)
+    ply = run2 / "point_cloud" / "iteration_100" / "point_cloud.ply"
+    model = GaussianModel.from_ply(ply)
+    scene = load_scene(json.loads((run2 / "config.json").read_text())["data"])
+    centre = np.stack([v.camera_center for v in scene.train]).mean(0)
+    g = torch.Generator().manual_seed(0)
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=g), dim=1)
+    far = {k: v.detach()[:300].clone() for k, v in model.params.items()}
+    far["means"] = torch.from_numpy(centre).float() + 3.0 * scene.extent * d
+    far["log_scales"][:] = math.log(0.3 * scene.extent)  # big and opaque: it would show
+    far["opacity_logits"][:] = 4.0
+    both = {k: torch.cat([v.detach(), far[k]]) for k, v in model.params.items()}
+    GaussianModel(both, model.sh_degree).save_ply(ply)
+    a = extract_run_mesh(tiny_run, tmp_path / "a.ply", voxel=0.5).path
+    b = extract_run_mesh(run2, tmp_path / "b.ply", voxel=0.5).path
+    va, ta = read_mesh(a)
+    vb, tb = read_mesh(b)
+    # the same surface (Open3D's hashed grid may list the vertices in another order)
+    assert len(va) > 0 and len(ta) == len(tb)
+    assert np.array_equal(np.unique(va, axis=0), np.unique(vb, axis=0))

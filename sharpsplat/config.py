@@ -266,10 +266,14 @@ class InitConfig(Validated):
     )
     # start from a PLY (e.g. trained elsewhere) instead of the points
     ply: str | None = option(None, "start from a 3DGS PLY", flag="init-ply", metavar="PLY")
-    # A backdrop beyond the SfM points (gaussians/far_field.py): on the town 2DGS surfels never
-    # fill the far field by themselves (views over the horizon stay black). 0 = off.
+    # A backdrop beyond the SfM points (gaussians/far_field.py). On the town (a far field to
+    # the horizon) 10 000 points gave 3DGS +1.06 dB test PSNR and 2DGS its empty horizon back;
+    # on entry-P10 (a facade whose side buildings SfM barely triangulated) the backdrop
+    # explained those at the wrong depth and cost 3.5 dB: off by default, on in the town demo
+    # (docs/training.md). 0 = off (Inria's init).
     far_points: int = option(
-        0, "extra points on a far shell around the cameras, coloured from the photos (0 = none)",
+        0, "extra points on a far shell around the cameras, coloured from the photos "
+        "(0 = none; 10000 for a far field such as a flight's horizon)",
         flag="init-far-points", ge=0,
     )  # fmt: skip
     far_radius: float = option(

@@ -47,10 +47,15 @@ class DemoBudget:
     densify_start: int  # densification from this iteration ...
     densify_stop: int  # ... to this one (the 3DGS defaults, 500-15000, assume 30K steps)
     densify_every: int = 100
+    # the far-field shell (gaussians/far_field.py): on for the town, whose far field reaches
+    # the horizon (+1.06 dB test PSNR over 5 seeds, docs/training.md); the trainer's default
+    # leaves it off (it hurt a close-range facade)
+    far_points: int = 10000
 
     def overrides(self) -> dict[str, object]:
         """TrainConfig fields this budget sets (the rest are the trainer's defaults)."""
         return {
+            "init.far_points": self.far_points,
             "densify.max_gaussians": self.max_gaussians,
             "densify.start_iter": self.densify_start,
             "densify.stop_iter": self.densify_stop,
@@ -97,6 +102,7 @@ QUICK = DemoBudget(
     densify_start=10,
     densify_stop=30,
     densify_every=10,
+    far_points=1000,  # 10 000 would be twice its cap
 )
 
 

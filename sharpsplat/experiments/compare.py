@@ -9,6 +9,7 @@ Layout of ``out``::
 
     out/<dataset>/runs/3dgs/                 run folders (config.json, metrics.jsonl, PLYs, eval/)
     out/<dataset>/runs/sharpsplat_l0.01/     (with several seeds: 3dgs_seed1/, ... per seed)
+    out/<dataset>/runs/2dgs/, 2dgs_sharpsplat_l0.01/   (--primitive 3dgs,2dgs: the surfel runs)
     out/<dataset>/edges/                     edge cache built here when none was given
     out/report/report.html, report.md, results.csv, results.json, curves.png, figures/
 

@@ -143,32 +143,40 @@ class GaussianModel:
         beyond the SfM points. Its radius is ``far_radius`` x the scene's size
         (`far_field.scene_radius`: the camera extent, or the SfM points' spread if larger).
         """
-        if far_points > 0 and len(scene.points) > 0:
-            from sharpsplat.gaussians.far_field import quats_facing, scene_radius, shell_points
-
-            radius = far_radius * scene_radius(scene.train, scene.points, scene.extent)
-            pts, cols, normals = shell_points(scene.train, far_points, radius, seed=seed)
-            model = cls.from_points(
-                np.concatenate([scene.points, pts]), np.concatenate([scene.colors, cols]),
-                sh_degree=sh_degree, opacity=opacity,
-            )  # fmt: skip
-            with torch.no_grad():
-                model.params["quats"][len(scene.points) :] = torch.from_numpy(
-                    quats_facing(normals).astype(np.float32)
-                )
-            return model
         if len(scene.points) > 0:
-            return cls.from_points(scene.points, scene.colors, sh_degree=sh_degree, opacity=opacity)
+            pts, cols = np.asarray(scene.points), np.asarray(scene.colors)
+        else:
+            pts, cols = cls._random_points(scene, random_points, seed)
+        if far_points <= 0:
+            return cls.from_points(pts, cols, sh_degree=sh_degree, opacity=opacity)
+        from sharpsplat.gaussians.far_field import quats_facing, scene_radius, shell_points
+
+        radius = far_radius * scene_radius(scene.train, pts, scene.extent)
+        far, far_cols, normals = shell_points(scene.train, far_points, radius, seed=seed)
+        model = cls.from_points(
+            np.concatenate([pts, far]), np.concatenate([cols, far_cols]),
+            sh_degree=sh_degree, opacity=opacity,
+        )  # fmt: skip
+        with torch.no_grad():
+            model.params["quats"][len(pts) :] = torch.from_numpy(
+                quats_facing(normals).astype(np.float32)
+            )
+        return model
+
+    @staticmethod
+    def _random_points(scene, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` random points in the training views' frusta and random colours (a scene without
+        3D points), with a warning; see `from_scene`."""
         if not scene.train:
             raise ValueError(f"{scene.root}: no training views to initialise from")
         warnings.warn(
-            f"{scene.root}: the scene has no 3D points; starting from {random_points} random "
+            f"{scene.root}: the scene has no 3D points; starting from {n} random "
             "Gaussians inside the camera frusta (expect slower convergence)",
-            stacklevel=2,
+            stacklevel=3,
         )
         rng = np.random.default_rng(seed)
-        idx = rng.integers(0, len(scene.train), random_points)
-        pts = np.empty((random_points, 3))
+        idx = rng.integers(0, len(scene.train), n)
+        pts = np.empty((n, 3))
         for i, view in enumerate(scene.train):
             sel = np.nonzero(idx == i)[0]
             if len(sel) == 0:
@@ -186,8 +194,8 @@ class GaussianModel:
             cam = rays * depth[:, None]
             R, t = view.viewmat[:3, :3], view.viewmat[:3, 3]
             pts[sel] = (cam - t) @ R  # R^T (x - t), row-wise
-        cols = rng.uniform(0, 1, (random_points, 3))
-        return cls.from_points(pts, cols, sh_degree=sh_degree, opacity=opacity)
+        cols = rng.uniform(0, 1, (n, 3))
+        return pts, cols
 
     @classmethod
     def from_ply(cls, path: str | os.PathLike, *, sh_degree: int | None = None) -> GaussianModel:

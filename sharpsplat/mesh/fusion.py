@@ -232,7 +232,7 @@ def extract_run_mesh(
         voxel: voxel edge (default scene extent / 256); ``trunc_voxels``: TSDF truncation.
         min_alpha: depth only where the rendered alpha exceeds it.
         radius_factor: fuse only points within this many scene extents of the mean camera
-            centre (None: all).
+            centre (None: all); Gaussians centred beyond it are left out of the depth renders.
         decimate_to: quadric decimation to this many triangles (None: none).
         data: the dataset (default the run's config.json ``data``).
         georeference: apply the run's georef.json (if any) to the vertices.

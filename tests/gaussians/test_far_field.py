@@ -91,3 +91,14 @@ def test_scene_radius_reaches_beyond_the_points(town):
     d = np.concatenate([np.full(98, 10.0), [1e6, 1e6]]) * town.extent
     far = origin + d[:, None] * np.array([[0.0, 0.6, 0.8]])
     assert scene_radius(town.train, far, town.extent) == pytest.approx(10.0 * town.extent)
+
+
+def test_the_shell_joins_a_random_init_too(town):
+    import dataclasses
+
+    bare = dataclasses.replace(
+        town, points=np.zeros((0, 3), np.float32), colors=np.zeros((0, 3), np.float32)
+    )
+    with pytest.warns(UserWarning, match="no 3D points"):
+        m = GaussianModel.from_scene(bare, sh_degree=0, random_points=100, far_points=40)
+    assert len(m.params["means"]) == 140

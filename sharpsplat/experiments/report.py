@@ -671,9 +671,8 @@ def write_report(report: Report, out_dir: str | os.PathLike) -> Path:
     multi = len(seeds) > 1
     diffs = seed_stats.seed_differences(report.rows, [k for k, _ in COLUMNS]) if multi else []
     diff_table = seed_stats.difference_table(diffs, COLUMNS) if multi else ""
-    only_3dgs = all(d.baseline == "3DGS" for d in diffs)
-    diff_title = ("SharpSplat − 3DGS" if only_3dgs else "Each method − its baseline") + (
-        ", paired by seed")  # fmt: skip
+    diff_title = ("SharpSplat − 3DGS" if seed_stats.against_3dgs_only(diffs)
+                  else "Each method − its baseline") + ", paired by seed"  # fmt: skip
     if multi:
         write_csv(
             out / "differences.csv",

@@ -160,7 +160,8 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
         group = sorted(group, key=lambda r: -1 if r.seed is None else r.seed)
         ref = reference_of(group[0], reference)
         for k in metrics:
-            seeds, a, b, names = [], [], [], []
+            seeds, a, b = [], [], []
+            baseline = ""
             for r in group:
                 br = base.get((dataset, it, r.seed, ref))
                 if br is None:
@@ -171,7 +172,7 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
                 seeds.append(-1 if r.seed is None else r.seed)
                 a.append(va)
                 b.append(vb)
-                names.append(br.method)
+                baseline = br.method
             if not seeds:
                 continue
             p, lo, hi = welch(a, b)
@@ -189,7 +190,7 @@ def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[
                     p_value=p,
                     ci_low=lo,
                     ci_high=hi,
-                    baseline=names[0],
+                    baseline=baseline,
                 )
             )
     return out
@@ -212,12 +213,17 @@ def difference_cell(d: SeedDifference) -> str:
     return f"{s} ({d.better}/{d.n})"
 
 
+def against_3dgs_only(diffs: Sequence[SeedDifference]) -> bool:
+    """Every difference is against 3DGS (a compare of Gaussians): tables say "− 3DGS" then."""
+    return all(d.baseline == "3DGS" for d in diffs)
+
+
 def difference_rows(
     diffs: Sequence[SeedDifference], columns: Sequence[tuple[str, str]]
 ) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the difference table: one row per (dataset, method, iteration), one
     cell per metric column (`difference_cell`), for the Markdown and the HTML report alike."""
-    only_3dgs = all(d.baseline == "3DGS" for d in diffs)
+    only_3dgs = against_3dgs_only(diffs)
     header = ["Dataset", "Method − 3DGS" if only_3dgs else "A − B", "Iter", "Seeds"]
     header += [h for _, h in columns]
     rows = []

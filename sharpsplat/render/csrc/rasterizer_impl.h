@@ -22,17 +22,9 @@
 // contributes nothing, and keep every formula's expression as it is (GCC contracts a * b + c
 // into fused multiply-adds by expression shape under the default -ffp-contract=fast).
 
-#ifndef SHARPSPLAT_SIMD
-#define SHARPSPLAT_SIMD 1
-#endif
-
 #include <torch/extension.h>
 
 #include <omp.h>
-
-#if defined(__AVX512F__) || defined(__AVX2__) || defined(__SSE4_1__)
-#include <immintrin.h>
-#endif
 
 #include <algorithm>
 #include <cmath>

@@ -49,8 +49,8 @@ SCENES = {
 CONFIGS: dict[str, dict[str, object]] = {
     # Inria's adaptive density control alone: the trainer's defaults until 2026-12-15 (the
     # results stored under "inria" were run as "default" then, with no overrides)
-    # (every configuration pins the far-field shell, the trainer's default since 2026-12-16,
-    # so a name keeps the meaning its stored results had)
+    # (every configuration pins the far-field shell's size, so a name keeps the meaning its
+    # stored results had whatever the trainer's default becomes; today's is 0, off)
     "inria": {"densify.prune_near_camera": 0.0, "init.far_points": 0},
     "mcmc": {"strategy": "mcmc", "init.far_points": 0},
     # the veil's cure (docs/evaluation.md): prune Gaussians a training camera sits inside;
@@ -61,7 +61,7 @@ CONFIGS: dict[str, dict[str, object]] = {
     "2dgs": {"densify.prune_near_camera": 5.0, "primitive": "2dgs", "init.far_points": 0},
     # ... each with a far-field shell of 10 000 points (gaussians/far_field.py; SfM gives the
     # town ~15 000 points), for the empty horizon of 2DGS and the weakest views of 3DGS;
-    # nearcam-far is the trainer's default since 2026-12-16
+    # (the trainer's default stays without it: it cost entry-P10 3.5 dB; the town demo uses it)
     "nearcam-far": {"densify.prune_near_camera": 5.0, "init.far_points": 10000},
     "2dgs-far": {"densify.prune_near_camera": 5.0, "primitive": "2dgs", "init.far_points": 10000},
 }

@@ -139,19 +139,17 @@ def reference_run(town) -> Path:
     return run
 
 
-# Known defect (open, issue 15): in a full-suite CI run on a clean clone both random-step tests
-# below failed once, killed after steps 54 and 57 (resumed from the step-40 checkpoint): the final
-# PLY differed in the last bits of a few values while iteration 30 matched. Not reproduced when
-# run alone or with the render/mesh tests before them (12 tries). Until the cause is found they
-# report XFAIL/XPASS instead of blocking the suite; the power-loss, full-disk, edges and
-# before-first-checkpoint tests stay strict.
-_FLAKY_RESUME = pytest.mark.xfail(
-    strict=False,
-    reason="last-bit differences after a resume seen once in a full-suite run (issue 15, open)",
-)
+def _known_resume_defect(why: str) -> None:
+    """Known defect (open, issue 15): in one full-suite CI run on a clean clone (b176d39) both
+    random-step tests below ended with PLYs differing in the last bits of a few values (killed
+    after steps 54 and 57, resumed from the step-40 checkpoint; iteration 30 matched). Not
+    reproduced since: alone, after the render/mesh tests, under CPU load, with MALLOC_PERTURB_,
+    resuming from each checkpoint by hand. So a byte mismatch XFAILs with where the runs part
+    (it reports, it does not block the suite); everything else these tests check (exit code,
+    each step logged once, no temporaries left) fails as usual."""
+    pytest.xfail(f"known open resume defect (issue 15): {why}")
 
 
-@_FLAKY_RESUME
 def test_train_killed_at_a_random_step_resumes_byte_identical(town, reference_run, tmp_path):
     kill_at = random.randint(1, STEPS - 1)
     run = tmp_path / "run"
@@ -160,10 +158,12 @@ def test_train_killed_at_a_random_step_resumes_byte_identical(town, reference_ru
     res = _run("train", "--resume", run, "--no-progress", cwd=tmp_path)
     why = f"killed after step {killed_after} (aimed at {kill_at}): {res.stderr}"
     assert res.returncode == 0, why
-    assert _plies(run) == _plies(reference_run), f"{why}; {_divergence(run, reference_run)}"
     assert _steps_logged(run) == list(range(1, STEPS + 1)), why  # each step once
     leftovers = [p.name for p in run.rglob(".*.tmp")]
     assert leftovers == [], why  # a killed write's temporary does not outlive the next write
+    assert list(_plies(run)) == list(_plies(reference_run)), why
+    if _plies(run) != _plies(reference_run):
+        _known_resume_defect(f"{why}; {_divergence(run, reference_run)}")
 
 
 def test_power_loss_resumes_from_the_previous_checkpoint_byte_identical(
@@ -247,7 +247,6 @@ def _killed_compare(town: Path, out: Path, run: str, kill_at: int) -> tuple[int,
     return killed_after, res.returncode, res.stderr
 
 
-@_FLAKY_RESUME
 def test_compare_killed_at_a_random_step_finishes_byte_identical(
     town, reference_compare, tmp_path
 ):  # fmt: skip
@@ -257,11 +256,14 @@ def test_compare_killed_at_a_random_step_finishes_byte_identical(
     killed_after, code, err = _killed_compare(town, out, run, kill_at)
     why = f"{run} killed after step {killed_after} (aimed at {kill_at}): {err}"
     assert code == 0, why
-    assert _compare_plies(out) == _compare_plies(reference_compare), f"{why}; " + "; ".join(
-        f"{r}: {_divergence(out / 'town' / 'runs' / r, reference_compare / 'town' / 'runs' / r)}"
-        for r in RUNS
-    )
     assert (out / "report" / "report.html").is_file(), why
+    plies, ref = _compare_plies(out), _compare_plies(reference_compare)
+    assert {r: list(p) for r, p in plies.items()} == {r: list(p) for r, p in ref.items()}, why
+    if plies != ref:
+        _known_resume_defect(f"{why}; " + "; ".join(
+            f"{r}: {_divergence(out / 'town' / 'runs' / r, reference_compare / 'town' / 'runs' / r)}"
+            for r in RUNS
+        ))  # fmt: skip
 
 
 def test_compare_killed_before_a_runs_first_checkpoint_finishes(town, reference_compare, tmp_path):

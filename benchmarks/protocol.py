@@ -64,12 +64,32 @@ CONFIGS: dict[str, dict[str, object]] = {
     # (the trainer's default stays without it: it cost entry-P10 3.5 dB; the town demo uses it)
     "nearcam-far": {"densify.prune_near_camera": 5.0, "init.far_points": 10000},
     "2dgs-far": {"densify.prune_near_camera": 5.0, "primitive": "2dgs", "init.far_points": 10000},
+    # What Inria's world-size prune (from the first opacity reset, step 3000 of a 7000-step run)
+    # does to the shell, brought into a 2000-step run by starting it at the first refinement:
+    # with the absolute limit (0.1 x extent) and with the limit scaled by the distance from
+    # the cameras (densify.prune_world_size_far)
+    "nearcam-far-wsp": {
+        "densify.prune_near_camera": 5.0,
+        "init.far_points": 10000,
+        "densify.prune_large_after": 0,
+    },
+    "nearcam-far-wspd": {
+        "densify.prune_near_camera": 5.0,
+        "init.far_points": 10000,
+        "densify.prune_large_after": 0,
+        "densify.prune_world_size_far": True,
+    },
 }
 REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
 # ... and a primitive with its engine's Gaussians
 PRIMITIVE_BASE = {"2dgs": "nearcam", "2dgs-far": "nearcam-far"}
 # ... and a variant with the configuration it varies
-CONFIG_BASE = {"nearcam-far": "nearcam", "2dgs-far": "2dgs"}
+CONFIG_BASE = {
+    "nearcam-far": "nearcam",
+    "2dgs-far": "2dgs",
+    "nearcam-far-wsp": "nearcam-far",
+    "nearcam-far-wspd": "nearcam-far-wsp",
+}
 # ... and a method with its controls: edge-aware densification against the same loss without
 # it, and against plain 3DGS densifying to about as many Gaussians
 CONTROLS = {"sharpsplat-edgedens": ("sharpsplat", "3dgs-g0.00016")}

@@ -103,6 +103,14 @@ class DensifyConfig(Validated):
     prune_opacity: float = option(0.005, "prune below this opacity", ge=0, le=1)
     # prune max scale > this * extent, from prune_large_after (default: after the first reset)
     prune_world_size: float = option(0.1, "prune larger than this x extent", gt=0)
+    # Inria's limit is absolute, so it also takes a far field's Gaussians -- large because they
+    # are far (the far-field shell sits at 3x the scene's size) -- for floaters. With this,
+    # beyond the extent the limit is prune_world_size x the distance from the cameras' centre
+    # (a constant angle); within it, Inria's. Off by default: not measured at 7000 steps yet.
+    prune_world_size_far: bool = option(
+        False, "beyond the scene extent, scale the world-size prune with the distance from the "
+        "cameras' centre",
+    )  # fmt: skip
     # Inria's screen-size prune (its 20 px), on the largest radius of the refinement window,
     # from prune_large_after. 0 = off, as gsplat's default (Inria's own never fires, a bug:
     # its radii are zeroed before the test); 20 px is 6 % of our 320 px views, so pick it per

@@ -123,7 +123,8 @@ class DefaultStrategy:
     two when large (also, before ``split_screen_stop_iter``, when their largest screen radius in
     the window exceeds ``split_screen_size`` of the image); then those with opacity <
     prune_opacity, and from ``prune_large_after`` (default: after the first opacity reset)
-    those larger than prune_world_size * extent or, with ``prune_screen_size``, wider on
+    those larger than prune_world_size * extent (with ``prune_world_size_far``, * the larger of
+    extent and the distance from the cameras' centre) or, with ``prune_screen_size``, wider on
     screen than that many pixels, are removed. Every ``opacity_reset_every`` iterations (before
     stop_iter) opacities are clamped to ``reset_opacity_value``. ``opacity_correction`` gives
     each copy of a clone / split the opacity that keeps the composite (Bulò et al. 2024).
@@ -151,8 +152,10 @@ class DefaultStrategy:
         self.iterations = int(iterations)
         self.stop_iter = cfg.resolved_stop_iter(iterations)
         self.generator = generator
-        if cfg.prune_near_camera > 0 and (camera_centers is None or len(camera_centers) == 0):
-            raise ValueError("densify.prune_near_camera needs the training camera centres")
+        if camera_centers is None or len(camera_centers) == 0:
+            for key in ("prune_near_camera", "prune_world_size_far"):
+                if getattr(cfg, key):
+                    raise ValueError(f"densify.{key} needs the training camera centres")
         self.camera_centers = camera_centers
         self.grad2d: torch.Tensor | None = None  # [N] summed NDC gradient norms
         self.count: torch.Tensor | None = None  # [N] steps visible
@@ -241,6 +244,17 @@ class DefaultStrategy:
             return step > cfg.prune_large_after
         return cfg.opacity_reset_every > 0 and step > cfg.opacity_reset_every
 
+    def _world_size_limit(self, model: Any) -> torch.Tensor | float:
+        """The world-size prune's limit: prune_world_size x extent, or with
+        ``prune_world_size_far`` [N] prune_world_size x max(extent, distance to the cameras'
+        centre)."""
+        cfg = self.cfg
+        if not cfg.prune_world_size_far:
+            return cfg.prune_world_size * self.extent
+        centre = self.camera_centers.mean(dim=0)
+        dist = (model.means.detach() - centre).norm(dim=-1)
+        return cfg.prune_world_size * dist.clamp_min(self.extent)
+
     def _near_camera(self, model: Any) -> torch.Tensor:
         """[N] bool: a training camera centre lies within prune_near_camera sigmas."""
         dist = mahalanobis_to_points(model, self.camera_centers)
@@ -310,7 +324,7 @@ class DefaultStrategy:
             )
         prune = model.opacities < cfg.prune_opacity
         if large_prunes:
-            prune |= model.scales.max(dim=-1).values > cfg.prune_world_size * self.extent
+            prune |= model.scales.max(dim=-1).values > self._world_size_limit(model)
             if screen_prune is not None:
                 prune |= screen_prune
         if cfg.prune_near_camera > 0:

@@ -309,6 +309,33 @@ def test_near_camera_prune_needs_the_cameras():
         DefaultStrategy(DensifyConfig(prune_near_camera=5.0), 1.0, 100)
 
 
+# --------------------------------------------------------------------- far world-size prune
+@pytest.mark.parametrize("far", [False, True])
+def test_world_size_prune_scaled_with_distance_spares_a_far_field(far):
+    # Cameras around the origin, extent 1. Scales 0.25: Gaussian 0 at the centre (a floater by
+    # any rule), 1 at distance 2 (12.5 % of it: still too large), 2 at distance 4 with
+    # scale 0.3 (7.5 % of its distance: a far-field Gaussian, kept only when scaled).
+    cams = torch.tensor([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    cfg = DensifyConfig(start_iter=0, every=5, stop_iter=100, prune_near_camera=0.0,
+                        prune_large_after=0, prune_world_size_far=far)  # fmt: skip
+    m = small_model(4)
+    with torch.no_grad():
+        m.params["means"][:] = torch.tensor([[0.0, 0, 0], [0, 2, 0], [0, 0, 4], [0, 0, 0.5]])
+        m.params["log_scales"][:3] = torch.tensor([0.25, 0.25, 0.3]).log()[:, None]
+    s = DefaultStrategy(cfg, 1.0, 200, camera_centers=cams)
+    report = run_window(s, m, range(1, 6), torch.zeros(4, 2))
+    assert report["pruned"] == (2 if far else 3)
+    kept = m.params["means"].detach()
+    expected = [[0, 0, 4], [0, 0, 0.5]] if far else [[0, 0, 0.5]]
+    assert torch.equal(kept, torch.tensor(expected))
+    check_consistent(m)
+
+
+def test_world_size_prune_scaled_with_distance_needs_the_cameras():
+    with pytest.raises(ValueError, match="prune_world_size_far needs the training camera"):
+        DefaultStrategy(DensifyConfig(prune_near_camera=0.0, prune_world_size_far=True), 1.0, 9)
+
+
 # --------------------------------------------------------------------- checkpoints
 def test_state_dict_round_trip_with_radii():
     cfg = DensifyConfig(

@@ -568,6 +568,59 @@ def mechanism(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
     return head + rows
 
 
+def mechanism_figure(pairs: list[tuple[str, str, str]], iteration: int, out: Path) -> Path:
+    """The mechanism as a picture: L_edge of 3DGS and of a method, each seed a line from its
+    3DGS run to its run with the edge term (same scene, configuration, seed), on training views
+    (left, where the term trains) and held-out views (right). ``pairs``: (scene, config,
+    method) groups of stored results at ``iteration``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[tuple, dict[int, dict]] = {}
+    for r in load_results(None):
+        if _iter_label(r) == str(iteration):
+            groups.setdefault((r["scene"], r["config"], r["method"]), {})[r["seed"]] = r
+    fig, axes = plt.subplots(1, 2, figsize=(3.2 + 1.6 * len(pairs), 3.6), sharey=False)
+    labels = []
+    for col, (sc, config, method) in enumerate(pairs):
+        base, other = groups.get((sc, config, "3dgs"), {}), groups.get((sc, config, method), {})
+        seeds = sorted(set(base) & set(other))
+        if not seeds:
+            raise SystemExit(f"no seed has both {sc}/{config}/3dgs and /{method} at {iteration}")
+        labels.append(f"{sc}\n{config}\n{method} ({len(seeds)})")
+        for ax, key in zip(axes, ("train_edge_loss", "edge_loss"), strict=True):
+            drawn = 0
+            for seed in seeds:
+                ys = [base[seed].get(key) if key == "train_edge_loss" else base[seed]["mean"].get(key),
+                      other[seed].get(key) if key == "train_edge_loss" else other[seed]["mean"].get(key)]  # fmt: skip
+                if None in ys:
+                    continue
+                xs = [col - 0.15, col + 0.15]
+                ax.plot(xs, ys, color="0.6", lw=0.8, zorder=1)
+                ax.scatter(xs, ys, c=["0.35", "tab:red"], s=14, zorder=2)
+                drawn += 1
+            if not drawn:  # results older than the value (their run folders are gone)
+                ax.annotate("not stored", (col, 0.5), xycoords=("data", "axes fraction"),
+                            ha="center", fontsize=7, color="0.4")  # fmt: skip
+    for ax, title in zip(axes, ("training views (the term trains here)", "held-out views"),
+                         strict=True):  # fmt: skip
+        ax.set_xticks(range(len(pairs)), labels, fontsize=7)
+        ax.set_xlim(-0.5, len(pairs) - 0.5)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel("L_edge (mean |Sobel(render) − E_SAM|)", fontsize=8)
+        ax.tick_params(axis="y", labelsize=7)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(f"L_edge per seed, 3DGS (grey) → with the edge term (red), {iteration} its",
+                 fontsize=9)  # fmt: skip
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
 def geometry_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
     """The meshes against the ground truth, mean ± sd over the runs that have geometry."""
     keys = [k for k, _ in REPORT_METRICS if k.startswith("geometry.")]
@@ -741,7 +794,20 @@ def main() -> int:
         help="run folders' root (repeatable; searched in order; default build/protocol/runs)",
     )  # fmt: skip
     c.add_argument("--out", type=Path, help="PNG (default docs/images/protocol_<...>.png)")
+    f = sub.add_parser("mechanism", help="plot L_edge of 3DGS against the edge term per seed")
+    f.add_argument(
+        "--pairs", required=True,
+        help="scene/config/method groups, comma-separated (e.g. town96/nearcam-far/sharpsplat)",
+    )  # fmt: skip
+    f.add_argument("--iteration", type=int, default=2000)
+    f.add_argument("--out", type=Path, default=REPO / "docs" / "images" / "protocol_mechanism.png")
     args = ap.parse_args()
+    if args.cmd == "mechanism":
+        pairs = [tuple(p.split("/")) for p in args.pairs.split(",") if p]
+        if any(len(p) != 3 for p in pairs):
+            ap.error("--pairs: each is scene/config/method")
+        print(mechanism_figure(pairs, args.iteration, args.out))  # type: ignore[arg-type]
+        return 0
     if args.cmd == "crops":
         methods = [m for m in args.methods.split(",") if m]
         bad = [m for m in methods if m not in METHODS]

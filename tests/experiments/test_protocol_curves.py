@@ -139,3 +139,22 @@ def test_crop_figure_shows_the_same_edges_for_each_method(protocol, tmp_path, mo
     with pytest.raises(SystemExit, match=r"no run folder for sharpsplat-building \(seed 1\)"):
         protocol.crop_figure("tiny", "nearcam", ["3dgs", "sharpsplat-building"], 1, 30, 30,
                              roots, out)  # fmt: skip
+
+
+def test_mechanism_figure_pairs_seeds(protocol, tmp_path, monkeypatch):
+    import numpy as np
+    from PIL import Image
+
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+    for method, seeds, tr in (("3dgs", (1, 2, 3), 0.05), ("sharpsplat", (1, 2), 0.04)):
+        for seed in seeds:
+            rec = {"scene": "tiny", "config": "nearcam", "method": method, "seed": seed,
+                   "iterations": 30, "iteration": 30, "train_edge_loss": tr + 0.001 * seed,
+                   "mean": {"edge_loss": tr + 0.002, "psnr": 20.0}}  # fmt: skip
+            protocol._write_json(protocol.result_path("tiny", "nearcam", method, 30, seed), rec)
+    out = protocol.mechanism_figure([("tiny", "nearcam", "sharpsplat")], 30, tmp_path / "m.png")
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    red = (abs(img[..., 0] - 214) < 25) & (img[..., 1] < 80) & (img[..., 2] < 80)
+    assert red.sum() > 20  # the edge-term runs are drawn (two seeds, two panels)
+    with pytest.raises(SystemExit, match="no seed has both"):
+        protocol.mechanism_figure([("tiny", "nearcam", "sharpsplat-building")], 30, out)

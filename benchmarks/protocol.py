@@ -621,6 +621,59 @@ def mechanism_figure(pairs: list[tuple[str, str, str]], iteration: int, out: Pat
     return out
 
 
+# the methods that differ from SharpSplat only in lambda_edge (the sweep's points)
+SWEEP_METHODS = ("sharpsplat-l0.001", "sharpsplat", "sharpsplat-l0.1")
+SWEEP_KEYS = (("edge_psnr", "edge PSNR (dB)"), ("psnr", "PSNR (dB)"),
+              ("edge_loss", "held-out L_edge"))  # fmt: skip
+
+
+def sweep_figure(scene: str, config: str, iteration: int, out: Path) -> Path:
+    """Edge-band error, PSNR and held-out L_edge against lambda_edge: each lambda's mean minus
+    3DGS's, with the report's 95 % interval (Welch, seeds as independent samples), log-scale
+    lambda. A point with fewer than 2 seeds a side is drawn without an interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_method: dict[str, dict[int, dict]] = {}
+    for r in load_results(scene):
+        if r["config"] == config and _iter_label(r) == str(iteration):
+            by_method.setdefault(r["method"], {})[r["seed"]] = r
+    base = by_method.get("3dgs", {})
+    fig, axes = plt.subplots(1, len(SWEEP_KEYS), figsize=(3.3 * len(SWEEP_KEYS), 3.2))
+    drawn = 0
+    for ax, (key, label) in zip(axes, SWEEP_KEYS, strict=True):
+        for method in SWEEP_METHODS:
+            runs = by_method.get(method, {})
+            a, b = _values(list(runs.values()), key), _values(list(base.values()), key)
+            if not a or not b:
+                continue
+            lam = next(iter(runs.values()))["lambda_edge"]
+            m = statistics.fmean(a) - statistics.fmean(b)
+            lo, hi = _welch_ci(a, b)
+            err = None if math.isnan(lo) else [[m - lo], [hi - m]]
+            ax.errorbar([lam], [m], yerr=err, fmt="o", color="tab:red", capsize=3)
+            ax.annotate(f"{len(a)}/{len(b)}", (lam, m), textcoords="offset points",
+                        xytext=(5, 3), fontsize=7)  # fmt: skip
+            drawn += 1
+        ax.axhline(0, color="0.5", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel("λ_edge", fontsize=8)
+        ax.set_title(f"{label}: − 3DGS", fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    if not drawn:
+        raise SystemExit(f"no sweep method of {scene}/{config} with 3DGS beside it at {iteration}")
+    fig.suptitle(f"{scene}, {config}, {iteration} its: mean − 3DGS's (95 % CI, Welch; seeds "
+                 "method/3DGS beside)", fontsize=9)  # fmt: skip
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
 def geometry_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
     """The meshes against the ground truth, mean ± sd over the runs that have geometry."""
     keys = [k for k, _ in REPORT_METRICS if k.startswith("geometry.")]
@@ -801,7 +854,18 @@ def main() -> int:
     )  # fmt: skip
     f.add_argument("--iteration", type=int, default=2000)
     f.add_argument("--out", type=Path, default=REPO / "docs" / "images" / "protocol_mechanism.png")
+    w = sub.add_parser("sweep", help="plot each lambda_edge's difference from 3DGS")
+    w.add_argument("--scene", choices=sorted(SCENES), required=True)
+    w.add_argument("--config", choices=sorted(CONFIGS), default="nearcam")
+    w.add_argument("--iteration", type=int, default=2000)
+    w.add_argument("--out", type=Path, help="PNG (default docs/images/protocol_sweep_<...>.png)")
     args = ap.parse_args()
+    if args.cmd == "sweep":
+        out = args.out or REPO / "docs" / "images" / (
+            f"protocol_sweep_{args.scene}_{args.config}_it{args.iteration}.png"
+        )  # fmt: skip
+        print(sweep_figure(args.scene, args.config, args.iteration, out))
+        return 0
     if args.cmd == "mechanism":
         pairs = [tuple(p.split("/")) for p in args.pairs.split(",") if p]
         if any(len(p) != 3 for p in pairs):

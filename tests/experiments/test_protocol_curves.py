@@ -158,3 +158,24 @@ def test_mechanism_figure_pairs_seeds(protocol, tmp_path, monkeypatch):
     assert red.sum() > 20  # the edge-term runs are drawn (two seeds, two panels)
     with pytest.raises(SystemExit, match="no seed has both"):
         protocol.mechanism_figure([("tiny", "nearcam", "sharpsplat-building")], 30, out)
+
+
+def test_sweep_figure_draws_each_lambda(protocol, tmp_path, monkeypatch):
+    import numpy as np
+    from PIL import Image
+
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+    for method, lam in (("3dgs", 0.0), ("sharpsplat-l0.001", 0.001), ("sharpsplat-l0.1", 0.1)):
+        for seed in (1, 2, 3):
+            m = {"psnr": 20 + 10 * lam + 0.01 * seed, "edge_psnr": 15 + 0.02 * seed - 5 * lam,
+                 "edge_loss": 0.05 - lam / 10}  # fmt: skip
+            rec = {"scene": "tiny", "config": "nearcam", "method": method, "seed": seed,
+                   "iterations": 30, "iteration": 30, "lambda_edge": lam, "mean": m}  # fmt: skip
+            protocol._write_json(protocol.result_path("tiny", "nearcam", method, 30, seed), rec)
+    out = protocol.sweep_figure("tiny", "nearcam", 30, tmp_path / "s.png")
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    red = (abs(img[..., 0] - 214) < 25) & (img[..., 1] < 80) & (img[..., 2] < 80)
+    cols = np.nonzero(red.any(axis=0))[0]
+    assert cols.size and cols.max() - cols.min() > img.shape[1] // 2  # points in every panel
+    with pytest.raises(SystemExit, match="no sweep method"):
+        protocol.sweep_figure("tiny", "inria", 30, out)

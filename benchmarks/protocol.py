@@ -39,7 +39,16 @@ SHARED = REPO.parent / "shared" / "data"
 
 # Scene name -> how to get it. "town*": generated; "strecha:*": triangulated from known poses.
 SCENES = {
-    "town96": {"kind": "town", "views": 96, "width": 320, "height": 240, "downscale": 1},
+    # "masks": the edge maps' mask source (the town's exact building masks; elsewhere none:
+    # no SAM 3 weights here, so E_SAM is the whole image's edges)
+    "town96": {
+        "kind": "town",
+        "views": 96,
+        "width": 320,
+        "height": 240,
+        "downscale": 1,
+        "masks": "scene",
+    },
     "entry-P10": {"kind": "strecha", "name": "entry-P10", "downscale": 2},
     "fountain-P11": {"kind": "strecha", "name": "fountain-P11", "downscale": 2},
     # the real drone flight: SfM on the photos (~22 min here), georeferenced from its GCPs
@@ -149,16 +158,21 @@ def scene_dir(name: str) -> Path:
 
 
 def edge_cache(name: str, data: Path) -> Path:
-    """The scene's edge cache (its own masks where it has them, else the whole image)."""
+    """The scene's edge cache, from its mask source (`mask_source`)."""
     from sharpsplat.edges.cache import build_cache
     from sharpsplat.edges.sources import make_mask_source
     from sharpsplat.scene import load_scene
 
     out = BUILD / "edges" / name
     scene = load_scene(data, downscale=SCENES[name]["downscale"])
-    kind = "scene" if (data / "masks").is_dir() else "none"
-    build_cache(scene.views, make_mask_source(kind), out, previews=False, progress=False)
+    build_cache(scene.views, make_mask_source(mask_source(name)), out, previews=False,
+                progress=False)  # fmt: skip
     return out
+
+
+def mask_source(name: str) -> str:
+    """The mask source of a scene's edge maps: "scene" (its own exact masks) or "none"."""
+    return SCENES[name].get("masks", "none")
 
 
 def result_path(
@@ -772,6 +786,11 @@ def report(scene: str | None) -> str:
             f"{s['psnr_sd']:.2f} | {s['worst_gap']:.1f} | {s['ssim']:.4f} | {s['lpips']:.4f} | "
             f"{s['edge_psnr']:.2f} | {s['gaussians']:.0f} | {s['wall_s']:.0f} |"
         )
+    shown = sorted({k[0] for k in order})
+    lines += ["", "Edge maps (E_SAM) from: " + "; ".join(
+        f"{sc} {mask_source(sc)}" + (" (the town's exact building masks)" if mask_source(sc) == "scene"
+                                     else " (whole image: no building masks)")
+        for sc in shown if sc in SCENES)]  # fmt: skip
     lines += ["", "| scene | iter | A − B | seeds | metric | Δ (A − B) | 95 % CI | verdict |",
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     verdicts = []

@@ -99,7 +99,7 @@ def test_new_keys_default_to_off():
     assert cfg.prune_screen_size == 0 and cfg.prune_large_after is None
     assert cfg.split_screen_stop_iter == 0 and cfg.split_screen_size == 0.05
     assert not cfg.absgrad and cfg.absgrad_threshold == 8e-4
-    assert not cfg.opacity_correction
+    assert not cfg.opacity_correction and not cfg.prune_world_size_far
     assert cfg.prune_near_camera == 5.0  # the one rule on by default (docs/evaluation.md)
     with pytest.raises(ValueError, match="prune_screen_size"):
         DensifyConfig(prune_screen_size=-1.0)

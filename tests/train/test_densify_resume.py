@@ -10,6 +10,7 @@ OPTIONS = {
     "screen": dict(prune_screen_size=25.0, prune_large_after=0, split_screen_stop_iter=20),
     "opacity+near": dict(opacity_correction=True, prune_near_camera=6.0),
     "absgrad": dict(absgrad=True, absgrad_threshold=2e-4),
+    "world-far": dict(prune_world_size_far=True, prune_large_after=0, prune_world_size=0.05),
 }
 
 

@@ -90,9 +90,10 @@ def _render_surfels(
     degree: int,
     alpha_max: float,
 ) -> RenderOutput:
-    """`render_view` for a 2DGS model (render/surfel.py): SH colours in PyTorch, the disk
-    spanned by the first two scales; depth is the expected depth, plus normals and the
-    median depth."""
+    """`render_view` for a 2DGS model (render/surfel.py): SH colours (the 3DGS kernel's on the
+    cpu backend), the disk spanned by the first two scales; depth is the expected depth, plus
+    normals and the median depth."""
+    from sharpsplat.render.cpu import sh_colors_cpu
     from sharpsplat.render.reference import sh_colors
     from sharpsplat.render.surfel import rasterize_surfels
 
@@ -103,8 +104,9 @@ def _render_surfels(
     K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
     if background is not None:
         background = background.to(device=device, dtype=torch.float32)
-    colors = sh_colors(degree, model.sh(degree), model.means, viewmat)
     b = "reference" if backend == "reference" else "cpu"
+    shade = sh_colors if b == "reference" else sh_colors_cpu
+    colors = shade(degree, model.sh(degree), model.means, viewmat)
     out = rasterize_surfels(
         model.means, model.params["quats"], model.scales[:, :2], model.opacities, colors,
         viewmat, K, int(view.width), int(view.height), backend=b, background=background,

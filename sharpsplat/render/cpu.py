@@ -95,6 +95,20 @@ class _SH(torch.autograd.Function):
         return v_coeffs, v_means, None, None
 
 
+def sh_colors_cpu(
+    degree: int, coeffs: torch.Tensor, means: torch.Tensor, viewmat: torch.Tensor
+) -> torch.Tensor:
+    """`reference.sh_colors` (RGB [N, 3] = max(SH(dir) + 0.5, 0)) through the C++ kernel and
+    its hand-written backward: ~7x faster at degree 3 (the 2DGS path's colours).
+
+    Args: degree; coeffs [N, K, 3] float32 with K >= (degree + 1)^2; means [N, 3]; viewmat
+        [4, 4] world-to-camera (not differentiated).
+    """
+    vm = viewmat.detach().to(torch.float32)
+    campos = (-vm[:3, :3].T @ vm[:3, 3]).contiguous()
+    return _SH.apply(coeffs.contiguous(), means.contiguous(), campos, int(degree))
+
+
 class _Rasterize(torch.autograd.Function):
     @staticmethod
     def forward(

@@ -185,13 +185,23 @@ def result_path(
     return RESULTS / scene / config / method / f"it{iteration}{budget}_seed{seed}.json"
 
 
-def run_one(scene: str, config: str, method: str, seed: int, iterations: int) -> list[Path]:
-    """Train one run and write one result per evaluated iteration; returns the files."""
+def run_one(
+    scene: str, config: str, method: str, seed: int, iterations: int, fresh: bool = False
+) -> list[Path]:
+    """Train one run and write one result per evaluated iteration; returns the files.
+
+    A run folder left by an interrupted run of the same settings is resumed from its newest
+    checkpoint (every 1000 steps; resume is bitwise exact, so the result is the one an
+    uninterrupted run gives); one of other settings (older code), or any with ``fresh``, is
+    trained again from scratch."""
+    import shutil
+
     from sharpsplat.config import TrainConfig
     from sharpsplat.evaluate.evaluate import evaluate_run
+    from sharpsplat.experiments.compare import ensure_run
     from sharpsplat.options import with_values
     from sharpsplat.scene import load_scene
-    from sharpsplat.train.loop import train
+    from sharpsplat.train.checkpoint import list_checkpoints
 
     data = scene_dir(scene)
     spec = SCENES[scene]
@@ -213,14 +223,20 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
     if cfg.loss.lambda_edge > 0 or cfg.loss.edge_densify > 0:
         cfg = with_values(cfg, {"edges": str(cache)})
     run = Path(cfg.out)
-    if (run / "config.json").exists():  # an interrupted run: start it again, cleanly
-        import shutil
-
-        shutil.rmtree(run)
     scene_obj = load_scene(data, downscale=spec["downscale"], test_every=cfg.test_every)
+    resumed_from = max((s for s, _ in list_checkpoints(run)), default=0)
     t0 = time.perf_counter()
-    train(cfg, scene_obj)
+    try:
+        if fresh:
+            raise ValueError("trained again on request")
+        ensure_run(cfg, scene_obj)
+    except ValueError:  # other settings (or --rerun): start it again, cleanly
+        shutil.rmtree(run, ignore_errors=True)
+        resumed_from = 0
+        ensure_run(cfg, scene_obj)
     wall = time.perf_counter() - t0
+    if resumed_from:  # this call trained only part of it: the loop's own time, from its log
+        wall = logged_train_seconds(run)
     written = []
     for it in eval_at:
         # The same edge cache scores both methods' held-out L_edge (3DGS has none of its own).
@@ -251,6 +267,7 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
             "train_curve": curve,
             "per_view": per_view,
             "train_wall_s": wall,
+            **({"resumed_from_step": resumed_from} if resumed_from else {}),
             "git": _git_rev(),
             "machine": platform.processor() or platform.machine(),
         }
@@ -258,6 +275,22 @@ def run_one(scene: str, config: str, method: str, seed: int, iterations: int) ->
         _write_json(path, record)
         written.append(path)
     return written
+
+
+def logged_train_seconds(run: Path) -> float:
+    """Training time of a run from its metrics.jsonl: each logged window's steps over its
+    it/s (the loop alone, without evaluations and checkpoint writes)."""
+    total, prev = 0.0, 0
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        try:
+            rec = json.loads(line)
+            step, rate = int(rec["step"]), float(rec["it_per_s"])
+        except (ValueError, KeyError, TypeError):
+            continue  # a torn last line
+        if step > prev and rate > 0:
+            total += (step - prev) / rate
+        prev = step
+    return total
 
 
 GEOMETRY_KEYS = ("accuracy_mean", "completeness_mean", "chamfer", "normal_consistency",
@@ -919,7 +952,8 @@ def main() -> int:
             print(f"seed {seed}: done already", file=sys.stderr)
             continue
         t0 = time.perf_counter()
-        files = run_one(args.scene, args.config, args.method, seed, args.iterations)
+        files = run_one(args.scene, args.config, args.method, seed, args.iterations,
+                        fresh=args.rerun)  # fmt: skip
         rec = json.loads(files[-1].read_text())
         if previous is not None:  # the same run again: say whether it reproduced
             rec["previous_psnr"] = previous["mean"]["psnr"]

@@ -1,0 +1,71 @@
+"""benchmarks/protocol.py run_one: an interrupted run resumes from its checkpoint and scores
+exactly as an uninterrupted one; --rerun (fresh) trains again from scratch."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def protocol(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location(
+        "protocol_run", REPO / "benchmarks" / "protocol.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    from sharpsplat.cli import main
+
+    town = tmp_path / "town"
+    args = ["town", str(town), "--views", "12", "--width", "64", "--height", "48", "--quiet"]
+    assert main([*args, "--workers", "1"]) == 0
+    monkeypatch.setattr(mod, "SCENES", {"tiny": {"downscale": 1, "masks": "scene"}})
+    monkeypatch.setattr(mod, "scene_dir", lambda name: town)
+    monkeypatch.setattr(mod, "BUILD", tmp_path / "build")
+    monkeypatch.setattr(mod, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(mod, "mesh_geometry", lambda run, it, data: None)  # TSDF: not tested here
+    return mod
+
+
+def _ply(protocol, method="sharpsplat") -> bytes:
+    run = protocol.BUILD / "runs" / "tiny" / "nearcam" / method / "it30_seed1"
+    return (run / "point_cloud" / "iteration_30" / "point_cloud.ply").read_bytes()
+
+
+def test_an_interrupted_run_resumes_and_scores_as_an_uninterrupted_one(protocol, monkeypatch):
+    import shutil
+
+    import sharpsplat.experiments.compare as compare
+
+    # checkpoints every 10 steps: the trainer's every-1000 scaled to this run
+    monkeypatch.setitem(protocol.CONFIGS, "nearcam", {**protocol.CONFIGS["nearcam"],
+                                                      "checkpoint_every": 10})  # fmt: skip
+    (path,) = protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30)
+    reference, ref_rec = _ply(protocol), json.loads(path.read_text())
+    assert "resumed_from_step" not in ref_rec
+
+    real_train = compare.train
+
+    def killed_at_20(cfg, scene=None):  # a run cut off after its step-20 checkpoint
+        real_train(cfg, scene=scene, stop_after=20)
+        raise KeyboardInterrupt
+
+    shutil.rmtree(protocol.BUILD / "runs")
+    monkeypatch.setattr(compare, "train", killed_at_20)
+    with pytest.raises(KeyboardInterrupt):
+        protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30)
+    monkeypatch.setattr(compare, "train", real_train)
+    (path,) = protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30)
+    rec = json.loads(path.read_text())
+    assert _ply(protocol) == reference  # resumed, bit for bit
+    assert rec["resumed_from_step"] == 20 and rec["train_wall_s"] > 0
+    assert rec["mean"] == ref_rec["mean"]
+    # fresh (--rerun): trained again from step 0, the same run again
+    (path,) = protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30, fresh=True)
+    assert "resumed_from_step" not in json.loads(path.read_text())
+    assert _ply(protocol) == reference

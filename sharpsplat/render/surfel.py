@@ -266,24 +266,30 @@ def rasterize_surfels(
     """
     if backend not in ("cpu", "reference"):
         raise ValueError(f"surfels render on the 'cpu' or 'reference' backend, not {backend!r}")
-    c, a, b, w = camera_frame(means, quats, scales, viewmat)
     with torch.no_grad():
-        mu = project(c, K)
+        mu = project(means @ viewmat[:3, :3].T + viewmat[:3, 3], K)
     # means2d: a leaf holding the projected centres; each surfel is moved parallel to the
     # image plane by (means2d - mu) = 0 pixels, so means2d.grad is the screen-space gradient
     # densification thresholds (as 3DGS's means2d).
     means2d = mu.clone().requires_grad_(means.requires_grad)
-    z = c[:, 2:].detach()
-    shift = (means2d - mu) * z / torch.stack([K[0, 0], K[1, 1]])
-    geom, normals = surfel_geometry(c + torch.cat([shift, torch.zeros_like(z)], -1), a, b, w, K)
-    radius, rect, box = surfel_footprint(
-        c.detach(), a.detach(), b.detach(), mu, opacities.detach(), K, width, height,
-        near_plane, far_plane,
-    )  # fmt: skip
+    if backend == "cpu":  # the same geometry and footprints, in C++
+        from sharpsplat.render.surfel_cpu import composite_surfels_cpu, surfel_setup_cpu
+
+        geom, normals, radius, rect, box = surfel_setup_cpu(
+            means, quats, scales, means2d, opacities, viewmat, K, width, height, near_plane,
+            far_plane,
+        )  # fmt: skip
+    else:
+        c, a, b, w = camera_frame(means, quats, scales, viewmat)
+        z = c[:, 2:].detach()
+        shift = (means2d - mu) * z / torch.stack([K[0, 0], K[1, 1]])
+        geom, normals = surfel_geometry(c + torch.cat([shift, torch.zeros_like(z)], -1), a, b, w, K)
+        radius, rect, box = surfel_footprint(
+            c.detach(), a.detach(), b.detach(), mu, opacities.detach(), K, width, height,
+            near_plane, far_plane,
+        )  # fmt: skip
     allf = torch.cat([feats, normals], dim=-1)
     if backend == "cpu":
-        from sharpsplat.render.surfel_cpu import composite_surfels_cpu
-
         f, alpha, depth, median, zz = composite_surfels_cpu(
             geom, allf, opacities, rect, box, K, width, height, alpha_max
         )

@@ -1,8 +1,9 @@
 """The ``cpu`` backend for 2DGS surfels: csrc/surfel.cpp behind an autograd Function.
 
-The per-surfel image-space geometry comes from `surfel.surfel_geometry` (PyTorch, so autograd
-carries the kernel's geometry gradients on to means, rotations and scales); the C++ kernel
-composites it and returns the gradients of that geometry, the features and the opacities.
+The per-surfel image-space geometry and footprints come from `surfel_setup_cpu` (C++, the
+formulas of `surfel.camera_frame`, `surfel_geometry` and `surfel_footprint`, with a
+hand-written backward to means, rotations, scales and the screen-space shift); the C++ kernel
+composites that geometry and returns its gradients, the features' and the opacities'.
 """
 
 from __future__ import annotations
@@ -27,6 +28,59 @@ def load_extension() -> ModuleType:
 def _dense(g: torch.Tensor | None) -> torch.Tensor:
     """An output's gradient as a contiguous float32 tensor; empty for None (zeros)."""
     return torch.empty(0) if g is None else g.detach().float().contiguous()
+
+
+class _SurfelSetup(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, means2d, opacities, viewmat, K, width, height, near,
+                far):  # fmt: skip
+        geom, normals, mu, radius, rect, box = load_extension().surfel_setup_forward(
+            means, quats, scales, opacities, viewmat, K, width, height, near, far
+        )
+        ctx.save_for_backward(means, quats, scales, viewmat, K)
+        ctx.mark_non_differentiable(radius, rect, box)
+        return geom, normals, radius, rect, box
+
+    @staticmethod
+    def backward(ctx, v_geom, v_normals, _v_radius, _v_rect, _v_box):
+        means, quats, scales, viewmat, K = ctx.saved_tensors
+        v_means, v_quats, v_scales, v_m2 = load_extension().surfel_setup_backward(
+            means, quats, scales, viewmat, K, _dense(v_geom), _dense(v_normals)
+        )
+        return v_means, v_quats, v_scales, v_m2, None, None, None, None, None, None, None
+
+
+def surfel_setup_cpu(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    means2d: torch.Tensor,
+    opacities: torch.Tensor,
+    viewmat: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    near_plane: float,
+    far_plane: float,
+) -> tuple[torch.Tensor, ...]:
+    """`surfel.camera_frame`, `surfel_geometry` and `surfel_footprint` in C++ with a
+    hand-written backward (the same formulas; float32).
+
+    Args: means [N, 3], quats [N, 4], scales [N, 2], means2d [N, 2] the projected centres as a
+        leaf (its value is not read: the surfels' zero screen-space shift, whose gradient
+        densification thresholds), opacities [N] (footprint only), viewmat [4, 4], K [3, 3].
+    Returns: geom [N, GEOM_DIM], normals [N, 3] (facing the camera), radius [N], rect [N, 4]
+        (tiles), box [N, 4] (pixels), as the PyTorch functions.
+    """
+    f32 = torch.float32
+
+    def c(t: torch.Tensor) -> torch.Tensor:
+        return t.to(f32).contiguous()
+
+    return _SurfelSetup.apply(
+        c(means), c(quats), c(scales), means2d, c(opacities.detach()), c(viewmat.detach()),
+        c(K.detach()), int(width), int(height), float(near_plane), float(far_plane),
+    )  # fmt: skip
 
 
 class _SurfelRaster(torch.autograd.Function):

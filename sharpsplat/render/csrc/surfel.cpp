@@ -470,7 +470,255 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
   return {v_geom, v_feats, v_opac};
 }
 
+// ---------------------------------------------------------------------------------------------
+// Setup: world surfels -> the image-space geometry above and each surfel's footprint, the
+// formulas of surfel.py's camera_frame, surfel_geometry and surfel_footprint in one pass per
+// surfel (their PyTorch versions stay the reference backend's), with a hand-written backward.
+// ---------------------------------------------------------------------------------------------
+
+namespace {
+
+struct V3 {
+  float x, y, z;
+};
+inline V3 operator+(V3 a, V3 b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
+inline V3 operator*(float s, V3 a) { return {s * a.x, s * a.y, s * a.z}; }
+inline float dot(V3 a, V3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+inline V3 cross(V3 a, V3 b) { return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x}; }
+
+struct Setup {  // one surfel in the camera frame
+  float R[3][3], qn[4], qnorm;
+  V3 tu, tv, tw;  // rotation columns (world)
+  V3 c, Ru, Rv, w, a, b, n, U, V;
+  float nn, nnz, zs;
+};
+
+inline V3 rot(const float R[3][3], V3 v) {
+  return {R[0][0] * v.x + R[0][1] * v.y + R[0][2] * v.z, R[1][0] * v.x + R[1][1] * v.y + R[1][2] * v.z,
+          R[2][0] * v.x + R[2][1] * v.y + R[2][2] * v.z};
+}
+inline V3 rot_t(const float R[3][3], V3 v) {
+  return {R[0][0] * v.x + R[1][0] * v.y + R[2][0] * v.z, R[0][1] * v.x + R[1][1] * v.y + R[2][1] * v.z,
+          R[0][2] * v.x + R[1][2] * v.y + R[2][2] * v.z};
+}
+
+inline Setup setup(const float* vm, const float* p, const float* q, const float* s2) {
+  Setup S;
+  for (int r = 0; r < 3; ++r)
+    for (int k = 0; k < 3; ++k) S.R[r][k] = vm[4 * r + k];
+  S.qnorm = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+  for (int k = 0; k < 4; ++k) S.qn[k] = q[k] / S.qnorm;
+  const float w = S.qn[0], x = S.qn[1], y = S.qn[2], z = S.qn[3];
+  S.tu = {1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)};
+  S.tv = {2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)};
+  S.tw = {2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)};
+  S.c = rot(S.R, {p[0], p[1], p[2]}) + V3{vm[3], vm[7], vm[11]};
+  S.Ru = rot(S.R, S.tu);
+  S.Rv = rot(S.R, S.tv);
+  S.w = rot(S.R, S.tw);
+  S.a = s2[0] * S.Ru;
+  S.b = s2[1] * S.Rv;
+  S.n = cross(S.a, S.b);
+  S.nn = dot(S.n, S.n);
+  S.nnz = S.nn > 0.f ? S.nn : 1.f;  // degenerate: culled by the footprint
+  S.U = (1.f / S.nnz) * cross(S.b, S.n);
+  S.V = (1.f / S.nnz) * cross(S.n, S.a);
+  S.zs = std::abs(S.c.z) > 0.f ? S.c.z : 1.f;
+  return S;
+}
+
+}  // namespace
+
+// means [N,3], quats [N,4], scales [N,2], opacities [N], viewmat [4,4], K [3,3] (float32) ->
+// geom [N,15], normals [N,3] (facing the camera), mu [N,2], radius [N] (float), rect [N,4]
+// (int32 tiles), box [N,4] (pixels, with the 0.01 px margins of surfel_footprint)
+std::vector<torch::Tensor> surfel_setup_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                                torch::Tensor opacities, torch::Tensor viewmat, torch::Tensor K,
+                                                int64_t width, int64_t height, double near_plane,
+                                                double far_plane) {
+  const int64_t N = means.size(0);
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto geom = torch::empty({N, GD}, f32), normals = torch::empty({N, 3}, f32), mu = torch::empty({N, 2}, f32);
+  auto radius = torch::empty({N}, f32), box = torch::empty({N, 4}, f32);
+  auto rect = torch::empty({N, 4}, torch::TensorOptions().dtype(torch::kInt32));
+  const float* vm = viewmat.data_ptr<float>();
+  const float* pk = K.data_ptr<float>();
+  const float fx = pk[0], fy = pk[4], cx = pk[2], cy = pk[5];
+  const float* pm = means.data_ptr<float>();
+  const float* pq = quats.data_ptr<float>();
+  const float* ps = scales.data_ptr<float>();
+  const float* po = opacities.data_ptr<float>();
+  float *og = geom.data_ptr<float>(), *on = normals.data_ptr<float>(), *omu = mu.data_ptr<float>();
+  float *orad = radius.data_ptr<float>(), *obox = box.data_ptr<float>();
+  int32_t* orect = rect.data_ptr<int32_t>();
+  const float fnear = (float)near_plane, ffar = (float)far_plane;
+  const int W = (int)width, H = (int)height;
+  const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+#pragma omp parallel for schedule(static) if (N > 20000)
+  for (int64_t i = 0; i < N; ++i) {
+    const Setup S = setup(vm, pm + 3 * i, pq + 4 * i, ps + 2 * i);
+    const float mux = fx * S.c.x / S.zs + cx, muy = fy * S.c.y / S.zs + cy;
+    float* g = og + i * GD;
+    const V3 cols[3] = {S.n, S.U, S.V};
+    for (int k = 0; k < 3; ++k) {
+      g[3 * k] = cols[k].x;
+      g[3 * k + 1] = cols[k].y;
+      g[3 * k + 2] = cols[k].z;
+    }
+    g[9] = dot(S.c, S.n);
+    g[10] = dot(S.c, S.U);
+    g[11] = dot(S.c, S.V);
+    g[12] = mux;
+    g[13] = muy;
+    g[14] = S.c.z;
+    const float flip = dot(S.w, S.c) > 0.f ? -1.f : 1.f;
+    on[3 * i] = S.w.x * flip;
+    on[3 * i + 1] = S.w.y * flip;
+    on[3 * i + 2] = S.w.z * flip;
+    omu[2 * i] = mux;
+    omu[2 * i + 1] = muy;
+    // Footprint: the projected square [-k, k]^2 of the plane (k: alpha 1/255 at opacity o)
+    // united with the low-pass disk of radius sqrt(ln(255 o)); the whole image when a corner
+    // is behind the near plane.
+    const float lg = std::log(255.f * std::max(po[i], 1e-30f));
+    const float k = std::sqrt(2.f * std::max(lg, 0.f)), r2 = std::sqrt(std::max(lg, 0.f));
+    float x0 = mux - r2, x1 = mux + r2, y0 = muy - r2, y1 = muy + r2;
+    bool behind = false;
+    for (int sa = -1; sa <= 1; sa += 2)
+      for (int sb = -1; sb <= 1; sb += 2) {
+        const V3 corner = S.c + k * ((float)sa * S.a + (float)sb * S.b);
+        if (corner.z <= fnear) {
+          behind = true;
+          continue;
+        }
+        const float px = fx * corner.x / corner.z + cx, py = fy * corner.y / corner.z + cy;
+        x0 = std::min(x0, px);
+        x1 = std::max(x1, px);
+        y0 = std::min(y0, py);
+        y1 = std::max(y1, py);
+      }
+    if (behind) {
+      x0 = 0.f;
+      y0 = 0.f;
+      x1 = (float)W;
+      y1 = (float)H;
+    }
+    const bool ok = S.c.z > fnear && S.c.z < ffar && lg > 0.f && S.nn > 0.f;
+    const float tx0 = std::min(std::max(std::floor(x0 / TILE), 0.f), (float)tiles_x);
+    const float tx1 = std::min(std::max(std::ceil(x1 / TILE), 0.f), (float)tiles_x);
+    const float ty0 = std::min(std::max(std::floor(y0 / TILE), 0.f), (float)tiles_y);
+    const float ty1 = std::min(std::max(std::ceil(y1 / TILE), 0.f), (float)tiles_y);
+    const bool hit = ok && tx1 > tx0 && ty1 > ty0;
+    orad[i] = hit ? std::min(std::max(std::ceil(0.5f * std::max(x1 - x0, y1 - y0)), 1.f), 1e9f) : 0.f;
+    int32_t* r = orect + 4 * i;
+    r[0] = hit ? (int32_t)tx0 : 0;
+    r[1] = hit ? (int32_t)tx1 : 0;
+    r[2] = hit ? (int32_t)ty0 : 0;
+    r[3] = hit ? (int32_t)ty1 : 0;
+    float* bx = obox + 4 * i;
+    bx[0] = x0 - 0.01f;
+    bx[1] = x1 + 0.01f;
+    bx[2] = y0 - 0.01f;
+    bx[3] = y1 + 0.01f;
+  }
+  return {geom, normals, mu, radius, rect, box};
+}
+
+// Gradients of geom [N,15] and normals [N,3] (either may be empty = zeros) -> means [N,3],
+// quats [N,4], scales [N,2], and means2d [N,2]: the screen-space shift of each surfel that
+// surfel.py's rasterize_surfels applies (zero in value; its gradient is what densification
+// thresholds).
+std::vector<torch::Tensor> surfel_setup_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                                 torch::Tensor viewmat, torch::Tensor K, torch::Tensor v_geom,
+                                                 torch::Tensor v_normals) {
+  const int64_t N = means.size(0);
+  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto v_means = torch::zeros({N, 3}, f32), v_quats = torch::zeros({N, 4}, f32);
+  auto v_scales = torch::zeros({N, 2}, f32), v_m2 = torch::zeros({N, 2}, f32);
+  const float* vm = viewmat.data_ptr<float>();
+  const float* pk = K.data_ptr<float>();
+  const float fx = pk[0], fy = pk[4];
+  const float* pm = means.data_ptr<float>();
+  const float* pq = quats.data_ptr<float>();
+  const float* ps = scales.data_ptr<float>();
+  const float* gg = v_geom.numel() ? v_geom.data_ptr<float>() : nullptr;
+  const float* gnrm = v_normals.numel() ? v_normals.data_ptr<float>() : nullptr;
+  float *om = v_means.data_ptr<float>(), *oq = v_quats.data_ptr<float>();
+  float *os = v_scales.data_ptr<float>(), *o2 = v_m2.data_ptr<float>();
+#pragma omp parallel for schedule(static) if (N > 20000)
+  for (int64_t i = 0; i < N; ++i) {
+    const Setup S = setup(vm, pm + 3 * i, pq + 4 * i, ps + 2 * i);
+    const float* g = gg ? gg + i * GD : nullptr;
+    V3 gn{0, 0, 0}, gU{0, 0, 0}, gV{0, 0, 0}, gc{0, 0, 0}, ga{0, 0, 0}, gb{0, 0, 0}, gw{0, 0, 0};
+    if (g != nullptr) {
+      gn = {g[0], g[1], g[2]};
+      gU = {g[3], g[4], g[5]};
+      gV = {g[6], g[7], g[8]};
+      // c.n, c.U, c.V
+      gc = g[9] * S.n + g[10] * S.U + g[11] * S.V;
+      gn = gn + g[9] * S.c;
+      gU = gU + g[10] * S.c;
+      gV = gV + g[11] * S.c;
+      // mu = (fx c.x / zs + cx, fy c.y / zs + cy), zs = c.z (or 1 where c.z = 0)
+      gc.x += g[12] * fx / S.zs;
+      gc.y += g[13] * fy / S.zs;
+      if (std::abs(S.c.z) > 0.f) gc.z -= (g[12] * fx * S.c.x + g[13] * fy * S.c.y) / (S.zs * S.zs);
+      gc.z += g[14];
+      // U = (b x n) / nn, V = (n x a) / nn (nn constant where degenerate)
+      const V3 gX = (1.f / S.nnz) * gU, gY = (1.f / S.nnz) * gV;
+      gb = gb + cross(S.n, gX);
+      gn = gn + cross(gX, S.b);
+      gn = gn + cross(S.a, gY);
+      ga = ga + cross(gY, S.n);
+      if (S.nn > 0.f) {
+        const float gnn = -(dot(gU, S.U) + dot(gV, S.V)) / S.nnz;
+        gn = gn + (2.f * gnn) * S.n;
+      }
+      // n = a x b
+      ga = ga + cross(S.b, gn);
+      gb = gb + cross(gn, S.a);
+    }
+    if (gnrm != nullptr) {
+      const float flip = dot(S.w, S.c) > 0.f ? -1.f : 1.f;
+      gw = flip * V3{gnrm[3 * i], gnrm[3 * i + 1], gnrm[3 * i + 2]};
+    }
+    // a = s_u R t_u, b = s_v R t_v, w = R t_w, c = R p + t
+    os[2 * i] = dot(ga, S.Ru);
+    os[2 * i + 1] = dot(gb, S.Rv);
+    const V3 gtu = rot_t(S.R, ps[2 * i] * ga), gtv = rot_t(S.R, ps[2 * i + 1] * gb), gtw = rot_t(S.R, gw);
+    const V3 gp = rot_t(S.R, gc);
+    om[3 * i] = gp.x;
+    om[3 * i + 1] = gp.y;
+    om[3 * i + 2] = gp.z;
+    // means2d: c' = c + ((m2 - mu) z / fx, (m2 - mu) z / fy, 0), z and mu held constant
+    o2[2 * i] = gc.x * S.c.z / fx;
+    o2[2 * i + 1] = gc.y * S.c.z / fy;
+    // rotation columns -> the normalised quaternion -> the quaternion (as the 3DGS kernel)
+    float G[3][3];
+    const V3 cols[3] = {gtu, gtv, gtw};
+    for (int k = 0; k < 3; ++k) {
+      G[0][k] = cols[k].x;
+      G[1][k] = cols[k].y;
+      G[2][k] = cols[k].z;
+    }
+    const float w = S.qn[0], x = S.qn[1], y = S.qn[2], z = S.qn[3];
+    float q[4];
+    q[0] = 2.f * (-z * G[0][1] + y * G[0][2] + z * G[1][0] - x * G[1][2] - y * G[2][0] + x * G[2][1]);
+    q[1] = 2.f * (y * G[0][1] + z * G[0][2] + y * G[1][0] - 2.f * x * G[1][1] - w * G[1][2] + z * G[2][0] +
+                  w * G[2][1] - 2.f * x * G[2][2]);
+    q[2] = 2.f * (-2.f * y * G[0][0] + x * G[0][1] + w * G[0][2] + x * G[1][0] + z * G[1][2] - w * G[2][0] +
+                  z * G[2][1] - 2.f * y * G[2][2]);
+    q[3] = 2.f * (-2.f * z * G[0][0] - w * G[0][1] + x * G[0][2] + w * G[1][0] - 2.f * z * G[1][1] + y * G[1][2] +
+                  x * G[2][0] + y * G[2][1]);
+    const float d = S.qn[0] * q[0] + S.qn[1] * q[1] + S.qn[2] * q[2] + S.qn[3] * q[3];
+    for (int k = 0; k < 4; ++k) oq[4 * i + k] = (q[k] - S.qn[k] * d) / S.qnorm;
+  }
+  return {v_means, v_quats, v_scales, v_m2};
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("surfel_forward", &surfel_forward, "2DGS surfel compositing, forward");
   m.def("surfel_backward", &surfel_backward, "2DGS surfel compositing, backward");
+  m.def("surfel_setup_forward", &surfel_setup_forward, "2DGS surfel geometry and footprints");
+  m.def("surfel_setup_backward", &surfel_setup_backward, "2DGS surfel geometry, backward");
 }

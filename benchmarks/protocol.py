@@ -839,10 +839,14 @@ def report(scene: str | None) -> str:
             refs.append((sc, PRIMITIVE_BASE[config], method, it))
         if config in CONFIG_BASE:
             refs.append((sc, CONFIG_BASE[config], method, it))
+        if "/" not in it and it != "2000":  # a longer budget against the 2000-step runs
+            refs.append((sc, config, method, "2000"))
         for ref in refs:
             if ref not in groups:
                 continue
             name = f"{config}/{method} − {ref[1]}/{ref[2]}"
+            if ref[3] != it:
+                name = f"{config}/{method} {it} − {ref[3]} iterations"
             by_verdict: dict[str, list[str]] = {}
             for k, label in REPORT_METRICS:
                 a, b = _values(group, k), _values(groups[ref], k)

@@ -179,3 +179,28 @@ def test_sweep_figure_draws_each_lambda(protocol, tmp_path, monkeypatch):
     assert cols.size and cols.max() - cols.min() > img.shape[1] // 2  # points in every panel
     with pytest.raises(SystemExit, match="no sweep method"):
         protocol.sweep_figure("tiny", "inria", 30, out)
+
+
+def test_report_compares_methods_budgets_and_names_the_mask_source(protocol, tmp_path, monkeypatch):
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+    for method, its, base in (
+        ("3dgs", 2000, 20.0),
+        ("sharpsplat", 2000, 21.0),
+        ("3dgs", 7000, 19.0),
+    ):
+        for seed in (1, 2, 3):
+            m = {"psnr": base + 0.01 * seed, "ssim": 0.8, "lpips": 0.2, "edge_psnr": 18.0}
+            rec = {"scene": "town96", "config": "nearcam", "method": method, "seed": seed,
+                   "iterations": its, "iteration": its, "mean": m, "num_gaussians": 10,
+                   "train_wall_s": 1.0, "per_view": {"a": {"psnr": base}}}  # fmt: skip
+            protocol._write_json(protocol.result_path("town96", "nearcam", method, its, seed), rec)
+    text = protocol.report("town96")
+    assert "town96 scene (the town's exact building masks)" in text
+    method = [
+        ln for ln in text.splitlines() if "nearcam/sharpsplat − nearcam/3dgs | 3/3 | PSNR" in ln
+    ]
+    assert len(method) == 1 and method[0].endswith("| better |") and "+1" in method[0]
+    budget = [
+        ln for ln in text.splitlines() if "nearcam/3dgs 7000 − 2000 iterations | 3/3 | PSNR" in ln
+    ]
+    assert len(budget) == 1 and budget[0].endswith("| worse |")

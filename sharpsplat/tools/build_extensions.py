@@ -2,8 +2,10 @@
 
 Each extension otherwise compiles the first time a command needs it (~30-70 s each on a small
 machine), one after the other inside a user's first `demo` or `train`. ``scripts/setup``
-runs this once after installing, the extensions side by side in their own processes, so that
-wait is shorter and a broken compiler shows during set-up. Already built extensions only load.
+runs this once after installing, the extensions side by side in their own processes, so a
+broken compiler shows during set-up and the first command starts at once (on a loaded 2-core
+machine the fresh clone's set-up + quick demo took 203 s with it against 189 s without: the
+compile moves, its wall time was not measured to shrink there). Already built ones only load.
 
     python -m sharpsplat.tools.build_extensions
 """
@@ -14,11 +16,10 @@ import subprocess
 import sys
 import time
 
-# module, loader: the extensions a CPU training run uses (the scalar rasterizer variant and
-# anything optional are left to first use)
+# module, loader: the extensions a default CPU training run uses (the 2DGS surfel kernel and
+# the scalar rasterizer variant are left to first use)
 EXTENSIONS = (
     ("sharpsplat.render.cpu", "load_extension", "the cpu rasterizer"),
-    ("sharpsplat.render.surfel_cpu", "load_extension", "the 2DGS surfel rasterizer"),
     ("sharpsplat.train.fused_ssim", "_ext", "the fused D-SSIM"),
     ("sharpsplat.train.fused_edge_loss", "_ext", "the fused edge loss"),
 )

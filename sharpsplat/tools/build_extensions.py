@@ -3,9 +3,10 @@
 Each extension otherwise compiles the first time a command needs it (~30-70 s each on a small
 machine), one after the other inside a user's first `demo` or `train`. ``scripts/setup``
 runs this once after installing, the extensions side by side in their own processes, so a
-broken compiler shows during set-up and the first command starts at once (on a loaded 2-core
-machine the fresh clone's set-up + quick demo took 203 s with it against 189 s without: the
-compile moves, its wall time was not measured to shrink there). Already built ones only load.
+broken compiler shows during set-up and the first command starts at once. On a loaded 2-core
+machine a fresh clone's set-up + quick demo took 203 s with it (then also building the 2DGS
+kernel) against 189 s without: the compile moves; that it gets shorter is not measured.
+Already built extensions only load.
 
     python -m sharpsplat.tools.build_extensions
 """

@@ -34,7 +34,7 @@ class _SurfelSetup(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, means2d, opacities, viewmat, K, width, height, near,
                 far):  # fmt: skip
-        geom, normals, mu, radius, rect, box = load_extension().surfel_setup_forward(
+        geom, normals, radius, rect, box = load_extension().surfel_setup_forward(
             means, quats, scales, opacities, viewmat, K, width, height, near, far
         )
         ctx.save_for_backward(means, quats, scales, viewmat, K)

@@ -530,15 +530,15 @@ inline Setup setup(const float* vm, const float* p, const float* q, const float*
 }  // namespace
 
 // means [N,3], quats [N,4], scales [N,2], opacities [N], viewmat [4,4], K [3,3] (float32) ->
-// geom [N,15], normals [N,3] (facing the camera), mu [N,2], radius [N] (float), rect [N,4]
-// (int32 tiles), box [N,4] (pixels, with the 0.01 px margins of surfel_footprint)
+// geom [N,15], normals [N,3] (facing the camera), radius [N] (float), rect [N,4] (int32
+// tiles), box [N,4] (pixels, with the 0.01 px margins of surfel_footprint)
 std::vector<torch::Tensor> surfel_setup_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                                                 torch::Tensor opacities, torch::Tensor viewmat, torch::Tensor K,
                                                 int64_t width, int64_t height, double near_plane,
                                                 double far_plane) {
   const int64_t N = means.size(0);
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto geom = torch::empty({N, GD}, f32), normals = torch::empty({N, 3}, f32), mu = torch::empty({N, 2}, f32);
+  auto geom = torch::empty({N, GD}, f32), normals = torch::empty({N, 3}, f32);
   auto radius = torch::empty({N}, f32), box = torch::empty({N, 4}, f32);
   auto rect = torch::empty({N, 4}, torch::TensorOptions().dtype(torch::kInt32));
   const float* vm = viewmat.data_ptr<float>();
@@ -548,7 +548,7 @@ std::vector<torch::Tensor> surfel_setup_forward(torch::Tensor means, torch::Tens
   const float* pq = quats.data_ptr<float>();
   const float* ps = scales.data_ptr<float>();
   const float* po = opacities.data_ptr<float>();
-  float *og = geom.data_ptr<float>(), *on = normals.data_ptr<float>(), *omu = mu.data_ptr<float>();
+  float *og = geom.data_ptr<float>(), *on = normals.data_ptr<float>();
   float *orad = radius.data_ptr<float>(), *obox = box.data_ptr<float>();
   int32_t* orect = rect.data_ptr<int32_t>();
   const float fnear = (float)near_plane, ffar = (float)far_plane;
@@ -575,8 +575,6 @@ std::vector<torch::Tensor> surfel_setup_forward(torch::Tensor means, torch::Tens
     on[3 * i] = S.w.x * flip;
     on[3 * i + 1] = S.w.y * flip;
     on[3 * i + 2] = S.w.z * flip;
-    omu[2 * i] = mux;
-    omu[2 * i + 1] = muy;
     // Footprint: the projected square [-k, k]^2 of the plane (k: alpha 1/255 at opacity o)
     // united with the low-pass disk of radius sqrt(ln(255 o)); the whole image when a corner
     // is behind the near plane.
@@ -621,7 +619,7 @@ std::vector<torch::Tensor> surfel_setup_forward(torch::Tensor means, torch::Tens
     bx[2] = y0 - 0.01f;
     bx[3] = y1 + 0.01f;
   }
-  return {geom, normals, mu, radius, rect, box};
+  return {geom, normals, radius, rect, box};
 }
 
 // Gradients of geom [N,15] and normals [N,3] (either may be empty = zeros) -> means [N,3],

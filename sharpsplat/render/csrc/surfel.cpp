@@ -1,7 +1,7 @@
 // 2DGS surfel rasterizer for the 'cpu' backend: forward and backward of the compositing of
 // image-space surfel geometry (sharpsplat/render/surfel.py: surfel_geometry, whose formulas
-// this file evaluates per pixel, and whose gradients PyTorch autograd carries on to the means,
-// rotations and scales).
+// this file evaluates per pixel), and of the setup that computes that geometry and each
+// surfel's footprint from its mean, rotation and scales (at the end of the file).
 //
 // Per pixel and surfel (d = ((x - cx) / fx, (y - cy) / fy, 1)):
 //   lambda = c.n / d.n;  u = lambda d.U - c.U;  v = lambda d.V - c.V

@@ -198,7 +198,7 @@ def run_one(
 
     from sharpsplat.config import TrainConfig
     from sharpsplat.evaluate.evaluate import evaluate_run
-    from sharpsplat.experiments.compare import ensure_run
+    from sharpsplat.experiments.compare import ensure_run, holds_other_run
     from sharpsplat.options import with_values
     from sharpsplat.scene import load_scene
     from sharpsplat.train.checkpoint import list_checkpoints
@@ -224,16 +224,11 @@ def run_one(
         cfg = with_values(cfg, {"edges": str(cache)})
     run = Path(cfg.out)
     scene_obj = load_scene(data, downscale=spec["downscale"], test_every=cfg.test_every)
+    if fresh or holds_other_run(cfg):  # --rerun, or a run of older code: start again, cleanly
+        shutil.rmtree(run, ignore_errors=True)
     resumed_from = max((s for s, _ in list_checkpoints(run)), default=0)
     t0 = time.perf_counter()
-    try:
-        if fresh:
-            raise ValueError("trained again on request")
-        ensure_run(cfg, scene_obj)
-    except ValueError:  # other settings (or --rerun): start it again, cleanly
-        shutil.rmtree(run, ignore_errors=True)
-        resumed_from = 0
-        ensure_run(cfg, scene_obj)
+    ensure_run(cfg, scene_obj)
     wall = time.perf_counter() - t0
     if resumed_from:  # this call trained only part of it: the loop's own time, from its log
         wall = logged_train_seconds(run)

@@ -101,6 +101,15 @@ def _comparable(d: dict[str, Any]) -> dict[str, Any]:
     return d
 
 
+def holds_other_run(cfg: Any) -> bool:
+    """True when ``cfg.out`` holds a run (config.json) whose settings differ from ``cfg``'s
+    beyond what a resumption may change."""
+    path = Path(cfg.out) / "config.json"
+    if not path.is_file():
+        return False
+    return _comparable(load_config(path).to_dict()) != _comparable(cfg.to_dict())
+
+
 def ensure_run(cfg: Any, scene: Any) -> Path:
     """Trains ``cfg`` unless its run folder already holds it finished; resumes a cut-off one.
 
@@ -108,8 +117,7 @@ def ensure_run(cfg: Any, scene: Any) -> Path:
     """
     run = Path(cfg.out)
     if (run / "config.json").is_file():
-        old = load_config(run / "config.json")
-        if _comparable(old.to_dict()) != _comparable(cfg.to_dict()):
+        if holds_other_run(cfg):
             raise ValueError(
                 f"{run} holds a run with other settings; choose another --out or remove it"
             )

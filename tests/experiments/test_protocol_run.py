@@ -69,3 +69,16 @@ def test_an_interrupted_run_resumes_and_scores_as_an_uninterrupted_one(protocol,
     (path,) = protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30, fresh=True)
     assert "resumed_from_step" not in json.loads(path.read_text())
     assert _ply(protocol) == reference
+    # a cut-off run of other settings (older code): not resumed, trained again from scratch
+    shutil.rmtree(protocol.BUILD / "runs")
+    monkeypatch.setattr(compare, "train", killed_at_20)
+    with pytest.raises(KeyboardInterrupt):
+        protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30)
+    monkeypatch.setattr(compare, "train", real_train)
+    run = protocol.BUILD / "runs" / "tiny" / "nearcam" / "sharpsplat" / "it30_seed1"
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["densify"]["grad_threshold"] = 1e-3
+    (run / "config.json").write_text(json.dumps(cfg))
+    (path,) = protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30)
+    assert "resumed_from_step" not in json.loads(path.read_text())
+    assert _ply(protocol) == reference

@@ -635,8 +635,7 @@ def mechanism_figure(pairs: list[tuple[str, str, str]], iteration: int, out: Pat
         for ax, key in zip(axes, ("train_edge_loss", "edge_loss"), strict=True):
             drawn = 0
             for seed in seeds:
-                ys = [base[seed].get(key) if key == "train_edge_loss" else base[seed]["mean"].get(key),
-                      other[seed].get(key) if key == "train_edge_loss" else other[seed]["mean"].get(key)]  # fmt: skip
+                ys = [_value(base[seed], key), _value(other[seed], key)]
                 if None in ys:
                     continue
                 xs = [col - 0.15, col + 0.15]

@@ -266,13 +266,16 @@ def rasterize_surfels(
     """
     if backend not in ("cpu", "reference"):
         raise ValueError(f"surfels render on the 'cpu' or 'reference' backend, not {backend!r}")
+    # the camera frame in PyTorch for the reference; the cpu backend computes it in C++
+    frame = None if backend == "cpu" else camera_frame(means, quats, scales, viewmat)
     with torch.no_grad():
-        mu = project(means @ viewmat[:3, :3].T + viewmat[:3, 3], K)
+        centres = means @ viewmat[:3, :3].T + viewmat[:3, 3] if frame is None else frame[0]
+        mu = project(centres, K)
     # means2d: a leaf holding the projected centres; each surfel is moved parallel to the
     # image plane by (means2d - mu) = 0 pixels, so means2d.grad is the screen-space gradient
     # densification thresholds (as 3DGS's means2d).
     means2d = mu.clone().requires_grad_(means.requires_grad)
-    if backend == "cpu":  # the same geometry and footprints, in C++
+    if frame is None:  # the same geometry and footprints, in C++
         from sharpsplat.render.surfel_cpu import composite_surfels_cpu, surfel_setup_cpu
 
         geom, normals, radius, rect, box = surfel_setup_cpu(
@@ -280,7 +283,7 @@ def rasterize_surfels(
             far_plane,
         )  # fmt: skip
     else:
-        c, a, b, w = camera_frame(means, quats, scales, viewmat)
+        c, a, b, w = frame
         z = c[:, 2:].detach()
         shift = (means2d - mu) * z / torch.stack([K[0, 0], K[1, 1]])
         geom, normals = surfel_geometry(c + torch.cat([shift, torch.zeros_like(z)], -1), a, b, w, K)

@@ -26,6 +26,8 @@
 
 #include <omp.h>
 
+#include "quat.h"
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -62,15 +64,7 @@ static inline Mat3 transpose(const Mat3& a) {
 
 static inline Mat3 quat_to_rot(float w, float x, float y, float z) {
   Mat3 r;
-  r.m[0][0] = 1 - 2 * (y * y + z * z);
-  r.m[0][1] = 2 * (x * y - w * z);
-  r.m[0][2] = 2 * (x * z + w * y);
-  r.m[1][0] = 2 * (x * y + w * z);
-  r.m[1][1] = 1 - 2 * (x * x + z * z);
-  r.m[1][2] = 2 * (y * z - w * x);
-  r.m[2][0] = 2 * (x * z - w * y);
-  r.m[2][1] = 2 * (y * z + w * x);
-  r.m[2][2] = 1 - 2 * (x * x + y * y);
+  quat::to_rot(w, x, y, z, r.m);
   return r;
 }
 
@@ -341,17 +335,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
         }
         os[3 * i + c] = acc;
       }
-      float w = qn[0], x = qn[1], y = qn[2], zq = qn[3];
-      float g[4];
-      g[0] = 2.f * (-zq * G.m[0][1] + y * G.m[0][2] + zq * G.m[1][0] - x * G.m[1][2] - y * G.m[2][0] + x * G.m[2][1]);
-      g[1] = 2.f * (y * G.m[0][1] + zq * G.m[0][2] + y * G.m[1][0] - 2.f * x * G.m[1][1] - w * G.m[1][2] +
-                    zq * G.m[2][0] + w * G.m[2][1] - 2.f * x * G.m[2][2]);
-      g[2] = 2.f * (-2.f * y * G.m[0][0] + x * G.m[0][1] + w * G.m[0][2] + x * G.m[1][0] + zq * G.m[1][2] -
-                    w * G.m[2][0] + zq * G.m[2][1] - 2.f * y * G.m[2][2]);
-      g[3] = 2.f * (-2.f * zq * G.m[0][0] - w * G.m[0][1] + x * G.m[0][2] + w * G.m[1][0] - 2.f * zq * G.m[1][1] +
-                    y * G.m[1][2] + x * G.m[2][0] + y * G.m[2][1]);
-      float dot = qn[0] * g[0] + qn[1] * g[1] + qn[2] * g[2] + qn[3] * g[3];
-      for (int k = 0; k < 4; ++k) oq[4 * i + k] = (g[k] - qn[k] * dot) / qnorm;
+      quat::backward(qn, qnorm, G.m, oq + 4 * i);
     }
     // world mean: p = R m + t -> dL/dm = R^T dL/dp
     for (int c = 0; c < 3; ++c)

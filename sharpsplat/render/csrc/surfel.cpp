@@ -31,6 +31,7 @@
 
 #define SHARPSPLAT_SIMD 1  // native vectors (GCC/Clang vector extensions) for the pixel loops
 #include "simd.h"
+#include "quat.h"
 
 namespace {
 
@@ -508,10 +509,11 @@ inline Setup setup(const float* vm, const float* p, const float* q, const float*
     for (int k = 0; k < 3; ++k) S.R[r][k] = vm[4 * r + k];
   S.qnorm = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
   for (int k = 0; k < 4; ++k) S.qn[k] = q[k] / S.qnorm;
-  const float w = S.qn[0], x = S.qn[1], y = S.qn[2], z = S.qn[3];
-  S.tu = {1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)};
-  S.tv = {2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)};
-  S.tw = {2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)};
+  float r[3][3];
+  quat::to_rot(S.qn[0], S.qn[1], S.qn[2], S.qn[3], r);
+  S.tu = {r[0][0], r[1][0], r[2][0]};
+  S.tv = {r[0][1], r[1][1], r[2][1]};
+  S.tw = {r[0][2], r[1][2], r[2][2]};
   S.c = rot(S.R, {p[0], p[1], p[2]}) + V3{vm[3], vm[7], vm[11]};
   S.Ru = rot(S.R, S.tu);
   S.Rv = rot(S.R, S.tv);
@@ -691,7 +693,7 @@ std::vector<torch::Tensor> surfel_setup_backward(torch::Tensor means, torch::Ten
     // means2d: c' = c + ((m2 - mu) z / fx, (m2 - mu) z / fy, 0), z and mu held constant
     o2[2 * i] = gc.x * S.c.z / fx;
     o2[2 * i + 1] = gc.y * S.c.z / fy;
-    // rotation columns -> the normalised quaternion -> the quaternion (as the 3DGS kernel)
+    // rotation columns -> the normalised quaternion -> the quaternion (quat.h, as 3DGS)
     float G[3][3];
     const V3 cols[3] = {gtu, gtv, gtw};
     for (int k = 0; k < 3; ++k) {
@@ -699,17 +701,7 @@ std::vector<torch::Tensor> surfel_setup_backward(torch::Tensor means, torch::Ten
       G[1][k] = cols[k].y;
       G[2][k] = cols[k].z;
     }
-    const float w = S.qn[0], x = S.qn[1], y = S.qn[2], z = S.qn[3];
-    float q[4];
-    q[0] = 2.f * (-z * G[0][1] + y * G[0][2] + z * G[1][0] - x * G[1][2] - y * G[2][0] + x * G[2][1]);
-    q[1] = 2.f * (y * G[0][1] + z * G[0][2] + y * G[1][0] - 2.f * x * G[1][1] - w * G[1][2] + z * G[2][0] +
-                  w * G[2][1] - 2.f * x * G[2][2]);
-    q[2] = 2.f * (-2.f * y * G[0][0] + x * G[0][1] + w * G[0][2] + x * G[1][0] + z * G[1][2] - w * G[2][0] +
-                  z * G[2][1] - 2.f * y * G[2][2]);
-    q[3] = 2.f * (-2.f * z * G[0][0] - w * G[0][1] + x * G[0][2] + w * G[1][0] - 2.f * z * G[1][1] + y * G[1][2] +
-                  x * G[2][0] + y * G[2][1]);
-    const float d = S.qn[0] * q[0] + S.qn[1] * q[1] + S.qn[2] * q[2] + S.qn[3] * q[3];
-    for (int k = 0; k < 4; ++k) oq[4 * i + k] = (q[k] - S.qn[k] * d) / S.qnorm;
+    quat::backward(S.qn, S.qnorm, G, oq + 4 * i);
   }
   return {v_means, v_quats, v_scales, v_m2};
 }

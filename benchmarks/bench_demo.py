@@ -5,6 +5,7 @@ progress lines as they arrive.
     .venv/bin/python benchmarks/bench_demo.py                # fresh clone, set-up, full demo
     .venv/bin/python benchmarks/bench_demo.py --no-clone     # this checkout and its .venv
     .venv/bin/python benchmarks/bench_demo.py --quick --no-clone --json out.json
+    .venv/bin/python benchmarks/bench_demo.py --no-clone --jobs 1   # the runs one at a time
 
 The clone is made in a temporary folder with ``shared`` beside it linked to this checkout's
 ``../shared`` (the offline LPIPS weights, as CI has them). Run it on an otherwise idle machine:
@@ -54,12 +55,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-clone", action="store_true", help="run in this checkout (no set-up)")
     ap.add_argument("--quick", action="store_true", help="the quick demo (the suite's)")
+    ap.add_argument("--jobs", type=int, help="passed to the demo (default: the demo's own)")
     ap.add_argument("--json", help="also write the timings to this file")
     args = ap.parse_args()
     env = {k: v for k, v in os.environ.items() if not k.startswith("SHARPSPLAT_")}
-    result: dict[str, object] = {"quick": args.quick, "fresh_clone": not args.no_clone}
+    result: dict[str, object] = {"quick": args.quick, "fresh_clone": not args.no_clone,
+                                 "jobs": args.jobs, "cpus": os.cpu_count()}  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="bench_demo_") as tmp:
         demo = ["demo", "--out", str(Path(tmp) / "demo")] + (["--quick"] if args.quick else [])
+        if args.jobs is not None:
+            demo += ["--jobs", str(args.jobs)]
         if args.no_clone:
             root = REPO
             cmd = [str(REPO / ".venv" / "bin" / "python"), "-m", "sharpsplat.cli", *demo]

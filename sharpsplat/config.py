@@ -515,6 +515,8 @@ class CompareConfig(Validated):
             (scene when every dataset ships masks/, else none, with a note in the report).
         mask_dir: folder of masks for ``mask_source="folder"``.
         lpips: compute LPIPS in the evaluations.
+        jobs: runs trained (and evaluated) at once, each in its own process with
+            ``threads // jobs`` threads; 0 = one per thread on a CPU, 1 on a GPU.
         progress: progress bars.
     """
 
@@ -556,6 +558,12 @@ class CompareConfig(Validated):
     mesh: bool = option(
         False, "also mesh every run and score it against the dataset's ground truth "
         "(gt_mesh.ply, as the town writes)",
+    )  # fmt: skip
+    # Runs side by side on a CPU finish sooner than one after the other: one run does not use
+    # two cores well (experiments/parallel.py). 1 keeps every run on all threads, as before.
+    jobs: int = option(
+        1, "runs trained at once, each in its own process with the threads shared out "
+        "(0 = one per core on a CPU); several pending runs finish sooner", ge=0, metavar="N",
     )  # fmt: skip
     progress: bool = option(True, "progress bars", cli=False)
 

@@ -139,6 +139,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "differences paired by seed in the report",
     )
     parser.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        metavar="N",
+        help="runs trained at once, the threads shared out (default: one per thread for the "
+        "full demo, 1 for --quick; see `compare --jobs`)",
+    )
 
 
 def ensure_town(out: Path, b: DemoBudget, seed: int, progress: bool) -> Path:
@@ -180,6 +187,8 @@ def run(args: argparse.Namespace) -> int:
         overrides=b.overrides(),
         mask_source="scene",
         lpips=not args.no_lpips,
+        # side by side: on 2 cores the demo's two runs finish sooner than one after the other
+        jobs=args.jobs if args.jobs is not None else (1 if args.quick else 0),
         progress=progress,
     )
     print(f"[demo] town: {b.num_views} views at {b.width}x{b.height} -> {out / 'town'}")

@@ -286,42 +286,46 @@ def compare(
             cache = ensure_edges(scene, base / "edges", cc)
         runs[label] = {}
         # Seed-major: after the first seed the report could already be read.
-        for seed in seeds:
-            for prim in primitives:
-                for lam in lambdas:
-                    name = run_name(lam, seed if multi else None, prefixes[prim])
-                    cfg = train_config(data, base / "runs" / name, lam, cache, cc, seed, prim)
-                    method = method_label(lam, prim)
-                    what = method + (f", seed {seed}" if multi else "")
-                    log(f"[{label}] training {what}: {cc.iterations} iterations")
-                    run = ensure_run(cfg, scene)
-                    runs[label][(prim, lam, seed) if len(primitives) > 1 else (lam, seed)] = run
-                    # Curves of the first seed only: one line per method stays readable.
-                    if seed == seeds[0] and (run / "metrics.jsonl").is_file():
-                        key = method if len(datasets) == 1 else f"{label}: {method}"
-                        curves[key] = run / "metrics.jsonl"
-                    for it in cc.eval_steps():
-                        log(f"[{label}] evaluating {what} @ {it}")
-                        res = ensure_eval(run, it, scene, cc, Path(cache) if cache else None)
-                        geometry = {}
-                        if cc.mesh:
-                            log(f"[{label}] meshing {what} @ {it}")
-                            geometry = ensure_geometry(run, it, data)
-                        rows.append(
-                            ReportRow(
-                                dataset=label,
-                                method=method,
-                                lambda_edge=lam,
-                                iteration=it,
-                                metrics=dict(res.mean),
-                                renders=run / "eval" / f"iteration_{it}" / "renders",
-                                per_image=res.per_image,
-                                run=run,
-                                seed=seed,
-                                geometry=geometry,
-                                primitive=prim,
-                            )
-                        )
+        plan = [
+            (seed, prim, lam, train_config(data, base / "runs" / run_name(
+                lam, seed if multi else None, prefixes[prim]), lam, cache, cc, seed, prim))
+            for seed in seeds for prim in primitives for lam in lambdas
+        ]  # fmt: skip
+        side_by_side = _train_in_parallel(label, plan, cc, cache, multi, log)
+        for seed, prim, lam, cfg in plan:
+            method = method_label(lam, prim)
+            what = method + (f", seed {seed}" if multi else "")
+            if cfg.out not in side_by_side:
+                log(f"[{label}] training {what}: {cc.iterations} iterations")
+            run = ensure_run(cfg, scene)
+            runs[label][(prim, lam, seed) if len(primitives) > 1 else (lam, seed)] = run
+            # Curves of the first seed only: one line per method stays readable.
+            if seed == seeds[0] and (run / "metrics.jsonl").is_file():
+                key = method if len(datasets) == 1 else f"{label}: {method}"
+                curves[key] = run / "metrics.jsonl"
+            for it in cc.eval_steps():
+                if cfg.out not in side_by_side:
+                    log(f"[{label}] evaluating {what} @ {it}")
+                res = ensure_eval(run, it, scene, cc, Path(cache) if cache else None)
+                geometry = {}
+                if cc.mesh:
+                    log(f"[{label}] meshing {what} @ {it}")
+                    geometry = ensure_geometry(run, it, data)
+                rows.append(
+                    ReportRow(
+                        dataset=label,
+                        method=method,
+                        lambda_edge=lam,
+                        iteration=it,
+                        metrics=dict(res.mean),
+                        renders=run / "eval" / f"iteration_{it}" / "renders",
+                        per_image=res.per_image,
+                        run=run,
+                        seed=seed,
+                        geometry=geometry,
+                        primitive=prim,
+                    )
+                )
         edge_maps[label] = test_edge_maps(Path(cache) if cache else None, scene.test)
         gts[label] = {v.name: Path(v.image_path) for v in scene.test}
         masks[label] = {
@@ -342,6 +346,53 @@ def compare(
     )
     html_path = write_report(report, out / "report")
     return CompareResult(html_path, rows, markdown_table(rows), runs)
+
+
+def _train_in_parallel(
+    label: str,
+    plan: Sequence[tuple[int, str, float, Any]],
+    cc: CompareConfig,
+    cache: Path | None,
+    multi: bool,
+    log: Any,
+) -> set[str]:
+    """Trains and evaluates the plan's unfinished runs side by side when ``cc.jobs`` allows
+    (experiments/parallel.py); returns their folders (the sequential loop then reads them)."""
+    from sharpsplat.experiments.parallel import RunTask, cores, resolve_jobs, run_parallel
+
+    if cc.jobs == 1:
+        return set()
+    # Threads per run from the whole plan, not from what is left: a run resumed after an
+    # interruption gets the threads it started with (its bits depend on them).
+    jobs, threads = resolve_jobs(cc.jobs, len(plan), cc.device, cores())
+    pending = [p for p in plan if not _finished(p[3])]
+    if jobs < 2 or not pending:
+        return set()
+    tasks = []
+    for seed, prim, lam, cfg in pending:
+        if holds_other_run(cfg):  # the same one-line refusal as the sequential path, up front
+            raise ValueError(
+                f"{cfg.out} holds a run with other settings; choose another --out or remove it"
+            )
+        what = method_label(lam, prim) + (f", seed {seed}" if multi else "")
+        tasks.append(RunTask(what, cfg, tuple(cc.eval_steps()), cc, str(cache) if cache else None))
+    names = ", ".join(t.label for t in tasks)
+    log(
+        f"[{label}] training and evaluating {names}: {cc.iterations} iterations, "
+        f"{min(jobs, len(tasks))} at once "
+        f"({threads} thread{'s' if threads > 1 else ''} each)"
+    )
+    run_parallel(tasks, min(jobs, len(tasks)), threads, progress=cc.progress, log=log)
+    return {t.cfg.out for t in tasks}
+
+
+def _finished(cfg: Any) -> bool:
+    """True when ``cfg``'s run folder holds it trained to every evaluated iteration."""
+    run = Path(cfg.out)
+    if not (run / "config.json").is_file() or holds_other_run(cfg):
+        return False
+    its = list_iterations(run)
+    return all(s in its for s in cfg.eval_at)
 
 
 def resolve_mask_source(

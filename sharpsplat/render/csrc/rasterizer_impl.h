@@ -525,7 +525,7 @@ static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* 
   bins.order = depth_order(depths, radii, N);
   const std::vector<int32_t>& order = bins.order;
   const int64_t n = (int64_t)order.size();
-  const int nt = omp_get_max_threads();
+  const int nt = at::get_num_threads();  // torch's count: see rasterize_backward
   // Each thread takes a contiguous chunk of the depth order and counts per tile; a thread's
   // slots in a tile come after those of earlier chunks, so per-tile lists stay depth-sorted.
   std::vector<int64_t> counts((size_t)nt * n_tiles, 0);
@@ -712,7 +712,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   pack(P_store, bins.order.data(), (int64_t)bins.order.size(), m2, con, col, op, dep);
   const Packed* P = P_store.data();
 
-#pragma omp parallel
+#pragma omp parallel num_threads(at::get_num_threads())
   {
     TileData td;
 #pragma omp for schedule(dynamic, 1)
@@ -810,7 +810,11 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const int64_t N = means2d.size(0);
   const int W = (int)width, H = (int)height;
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
-  const int nt = omp_get_max_threads();
+  // Threads: torch's intra-op count. OpenMP's own count belongs to the calling thread and is
+  // the logical CPUs until ATen first sets it there (physical cores, or torch.set_num_threads);
+  // the gradients' sums depend on the team size, so the kernel asks torch rather than rely on
+  // some ATen op having run on this thread first (in training one always has).
+  const int nt = at::get_num_threads();
   const int64_t V = order.numel();  // visible Gaussians, in depth order
   const int32_t* pord = order.data_ptr<int32_t>();
   // Per-thread gradient accumulators, reused across calls (fresh pages cost more than zeroing).

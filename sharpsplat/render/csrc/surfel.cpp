@@ -202,7 +202,7 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
   const float ifx = 1.f / (float)fx, ify = 1.f / (float)fy, fcx = (float)cx, fcy = (float)cy;
   const float amax = (float)alpha_max;
   TORCH_CHECK(F <= FMAX, "at most ", FMAX, " surfel feature channels, got ", F);
-#pragma omp parallel
+#pragma omp parallel num_threads(at::get_num_threads())
   {
     std::vector<float> tg;
 #pragma omp for schedule(dynamic, 1)
@@ -322,7 +322,7 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
   const float* gq = v_zz.numel() ? v_zz.data_ptr<float>() : nullptr;
   const float ifx = 1.f / (float)fx, ify = 1.f / (float)fy, fcx = (float)cx, fcy = (float)cy;
   const float amax = (float)alpha_max;
-  const int nt = omp_get_max_threads();
+  const int nt = at::get_num_threads();  // torch's count, as rasterizer_impl.h's backward
   // Per-thread accumulators, reused across calls (fresh pages cost more than zeroing; the
   // parallel region uses the pointer, thread_local belongs to the calling thread).
   static thread_local std::vector<float> buf_store;

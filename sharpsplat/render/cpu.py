@@ -80,19 +80,20 @@ class _Project(torch.autograd.Function):
 
 
 class _SH(torch.autograd.Function):
+    # radii [N] int32 (0 = culled: colour 0, no gradient) or empty (every Gaussian)
     @staticmethod
-    def forward(ctx, coeffs, means, campos, degree):
-        ctx.save_for_backward(coeffs, means, campos)
+    def forward(ctx, coeffs, means, campos, degree, radii):
+        ctx.save_for_backward(coeffs, means, campos, radii)
         ctx.degree = degree
-        return load_extension().sh_forward(degree, coeffs, means, campos)
+        return load_extension().sh_forward(degree, coeffs, means, campos, radii)
 
     @staticmethod
     def backward(ctx, v_colors):
-        coeffs, means, campos = ctx.saved_tensors
+        coeffs, means, campos, radii = ctx.saved_tensors
         v_coeffs, v_means = load_extension().sh_backward(
-            ctx.degree, coeffs, means, campos, v_colors.contiguous()
+            ctx.degree, coeffs, means, campos, v_colors.contiguous(), radii
         )
-        return v_coeffs, v_means, None, None
+        return v_coeffs, v_means, None, None, None
 
 
 def sh_colors_cpu(
@@ -106,7 +107,7 @@ def sh_colors_cpu(
     """
     vm = viewmat.detach().to(torch.float32)
     campos = (-vm[:3, :3].T @ vm[:3, 3]).contiguous()
-    return _SH.apply(coeffs.contiguous(), means.contiguous(), campos, int(degree))
+    return _SH.apply(coeffs.contiguous(), means.contiguous(), campos, int(degree), _EMPTY_I32)
 
 
 class _Rasterize(torch.autograd.Function):
@@ -141,6 +142,7 @@ class _Rasterize(torch.autograd.Function):
 
 
 _EMPTY = torch.empty(0)
+_EMPTY_I32 = torch.empty(0, dtype=torch.int32)
 
 
 def _set_absgrad(means2d: torch.Tensor, v_abs: torch.Tensor) -> None:
@@ -192,7 +194,8 @@ def rasterize_cpu(
         rgb = colors
     else:
         campos = (-vm[:3, :3].T @ vm[:3, 3]).contiguous()
-        rgb = _SH.apply(colors, means, campos, sh_degree)
+        # only the Gaussians the projection kept (the others are never rasterized)
+        rgb = _SH.apply(colors, means, campos, sh_degree, radii)
     image, alpha, depth, ids = _Rasterize.apply(
         means2d, conics, rgb, opacities, depths, radii, rects, width, height,
         background.detach().contiguous(), alpha_max, absgrad and means2d.requires_grad,

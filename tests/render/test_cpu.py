@@ -200,3 +200,22 @@ def test_gradients_are_bitwise_reproducible_for_a_thread_count():
         assert torch.equal(a.image, b.image)
         for name in ga:
             assert torch.equal(ga[name], gb[name]), name
+
+
+def test_sh_runs_only_for_gaussians_the_projection_keeps(monkeypatch):
+    # Culled Gaussians (off screen here) are never rasterized: their SH is skipped, forward and
+    # backward. The bits of everything else must be those of evaluating SH for every Gaussian.
+    from sharpsplat.render import cpu
+
+    sc = random_scene(3000, 64, 48, sh_degree=3, margin=1.5, seed=21)  # many off screen
+    kw = {"sh_degree": 3, "background": BG}
+    a, ga = render_with_grads("cpu", *sc.args(), **kw)
+    culled = ~a.visible
+    assert 0.2 < float(culled.float().mean()) < 0.9
+    assert (ga["colors"][culled] == 0).all() and (ga["means"][culled] == 0).all()
+    sh = cpu._SH.apply
+    monkeypatch.setattr(cpu._SH, "apply", lambda c, m, p, d, r: sh(c, m, p, d, cpu._EMPTY_I32))
+    b, gb = render_with_grads("cpu", *sc.args(), **kw)
+    assert torch.equal(a.image, b.image) and torch.equal(a.alpha, b.alpha)
+    for name in ga:
+        assert torch.equal(ga[name], gb[name]), name  # (-0.0 == 0.0 for the culled ones)

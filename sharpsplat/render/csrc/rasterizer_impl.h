@@ -410,17 +410,26 @@ static inline float unit_dir(const float* m, const float* campos, float d[3]) {
 }
 }  // namespace
 
-// coeffs [N, K, 3], means [N, 3], campos [3] -> colours [N, 3] = max(SH(dir) + 0.5, 0)
-torch::Tensor sh_forward(int64_t degree, torch::Tensor coeffs, torch::Tensor means, torch::Tensor campos) {
+// coeffs [N, K, 3], means [N, 3], campos [3], radii [N] int32 or empty -> colours [N, 3] =
+// max(SH(dir) + 0.5, 0). Where radii is 0 (culled by the projection: never rasterized) the
+// colour is left 0 and its backward writes zeros: in a view of part of a scene most of the SH
+// work was for Gaussians out of sight. Empty radii: every Gaussian.
+torch::Tensor sh_forward(int64_t degree, torch::Tensor coeffs, torch::Tensor means, torch::Tensor campos,
+                         torch::Tensor radii) {
   const int64_t N = coeffs.size(0), KC = coeffs.size(1);
   const int nb = (int)((degree + 1) * (degree + 1));
   auto out = torch::empty({N, 3}, means.options());
   const float* pc = coeffs.data_ptr<float>();
   const float* pm = means.data_ptr<float>();
   const float* cp = campos.data_ptr<float>();
+  const int32_t* rad = radii.numel() ? radii.data_ptr<int32_t>() : nullptr;
   float* po = out.data_ptr<float>();
 #pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
+    if (rad != nullptr && rad[i] == 0) {
+      po[3 * i] = po[3 * i + 1] = po[3 * i + 2] = 0.f;
+      continue;
+    }
     float d[3], b[16];
     unit_dir(pm + 3 * i, cp, d);
     sh_basis((int)degree, d[0], d[1], d[2], b, nullptr);
@@ -436,7 +445,7 @@ torch::Tensor sh_forward(int64_t degree, torch::Tensor coeffs, torch::Tensor mea
 
 // -> v_coeffs [N, K, 3] (zero beyond the degree's bases), v_means [N, 3] (through the direction)
 std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, torch::Tensor means,
-                                       torch::Tensor campos, torch::Tensor v_colors) {
+                                       torch::Tensor campos, torch::Tensor v_colors, torch::Tensor radii) {
   const int64_t N = coeffs.size(0), KC = coeffs.size(1);
   const int nb = (int)((degree + 1) * (degree + 1));
   auto v_coeffs = torch::empty_like(coeffs);  // every entry is written below
@@ -447,8 +456,14 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, tor
   const float* gv = v_colors.data_ptr<float>();
   float* oc = v_coeffs.data_ptr<float>();
   float* om = v_means.data_ptr<float>();
+  const int32_t* rad = radii.numel() ? radii.data_ptr<int32_t>() : nullptr;
 #pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
+    if (rad != nullptr && rad[i] == 0) {  // culled: no colour was used, no gradient
+      std::fill(oc + i * KC * 3, oc + (i + 1) * KC * 3, 0.f);
+      om[3 * i] = om[3 * i + 1] = om[3 * i + 2] = 0.f;
+      continue;
+    }
     float d[3], b[16], db[16][3];
     float n = unit_dir(pm + 3 * i, cp, d);
     sh_basis((int)degree, d[0], d[1], d[2], b, db);

@@ -14,6 +14,9 @@ Crash safety as for one run: Ctrl-C or SIGTERM to the parent is passed on as one
 worker (in its own process group, so the terminal's SIGINT does not reach it twice), which saves
 its checkpoint; the workers also get SIGTERM when the parent dies, even by SIGKILL (Linux
 ``PR_SET_PDEATHSIG``), so no orphan trains on, and re-running the same compare resumes.
+
+Workers start with multiprocessing's "spawn" (no fork of a process holding OpenMP threads): a
+script calling ``compare`` with ``jobs != 1`` needs the usual ``if __name__ == "__main__":``.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import ctypes
 import multiprocessing as mp
 import os
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -151,8 +155,10 @@ def run_parallel(
     def on_signal(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
-    for sig in previous:
-        signal.signal(sig, on_signal)
+    main = threading.current_thread() is threading.main_thread()  # signals are the main's
+    if main:
+        for sig in previous:
+            signal.signal(sig, on_signal)
     try:
         while queue or running:
             while queue and len(running) < jobs and failure is None and not interrupted:
@@ -193,8 +199,9 @@ def run_parallel(
                     q.terminate()
     finally:
         bar.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        if main:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         for p in running:  # only after an exception in this loop itself
             p.terminate()
             p.join()

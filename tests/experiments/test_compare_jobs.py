@@ -115,7 +115,9 @@ def test_two_jobs_give_the_bytes_of_one_thread_runs(town, one_thread_sequential,
     assert _plies(tmp_path / "par") == one_thread_sequential
     assert (tmp_path / "par" / "report" / "report.html").is_file()
     for r in RUNS:  # each run evaluated by its worker: the report read those
-        assert (tmp_path / "par" / "town" / "runs" / r / "eval" / "iteration_60" / "metrics.json").is_file()
+        assert (
+            tmp_path / "par" / "town" / "runs" / r / "eval" / "iteration_60" / "metrics.json"
+        ).is_file()
 
 
 def test_a_workers_error_is_one_line(town, tmp_path):

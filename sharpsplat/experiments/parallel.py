@@ -87,7 +87,7 @@ def _worker(task: RunTask, threads: int, parent: int, conn: Any) -> None:
         import torch
 
         torch.set_num_threads(threads)
-        from sharpsplat.experiments.compare import ensure_eval, ensure_run
+        from sharpsplat.experiments.runs import ensure_eval, ensure_run
         from sharpsplat.scene import load_scene
 
         cfg = replace(task.cfg, progress=False)  # the parent draws the one progress bar

@@ -9,6 +9,7 @@ import pytest
 
 from sharpsplat.experiments import cli_compare
 from sharpsplat.experiments import compare as C
+from sharpsplat.experiments import runs as R
 from sharpsplat.options import apply_options
 
 
@@ -59,7 +60,7 @@ def test_ensure_run_reuses_finished_and_refuses_other_settings(tmp_path, monkeyp
         cfg.save(run / "config.json")
         return run
 
-    monkeypatch.setattr(C, "train", fake_train)
+    monkeypatch.setattr(R, "train", fake_train)
     cc = C.CompareConfig(iterations=20, eval_at=(10,))
     cfg = C.train_config(tmp_path / "d", tmp_path / "run", 0.0, None, cc)
     C.ensure_run(cfg, scene=None)

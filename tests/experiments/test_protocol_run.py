@@ -40,7 +40,7 @@ def _ply(protocol, method="sharpsplat") -> bytes:
 def test_an_interrupted_run_resumes_and_scores_as_an_uninterrupted_one(protocol, monkeypatch):
     import shutil
 
-    import sharpsplat.experiments.compare as compare
+    import sharpsplat.experiments.runs as compare  # ensure_run trains through runs.train
 
     # checkpoints every 10 steps: the trainer's every-1000 scaled to this run
     monkeypatch.setitem(protocol.CONFIGS, "nearcam", {**protocol.CONFIGS["nearcam"],

@@ -15,6 +15,7 @@ from PIL import Image
 from sharpsplat.evaluate.evaluate import EvalResult
 from sharpsplat.experiments import compare as C
 from sharpsplat.experiments import report as R
+from sharpsplat.experiments import runs
 
 
 def _metrics(psnr: float, edge_loss: float | None = None, cov: float | None = None) -> dict:
@@ -42,7 +43,7 @@ def test_ensure_eval_passes_the_cache_and_redoes_old_evaluations(tmp_path, monke
         res.write(kw["out"])
         return res
 
-    monkeypatch.setattr(C, "evaluate_run", fake_eval)
+    monkeypatch.setattr(runs, "evaluate_run", fake_eval)
     cc = C.CompareConfig(lpips=False)
     scene = SimpleNamespace(train=["a view"])
     cache = tmp_path / "edges"

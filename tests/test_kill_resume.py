@@ -22,6 +22,7 @@ import pytest
 
 from sharpsplat.cli import main
 from sharpsplat.train import checkpoint as ckpt
+from sharpsplat.train.loop import last_logged_step
 
 STEPS = 60
 TRAIN = ["--lambda-edge", "0", "--iterations", str(STEPS), "--checkpoint-every", "20",
@@ -72,20 +73,6 @@ def _kill_when(args: list, cwd: Path, ready: Callable[[], bool]) -> str:
             p.wait()
     assert p.returncode == -signal.SIGKILL
     return err
-
-
-def _last_step(run: Path) -> int:
-    """The last step logged in metrics.jsonl (a torn last line does not count)."""
-    try:
-        lines = (run / "metrics.jsonl").read_text().splitlines()
-    except FileNotFoundError:
-        return 0
-    for line in reversed(lines):
-        try:
-            return int(json.loads(line)["step"])
-        except (ValueError, KeyError):
-            continue
-    return 0
 
 
 def _plies(run: Path) -> dict[str, bytes]:
@@ -153,8 +140,10 @@ def _known_resume_defect(why: str) -> None:
 def test_train_killed_at_a_random_step_resumes_byte_identical(town, reference_run, tmp_path):
     kill_at = random.randint(1, STEPS - 1)
     run = tmp_path / "run"
-    _kill_when(["train", town, "--out", run, *TRAIN], tmp_path, lambda: _last_step(run) >= kill_at)
-    killed_after = _last_step(run)
+    _kill_when(
+        ["train", town, "--out", run, *TRAIN], tmp_path, lambda: last_logged_step(run) >= kill_at
+    )
+    killed_after = last_logged_step(run)
     res = _run("train", "--resume", run, "--no-progress", cwd=tmp_path)
     why = f"killed after step {killed_after} (aimed at {kill_at}): {res.stderr}"
     assert res.returncode == 0, why
@@ -170,7 +159,7 @@ def test_power_loss_resumes_from_the_previous_checkpoint_byte_identical(
     town, reference_run, tmp_path
 ):  # fmt: skip
     run = tmp_path / "run"
-    _kill_when(["train", town, "--out", run, *TRAIN], tmp_path, lambda: _last_step(run) >= 45)
+    _kill_when(["train", town, "--out", run, *TRAIN], tmp_path, lambda: last_logged_step(run) >= 45)
     assert [s for s, _ in ckpt.list_checkpoints(run)] == [20, 30, 40]
     newest = ckpt.checkpoint_path(run, 40)
     newest.write_bytes(newest.read_bytes()[:1000])  # the power went while it was on its way
@@ -241,8 +230,8 @@ def reference_compare(town) -> Path:
 def _killed_compare(town: Path, out: Path, run: str, kill_at: int) -> tuple[int, int, str]:
     folder = out / "town" / "runs" / run
     _kill_when(["compare", town, "--out", out, *COMPARE], out.parent,
-               lambda: _last_step(folder) >= kill_at)  # fmt: skip
-    killed_after = _last_step(folder)
+               lambda: last_logged_step(folder) >= kill_at)  # fmt: skip
+    killed_after = last_logged_step(folder)
     res = _run("compare", town, "--out", out, *COMPARE, cwd=out.parent)
     return killed_after, res.returncode, res.stderr
 
@@ -319,6 +308,6 @@ def test_edges_killed_at_a_random_image_finishes_byte_identical(town, tmp_path):
 
 def test_kill_helpers_see_torn_lines(tmp_path):
     (tmp_path / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2}\n{"st')
-    assert _last_step(tmp_path) == 2
+    assert last_logged_step(tmp_path) == 2
     shutil.rmtree(tmp_path)
-    assert _last_step(tmp_path) == 0
+    assert last_logged_step(tmp_path) == 0

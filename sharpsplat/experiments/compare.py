@@ -29,11 +29,10 @@ from typing import Any
 from sharpsplat.config import CompareConfig, TrainConfig
 from sharpsplat.edges.cache import EdgeCache, build_cache
 from sharpsplat.edges.sources import make_mask_source
-from sharpsplat.evaluate.evaluate import list_iterations
 from sharpsplat.experiments.geometry import ensure_geometry, has_ground_truth
 from sharpsplat.experiments.report import Report, markdown_table, write_report
 from sharpsplat.experiments.rows import ReportRow
-from sharpsplat.experiments.runs import ensure_eval, ensure_run, holds_other_run
+from sharpsplat.experiments.runs import ensure_eval, ensure_run, holds_other_run, is_finished
 from sharpsplat.options import with_values
 from sharpsplat.scene import load_scene
 
@@ -293,7 +292,7 @@ def _train_in_parallel(
     # Threads per run from the whole plan, not from what is left: a run resumed after an
     # interruption gets the threads it started with (its bits depend on them).
     jobs, threads = resolve_jobs(cc.jobs, len(plan), cc.device, cores())
-    pending = [p for p in plan if not _finished(p[3])]
+    pending = [p for p in plan if not is_finished(p[3])]
     if jobs < 2 or not pending:
         return set()
     tasks = []
@@ -312,15 +311,6 @@ def _train_in_parallel(
     )
     run_parallel(tasks, min(jobs, len(tasks)), threads, progress=cc.progress, log=log)
     return {t.cfg.out for t in tasks}
-
-
-def _finished(cfg: Any) -> bool:
-    """True when ``cfg``'s run folder holds it trained to every evaluated iteration."""
-    run = Path(cfg.out)
-    if not (run / "config.json").is_file() or holds_other_run(cfg):
-        return False
-    its = list_iterations(run)
-    return all(s in its for s in cfg.eval_at)
 
 
 def resolve_mask_source(

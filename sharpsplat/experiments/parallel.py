@@ -35,6 +35,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from sharpsplat.train.loop import last_logged_step
+
 # Errors a worker reports by type so the CLI's one-line handling applies to them unchanged.
 _ERRORS: dict[str, type[BaseException]] = {
     e.__name__: e for e in (ValueError, FileNotFoundError, RuntimeError, OSError)
@@ -109,25 +111,6 @@ def _worker(task: RunTask, threads: int, parent: int, conn: Any) -> None:
         conn.close()
 
 
-def _last_step(run: Path) -> int:
-    """The last step in ``run``'s metrics.jsonl (its tail only; 0 when none yet)."""
-    try:
-        with open(run / "metrics.jsonl", "rb") as f:
-            f.seek(0, os.SEEK_END)
-            f.seek(max(0, f.tell() - 4096))
-            tail = f.read().decode("utf-8", "replace").splitlines()
-    except FileNotFoundError:
-        return 0
-    for line in reversed(tail):
-        key = '"step": '
-        at = line.find(key)
-        if at >= 0:
-            digits = line[at + len(key) :].split(",", 1)[0].split("}", 1)[0].strip()
-            if digits.isdigit():
-                return int(digits)
-    return 0
-
-
 def run_parallel(
     tasks: Sequence[RunTask],
     jobs: int,
@@ -190,7 +173,7 @@ def run_parallel(
                         failure = (msg[1] or "RuntimeError", f"{task.label}: {why}")
                         for q in running:  # the others save their checkpoints and stop
                             q.terminate()
-                done = sum(min(_last_step(Path(t.cfg.out)), t.cfg.iterations) for t in tasks)
+                done = sum(min(last_logged_step(t.cfg.out), t.cfg.iterations) for t in tasks)
                 if done > bar.n:
                     bar.update(done - bar.n)
             except KeyboardInterrupt:  # passed on: each worker saves its checkpoint and stops

@@ -34,6 +34,15 @@ def holds_other_run(cfg: Any) -> bool:
     return _comparable(load_config(path).to_dict()) != _comparable(cfg.to_dict())
 
 
+def is_finished(cfg: Any) -> bool:
+    """True when ``cfg``'s run folder holds it (same settings) trained to every eval_at step."""
+    run = Path(cfg.out)
+    if not (run / "config.json").is_file() or holds_other_run(cfg):
+        return False
+    its = list_iterations(run)
+    return all(s in its for s in cfg.eval_at)
+
+
 def ensure_run(cfg: Any, scene: Any) -> Path:
     """Trains ``cfg`` unless its run folder already holds it finished; resumes a cut-off one.
 
@@ -45,8 +54,7 @@ def ensure_run(cfg: Any, scene: Any) -> Path:
             raise ValueError(
                 f"{run} holds a run with other settings; choose another --out or remove it"
             )
-        its = list_iterations(run)
-        if all(s in its for s in cfg.eval_at):
+        if is_finished(cfg):
             return run
         if list_checkpoints(run):
             cfg = dataclasses.replace(cfg, resume=str(run))

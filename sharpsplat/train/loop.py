@@ -22,6 +22,7 @@ from __future__ import annotations
 import errno
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -156,6 +157,28 @@ def _logged_step(line: str) -> int | None:
         return int(json.loads(line)["step"])
     except (ValueError, KeyError, TypeError):
         return None
+
+
+def last_logged_step(run_dir: str | os.PathLike) -> int:
+    """The last step in a run's metrics.jsonl (0 when none yet; a torn last line is skipped).
+
+    Reads the file's tail only, so it is cheap to poll while the run writes."""
+    path = Path(run_dir) / "metrics.jsonl"
+    try:
+        with open(path, "rb") as f:
+            size = f.seek(0, os.SEEK_END)
+            f.seek(max(0, size - 8192))
+            tail = f.read().decode("utf-8", "replace").splitlines()
+            if size > 8192 and not any(_logged_step(line) for line in tail):
+                f.seek(0)
+                tail = f.read().decode("utf-8", "replace").splitlines()
+    except FileNotFoundError:
+        return 0
+    for line in reversed(tail):
+        step = _logged_step(line)
+        if step is not None:
+            return step
+    return 0
 
 
 class Trainer:

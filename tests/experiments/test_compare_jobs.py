@@ -7,7 +7,6 @@ leave resumable runs and no orphan, and a re-run finishes them byte-identical.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -19,6 +18,7 @@ import pytest
 
 from sharpsplat.cli import main
 from sharpsplat.experiments.parallel import resolve_jobs
+from sharpsplat.train.loop import last_logged_step
 
 STEPS = 60
 COMPARE = ["--iterations", str(STEPS), "--eval-at", "30", "--no-lpips", "--masks", "scene",
@@ -47,19 +47,6 @@ def _plies(out: Path) -> dict[str, bytes]:
         for r in RUNS
         for p in sorted((out / "town" / "runs" / r).glob("point_cloud/*/point_cloud.ply"))
     }
-
-
-def _last_step(run: Path) -> int:
-    try:
-        lines = (run / "metrics.jsonl").read_text().splitlines()
-    except FileNotFoundError:
-        return 0
-    for line in reversed(lines):
-        try:
-            return int(json.loads(line)["step"])
-        except (ValueError, KeyError):
-            continue
-    return 0
 
 
 def _children(pid: int) -> list[int]:
@@ -141,7 +128,7 @@ def _started(town: Path, out: Path) -> subprocess.Popen:
 def _wait_for_steps(p: subprocess.Popen, out: Path, step: int) -> None:
     deadline = time.monotonic() + 300
     runs = [out / "town" / "runs" / r for r in RUNS]
-    while min(_last_step(r) for r in runs) < step:
+    while min(last_logged_step(r) for r in runs) < step:
         assert p.poll() is None, f"finished before the signal: {p.stderr.read()}"
         assert time.monotonic() < deadline, "the runs never got there"
         time.sleep(0.005)
@@ -165,7 +152,9 @@ def test_parent_killed_leaves_no_orphan_and_resumes_byte_identical(
     while any(_alive(w) for w in workers):  # SIGTERM from the kernel: checkpoint, then exit
         assert time.monotonic() < deadline, "a worker outlived its parent"
         time.sleep(0.05)
-    assert any(_last_step(out / "town" / "runs" / r) < STEPS for r in RUNS)  # cut off for real
+    assert any(
+        last_logged_step(out / "town" / "runs" / r) < STEPS for r in RUNS
+    )  # cut off for real
     res = _compare(town, out, "--jobs", "2", threads=2)
     assert res.returncode == 0, res.stderr
     assert _plies(out) == one_thread_sequential

@@ -238,3 +238,14 @@ def test_cli_train_and_resume(tmp_path, capsys):
     assert read_jsonl(tmp_path / "ft" / "metrics.jsonl")[0]["num_gaussians"] == (
         GaussianModel.from_ply(ply).num_gaussians
     )
+
+
+def test_last_logged_step_reads_the_tail_and_skips_a_torn_line(tmp_path):
+    from sharpsplat.train.loop import last_logged_step
+
+    assert last_logged_step(tmp_path) == 0  # no metrics.jsonl yet
+    lines = [json.dumps({"step": s, "loss": 0.1, "pad": "x" * 200}) for s in range(1, 101)]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(lines) + '\n{"step": 10')  # killed mid-write
+    assert last_logged_step(tmp_path) == 100  # > 8 KiB: found in the tail
+    (tmp_path / "metrics.jsonl").write_text(lines[0] + "\n" + "x" * 20000)  # a tail of garbage
+    assert last_logged_step(tmp_path) == 1  # falls back to the whole file

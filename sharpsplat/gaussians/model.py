@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 from sharpsplat.config import PRIMITIVES
 from sharpsplat.gaussians.ply import ply_primitive, read_gaussian_ply, write_gaussian_ply
 from sharpsplat.gaussians.sh import num_sh_bases, rgb_to_sh_dc
+from sharpsplat.render.types import SplitSH
 
 PARAM_NAMES = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
 # A surfel's third log-scale: flat along its normal, so splits sample offsets in its plane and
@@ -268,6 +269,18 @@ class GaussianModel:
         if k == 0:
             return self.params["sh_dc"]
         return torch.cat([self.params["sh_dc"], self.params["sh_rest"][:, :k]], dim=1)
+
+    def sh_split(self, degree: int | None = None) -> torch.Tensor | SplitSH:
+        """:meth:`sh` as `rasterize` takes it without a copy: the DC tensor alone at degree 0
+        (the higher coefficients then get no gradient, as with :meth:`sh`), else both stored
+        tensors (`SplitSH`; the higher bases beyond ``degree`` get zero gradients, as through
+        :meth:`sh`'s slice)."""
+        degree = self.sh_degree if degree is None else degree
+        if degree > self.sh_degree:
+            raise ValueError(f"SH degree {degree} asked of a degree-{self.sh_degree} model")
+        if degree == 0:
+            return self.params["sh_dc"]
+        return SplitSH(self.params["sh_dc"], self.params["sh_rest"])
 
     # ----------------------------------------------------------------- optimisation
     def create_optimizers(self, optim, extent: float) -> None:

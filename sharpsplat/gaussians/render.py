@@ -67,7 +67,7 @@ def render_view(
         model.params["quats"],  # the rasterizer normalises (and differentiates through it)
         scales,
         opacities,
-        model.sh(degree),
+        model.sh_split(degree),  # read in place by the cpu backend (no copy per render)
         viewmat,
         K,
         int(view.width),
@@ -105,8 +105,10 @@ def _render_surfels(
     if background is not None:
         background = background.to(device=device, dtype=torch.float32)
     b = "reference" if backend == "reference" else "cpu"
-    shade = sh_colors if b == "reference" else sh_colors_cpu
-    colors = shade(degree, model.sh(degree), model.means, viewmat)
+    if b == "reference":
+        colors = sh_colors(degree, model.sh(degree), model.means, viewmat)
+    else:  # the model's two SH tensors read in place
+        colors = sh_colors_cpu(degree, model.sh_split(degree), model.means, viewmat)
     out = rasterize_surfels(
         model.means, model.params["quats"], model.scales[:, :2], model.opacities, colors,
         viewmat, K, int(view.width), int(view.height), backend=b, background=background,

@@ -14,7 +14,7 @@ import torch
 
 from sharpsplat import extensions
 from sharpsplat.render import cpu, reference
-from sharpsplat.render.types import RenderOutput, num_sh_bases
+from sharpsplat.render.types import RenderOutput, SplitSH, num_sh_bases
 
 BACKENDS = ("auto", "cpu", "reference", "cuda")
 # The cap on each Gaussian's alpha (Inria's 0.99): rasterize's default, render_view's, and
@@ -178,7 +178,7 @@ def validate_inputs(
     quats: torch.Tensor,
     scales: torch.Tensor,
     opacities: torch.Tensor,
-    colors: torch.Tensor,
+    colors: torch.Tensor | SplitSH,
     viewmat: torch.Tensor,
     K: torch.Tensor,
     width: int,
@@ -202,15 +202,23 @@ def validate_inputs(
     _check_tensor("quats", quats, (n, 4), dtype)
     _check_tensor("scales", scales, (n, 3), dtype)
     _check_tensor("opacities", opacities, (n,), dtype)
+    rest = None  # the higher SH coefficients of split colours (SplitSH)
+    if isinstance(colors, SplitSH):
+        if sh_degree is None:
+            raise ValueError("colors given as SplitSH (SH coefficients) need an sh_degree")
+        colors, rest = colors.dc, colors.rest
+        _check_tensor("colors.dc", colors, (n, 1, 3), dtype)
+        _check_tensor("colors.rest", rest, (n, None, 3), dtype)
     if sh_degree is None:
         _check_tensor("colors", colors, (n, 3), dtype)
     else:
         if not isinstance(sh_degree, int) or not 0 <= sh_degree <= 3:
             raise ValueError(f"sh_degree must be None or an int in 0..3, got {sh_degree!r}")
         _check_tensor("colors", colors, (n, None, 3), dtype)
-        if colors.shape[1] < num_sh_bases(sh_degree):
+        k = colors.shape[1] + (0 if rest is None else rest.shape[1])
+        if k < num_sh_bases(sh_degree):
             raise ValueError(
-                f"colors holds {colors.shape[1]} SH coefficients per channel; "
+                f"colors holds {k} SH coefficients per channel; "
                 f"sh_degree={sh_degree} needs at least {num_sh_bases(sh_degree)}"
             )
     _check_tensor("viewmat", viewmat, (4, 4), dtype)
@@ -223,11 +231,19 @@ def validate_inputs(
     tensors = [means, quats, scales, opacities, colors, viewmat, K]
     if background is not None:
         tensors.append(background)
+    if rest is not None:
+        tensors.append(rest)
     devices = {t.device for t in tensors}
     if len(devices) > 1:
         raise ValueError(f"all tensors must be on one device, got {sorted(map(str, devices))}")
     vals = [means, quats, scales, opacities, colors, viewmat, K]
-    flags = _value_flags([*vals, background if background is not None else K], fast)
+    vals.append(background if background is not None else K)
+    if rest is not None:  # its NaN is reported as the colours' (bit 4)
+        if fast:
+            vals.append(rest)
+        else:
+            vals[4] = torch.cat([colors.detach().flatten(), rest.detach().flatten()])
+    flags = _value_flags(vals, fast)
     for i, name in enumerate(_VALUE_NAMES):
         if flags & (1 << i):
             raise ValueError(f"{name} contains NaN or infinite values")
@@ -255,7 +271,7 @@ def rasterize(
     quats: torch.Tensor,
     scales: torch.Tensor,
     opacities: torch.Tensor,
-    colors: torch.Tensor,
+    colors: torch.Tensor | SplitSH,
     viewmat: torch.Tensor,
     K: torch.Tensor,
     width: int,
@@ -279,8 +295,10 @@ def rasterize(
         scales: [N, 3] linear standard deviations along the rotated axes, >= 0.
         opacities: [N] in [0, 1].
         colors: [N, 3] RGB used as is when ``sh_degree`` is None, else SH coefficients
-            [N, K, 3] with K >= (sh_degree + 1)^2 (extra coefficients are ignored); the colour
-            is max(SH(dir) + 0.5, 0) with dir the unit vector from the camera centre.
+            [N, K, 3] with K >= (sh_degree + 1)^2 (extra coefficients are ignored), or the
+            same in two parts as a model stores them (`SplitSH`: no copy on the cpu backend);
+            the colour is max(SH(dir) + 0.5, 0) with dir the unit vector from the camera
+            centre.
         viewmat: [4, 4] world-to-camera (COLMAP/OpenCV: x right, y down, z forward).
         K: [3, 3] intrinsics in pixels; pixel (i, j) has its centre at (i + 0.5, j + 0.5).
         width, height: image size in pixels (> 0).
@@ -314,16 +332,22 @@ def rasterize(
     dtype = torch.float64 if backend == "reference" and f64 else torch.float32
     name = _resolve_backend(backend, means.device if isinstance(means, torch.Tensor) else None)
     if name == "cpu":  # the C++ reads raw memory: make every tensor contiguous once, here
-        means, quats, scales, opacities, colors, viewmat, K = (
+        means, quats, scales, opacities, viewmat, K = (
             t.contiguous() if isinstance(t, torch.Tensor) else t
-            for t in (means, quats, scales, opacities, colors, viewmat, K)
+            for t in (means, quats, scales, opacities, viewmat, K)
         )
+        if isinstance(colors, SplitSH):
+            colors = SplitSH(colors.dc.contiguous(), colors.rest.contiguous())
+        elif isinstance(colors, torch.Tensor):
+            colors = colors.contiguous()
         if isinstance(background, torch.Tensor):
             background = background.contiguous()
     validate_inputs(
         means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree,
         background, alpha_max, near_plane, far_plane, eps2d, dtype, fast=name == "cpu",
     )  # fmt: skip
+    if isinstance(colors, SplitSH) and name != "cpu":
+        colors = colors.joined(sh_degree)  # the other backends take one tensor
     if background is None:
         background = torch.zeros(3, dtype=means.dtype, device=means.device)
     args = (means, quats, scales, opacities, colors, viewmat, K, int(width), int(height))

@@ -18,7 +18,7 @@ from types import ModuleType
 import torch
 
 from sharpsplat import extensions
-from sharpsplat.render.types import RenderOutput
+from sharpsplat.render.types import RenderOutput, SplitSH
 
 CSRC = Path(__file__).resolve().parent / "csrc"
 SOURCES = ("rasterizer.cpp",)  # the SIMD build; both include csrc/rasterizer_impl.h
@@ -80,34 +80,43 @@ class _Project(torch.autograd.Function):
 
 
 class _SH(torch.autograd.Function):
-    # radii [N] int32 (0 = culled: colour 0, no gradient) or empty (every Gaussian)
+    # Coefficients: dc [N, K, 3] alone (rest None), or dc [N, 1, 3] + rest [N, R, 3] read in
+    # place (render/types.SplitSH). radii [N] int32 (0 = culled: colour 0, no gradient) or
+    # empty (every Gaussian).
     @staticmethod
-    def forward(ctx, coeffs, means, campos, degree, radii):
-        ctx.save_for_backward(coeffs, means, campos, radii)
-        ctx.degree = degree
-        return load_extension().sh_forward(degree, coeffs, means, campos, radii)
+    def forward(ctx, dc, rest, means, campos, degree, radii):
+        split = rest is not None
+        rest_t = rest if split else _EMPTY
+        ctx.save_for_backward(dc, rest_t, means, campos, radii)
+        ctx.degree, ctx.split = degree, split
+        return load_extension().sh_forward(degree, dc, rest_t, split, means, campos, radii)
 
     @staticmethod
     def backward(ctx, v_colors):
-        coeffs, means, campos, radii = ctx.saved_tensors
-        v_coeffs, v_means = load_extension().sh_backward(
-            ctx.degree, coeffs, means, campos, v_colors.contiguous(), radii
+        dc, rest, means, campos, radii = ctx.saved_tensors
+        v_dc, v_rest, v_means = load_extension().sh_backward(
+            ctx.degree, dc, rest, ctx.split, means, campos, v_colors.contiguous(), radii
         )
-        return v_coeffs, v_means, None, None, None
+        return v_dc, v_rest if ctx.split else None, v_means, None, None, None
 
 
 def sh_colors_cpu(
-    degree: int, coeffs: torch.Tensor, means: torch.Tensor, viewmat: torch.Tensor
+    degree: int, coeffs: torch.Tensor | SplitSH, means: torch.Tensor, viewmat: torch.Tensor
 ) -> torch.Tensor:
     """`reference.sh_colors` (RGB [N, 3] = max(SH(dir) + 0.5, 0)) through the C++ kernel and
     its hand-written backward: ~7x faster at degree 3 (the 2DGS path's colours).
 
-    Args: degree; coeffs [N, K, 3] float32 with K >= (degree + 1)^2; means [N, 3]; viewmat
-        [4, 4] world-to-camera (not differentiated).
+    Args: degree; coeffs [N, K, 3] float32 with K >= (degree + 1)^2, or the two parts of
+        `SplitSH` (read in place); means [N, 3]; viewmat [4, 4] world-to-camera (not
+        differentiated).
     """
     vm = viewmat.detach().to(torch.float32)
     campos = (-vm[:3, :3].T @ vm[:3, 3]).contiguous()
-    return _SH.apply(coeffs.contiguous(), means.contiguous(), campos, int(degree), _EMPTY_I32)
+    if isinstance(coeffs, SplitSH):
+        dc, rest = coeffs.dc.contiguous(), coeffs.rest.contiguous()
+    else:
+        dc, rest = coeffs.contiguous(), None
+    return _SH.apply(dc, rest, means.contiguous(), campos, int(degree), _EMPTY_I32)
 
 
 class _Rasterize(torch.autograd.Function):
@@ -163,7 +172,7 @@ def rasterize_cpu(
     quats: torch.Tensor,
     scales: torch.Tensor,
     opacities: torch.Tensor,
-    colors: torch.Tensor,
+    colors: torch.Tensor | SplitSH,
     viewmat: torch.Tensor,
     K: torch.Tensor,
     width: int,
@@ -194,8 +203,9 @@ def rasterize_cpu(
         rgb = colors
     else:
         campos = (-vm[:3, :3].T @ vm[:3, 3]).contiguous()
+        dc, rest = (colors.dc, colors.rest) if isinstance(colors, SplitSH) else (colors, None)
         # only the Gaussians the projection kept (the others are never rasterized)
-        rgb = _SH.apply(colors, means, campos, sh_degree, radii)
+        rgb = _SH.apply(dc, rest, means, campos, sh_degree, radii)
     image, alpha, depth, ids = _Rasterize.apply(
         means2d, conics, rgb, opacities, depths, radii, rects, width, height,
         background.detach().contiguous(), alpha_max, absgrad and means2d.requires_grad,

@@ -52,6 +52,24 @@ class RenderOutput:
     distortion: torch.Tensor | None = None
 
 
+@dataclass(frozen=True)
+class SplitSH:
+    """SH coefficients as a model stores them, for `rasterize`'s ``colors``: ``dc`` [N, 1, 3]
+    (degree 0) and ``rest`` [N, R, 3] (the higher bases; R >= (sh_degree + 1)^2 - 1, extra ones
+    ignored, their gradient zero). The cpu backend reads both in place: joining them into one
+    [N, 1 + R, 3] tensor copied every coefficient on each render, and splitting its gradient
+    back two more times (~12 % of a training step at 230k Gaussians). Other backends join them.
+    """
+
+    dc: torch.Tensor
+    rest: torch.Tensor
+
+    def joined(self, degree: int) -> torch.Tensor:
+        """[N, (degree + 1)^2, 3]: the one tensor the other backends take (autograd flows back
+        to both parts)."""
+        return torch.cat([self.dc, self.rest[:, : num_sh_bases(degree) - 1]], dim=1)
+
+
 def num_sh_bases(degree: int) -> int:
     """Number of SH coefficients per channel for a degree (0..3): (degree + 1)^2."""
     return (degree + 1) ** 2

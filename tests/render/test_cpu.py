@@ -214,8 +214,41 @@ def test_sh_runs_only_for_gaussians_the_projection_keeps(monkeypatch):
     assert 0.2 < float(culled.float().mean()) < 0.9
     assert (ga["colors"][culled] == 0).all() and (ga["means"][culled] == 0).all()
     sh = cpu._SH.apply
-    monkeypatch.setattr(cpu._SH, "apply", lambda c, m, p, d, r: sh(c, m, p, d, cpu._EMPTY_I32))
+    monkeypatch.setattr(
+        cpu._SH, "apply", lambda c, s, m, p, d, r: sh(c, s, m, p, d, cpu._EMPTY_I32)
+    )
     b, gb = render_with_grads("cpu", *sc.args(), **kw)
     assert torch.equal(a.image, b.image) and torch.equal(a.alpha, b.alpha)
     for name in ga:
         assert torch.equal(ga[name], gb[name]), name  # (-0.0 == 0.0 for the culled ones)
+
+
+@pytest.mark.parametrize("degree", [1, 2, 3])
+def test_split_sh_gives_the_bits_of_the_joined_tensor(degree):
+    # A model's two SH tensors read in place (SplitSH, what training renders with) must give
+    # the image and every gradient of rendering their concatenation, bit for bit, on cpu and
+    # reference; the higher bases beyond the degree get zero gradients, as through a slice.
+    from sharpsplat.render.types import SplitSH
+
+    sc = random_scene(2000, 64, 48, sh_degree=3, seed=40 + degree)
+    w = torch.rand(48, 64, 3, generator=torch.Generator().manual_seed(degree))
+    for backend in ("cpu", "reference"):
+        got = []
+        for split in (False, True):
+            dc = sc.colors[:, :1].clone().requires_grad_(True)
+            rest = sc.colors[:, 1:].clone().requires_grad_(True)
+            means = sc.means.clone().requires_grad_(True)
+            cols = (
+                SplitSH(dc, rest) if split else torch.cat([dc, rest[:, : (degree + 1) ** 2 - 1]], 1)
+            )
+            out = rasterize(
+                means, sc.quats, sc.scales, sc.opacities, cols, sc.viewmat, sc.K, 64, 48,
+                sh_degree=degree, background=BG, backend=backend,
+            )  # fmt: skip
+            (out.image * w).sum().backward()
+            got.append([out.image.detach(), dc.grad, rest.grad, means.grad])
+        for name, a, b in zip(("image", "dc", "rest", "means"), *got, strict=True):
+            assert torch.equal(a, b), (backend, name)
+        if degree < 3:
+            assert float(got[1][2][:, (degree + 1) ** 2 - 1 :].abs().max()) == 0.0
+        assert float(got[1][2][:, : (degree + 1) ** 2 - 1].abs().max()) > 0.0

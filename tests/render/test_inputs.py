@@ -107,3 +107,21 @@ def test_missing_compiler_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(extensions, "find_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="needs a C\\+\\+ compiler"):
         cpu.load_extension.__wrapped__()
+
+
+@pytest.mark.parametrize("backend", ["cpu", "reference"])
+def test_split_sh_is_validated_like_one_tensor(backend):
+    from sharpsplat.render.types import SplitSH
+
+    sc = random_scene(10, 32, 24, sh_degree=3, seed=0)
+    a = list(sc.args())
+    dc, rest = sc.colors[:, :1].clone(), sc.colors[:, 1:].clone()
+    rest[7, 4, 1] = float("nan")  # beyond degree 1's bases: still a bad input
+    with pytest.raises(ValueError, match="colors contains NaN"):
+        rasterize(*a[:4], SplitSH(dc, rest), *a[5:], sh_degree=1, backend=backend)
+    with pytest.raises(ValueError, match=r"needs at least 16"):
+        rasterize(*a[:4], SplitSH(dc, rest[:, :8]), *a[5:], sh_degree=3, backend=backend)
+    with pytest.raises(ValueError, match=r"colors.dc must have shape \[10, 1, 3\]"):
+        rasterize(*a[:4], SplitSH(sc.colors, rest), *a[5:], sh_degree=3, backend=backend)
+    with pytest.raises(ValueError, match="need an sh_degree"):
+        rasterize(*a[:4], SplitSH(dc, rest), *a[5:], backend=backend)

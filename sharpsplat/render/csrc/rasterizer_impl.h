@@ -410,16 +410,45 @@ static inline float unit_dir(const float* m, const float* campos, float d[3]) {
 }
 }  // namespace
 
-// coeffs [N, K, 3], means [N, 3], campos [3], radii [N] int32 or empty -> colours [N, 3] =
+namespace {
+// Where Gaussian i's SH coefficients are: either one tensor [N, K, 3] (dc), or two as a model
+// stores them, dc [N, 1, 3] and rest [N, R, 3] (split), read in place: joining them would copy
+// every coefficient each render and splitting the gradient two more times.
+struct SHCoeffs {
+  const float* dc;
+  const float* rest;  // coefficient 1 of Gaussian 0
+  int64_t sdc, srest;  // floats per Gaussian in each
+  SHCoeffs(const torch::Tensor& d, const torch::Tensor& r, bool split) {
+    dc = d.data_ptr<float>();
+    sdc = d.size(1) * 3;
+    rest = split ? r.data_ptr<float>() : dc + 3;
+    srest = split ? r.size(1) * 3 : sdc;
+  }
+  // the 3 channels of coefficient k of Gaussian i
+  inline const float* at(int64_t i, int k) const { return k == 0 ? dc + i * sdc : rest + i * srest + 3 * (k - 1); }
+  // Gaussian i's first nb coefficients, contiguous [nb][3]: in place for one tensor, else
+  // gathered into buf. The sums then run over one array as they always have (reading through
+  // at() in the loops let GCC contract them differently: other bits from degree 2 on).
+  inline const float* gather(int64_t i, int nb, float* buf) const {
+    if (rest == dc + 3) return dc + i * sdc;
+    std::memcpy(buf, dc + i * sdc, 3 * sizeof(float));
+    std::memcpy(buf + 3, rest + i * srest, 3 * (nb - 1) * sizeof(float));
+    return buf;
+  }
+};
+}  // namespace
+
+// coeffs: dc [N, K, 3] alone (split false) or dc [N, 1, 3] + rest [N, R, 3] (split true);
+// means [N, 3], campos [3], radii [N] int32 or empty -> colours [N, 3] =
 // max(SH(dir) + 0.5, 0). Where radii is 0 (culled by the projection: never rasterized) the
 // colour is left 0 and its backward writes zeros: in a view of part of a scene most of the SH
 // work was for Gaussians out of sight. Empty radii: every Gaussian.
-torch::Tensor sh_forward(int64_t degree, torch::Tensor coeffs, torch::Tensor means, torch::Tensor campos,
-                         torch::Tensor radii) {
-  const int64_t N = coeffs.size(0), KC = coeffs.size(1);
+torch::Tensor sh_forward(int64_t degree, torch::Tensor dc, torch::Tensor rest, bool split, torch::Tensor means,
+                         torch::Tensor campos, torch::Tensor radii) {
+  const int64_t N = dc.size(0);
   const int nb = (int)((degree + 1) * (degree + 1));
   auto out = torch::empty({N, 3}, means.options());
-  const float* pc = coeffs.data_ptr<float>();
+  const SHCoeffs C(dc, rest, split);
   const float* pm = means.data_ptr<float>();
   const float* cp = campos.data_ptr<float>();
   const int32_t* rad = radii.numel() ? radii.data_ptr<int32_t>() : nullptr;
@@ -433,7 +462,8 @@ torch::Tensor sh_forward(int64_t degree, torch::Tensor coeffs, torch::Tensor mea
     float d[3], b[16];
     unit_dir(pm + 3 * i, cp, d);
     sh_basis((int)degree, d[0], d[1], d[2], b, nullptr);
-    const float* c = pc + i * KC * 3;
+    float buf[48];
+    const float* c = C.gather(i, nb, buf);
     for (int ch = 0; ch < 3; ++ch) {
       float acc = 0.f;
       for (int k = 0; k < nb; ++k) acc += b[k] * c[3 * k + ch];
@@ -443,31 +473,40 @@ torch::Tensor sh_forward(int64_t degree, torch::Tensor coeffs, torch::Tensor mea
   return out;
 }
 
-// -> v_coeffs [N, K, 3] (zero beyond the degree's bases), v_means [N, 3] (through the direction)
-std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, torch::Tensor means,
-                                       torch::Tensor campos, torch::Tensor v_colors, torch::Tensor radii) {
-  const int64_t N = coeffs.size(0), KC = coeffs.size(1);
+// -> v_dc (as dc), v_rest (as rest; empty unless split), v_means [N, 3] (through the
+// direction). Coefficients beyond the degree's bases get zeros.
+std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor dc, torch::Tensor rest, bool split,
+                                       torch::Tensor means, torch::Tensor campos, torch::Tensor v_colors,
+                                       torch::Tensor radii) {
+  const int64_t N = dc.size(0);
   const int nb = (int)((degree + 1) * (degree + 1));
-  auto v_coeffs = torch::empty_like(coeffs);  // every entry is written below
+  auto v_dc = torch::empty_like(dc);  // every entry is written below
+  auto v_rest = split ? torch::empty_like(rest) : torch::empty({0}, dc.options());
   auto v_means = torch::empty_like(means);
-  const float* pc = coeffs.data_ptr<float>();
+  const int64_t KC = split ? 1 + rest.size(1) : dc.size(1);  // coefficients per channel
+  const SHCoeffs C(dc, rest, split);
+  // the gradient of coefficient k of Gaussian i, laid out as C's inputs
+  float* odc = v_dc.data_ptr<float>();
+  float* orest = split ? v_rest.data_ptr<float>() : odc + 3;
+  const int64_t sdc = C.sdc, srest = C.srest;
+  auto vat = [&](int64_t i, int64_t k) { return k == 0 ? odc + i * sdc : orest + i * srest + 3 * (k - 1); };
   const float* pm = means.data_ptr<float>();
   const float* cp = campos.data_ptr<float>();
   const float* gv = v_colors.data_ptr<float>();
-  float* oc = v_coeffs.data_ptr<float>();
   float* om = v_means.data_ptr<float>();
   const int32_t* rad = radii.numel() ? radii.data_ptr<int32_t>() : nullptr;
 #pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
     if (rad != nullptr && rad[i] == 0) {  // culled: no colour was used, no gradient
-      std::fill(oc + i * KC * 3, oc + (i + 1) * KC * 3, 0.f);
+      for (int64_t k = 0; k < KC; ++k) vat(i, k)[0] = vat(i, k)[1] = vat(i, k)[2] = 0.f;
       om[3 * i] = om[3 * i + 1] = om[3 * i + 2] = 0.f;
       continue;
     }
     float d[3], b[16], db[16][3];
     float n = unit_dir(pm + 3 * i, cp, d);
     sh_basis((int)degree, d[0], d[1], d[2], b, db);
-    const float* c = pc + i * KC * 3;
+    float buf[48];
+    const float* c = C.gather(i, nb, buf);
     float g[3];
     for (int ch = 0; ch < 3; ++ch) {
       float acc = 0.f;
@@ -475,16 +514,17 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, tor
       g[ch] = (acc + 0.5f >= 0.f) ? gv[3 * i + ch] : 0.f;  // clamp at 0 passes only unclamped
     }
     float vd[3] = {0.f, 0.f, 0.f};
+    float vbuf[48];  // (written through vat() inside this loop, GCC contracted vd differently)
     for (int k = 0; k < nb; ++k) {
       float s = 0.f;
       for (int ch = 0; ch < 3; ++ch) {
-        oc[i * KC * 3 + 3 * k + ch] = b[k] * g[ch];
+        vbuf[3 * k + ch] = b[k] * g[ch];
         s += c[3 * k + ch] * g[ch];
       }
       for (int a = 0; a < 3; ++a) vd[a] += s * db[k][a];
     }
-    for (int64_t k = nb; k < KC; ++k)
-      for (int ch = 0; ch < 3; ++ch) oc[i * KC * 3 + 3 * k + ch] = 0.f;  // unused coefficients
+    for (int64_t k = 0; k < KC; ++k)  // zeros for the coefficients beyond the degree's bases
+      for (int ch = 0; ch < 3; ++ch) vat(i, k)[ch] = k < nb ? vbuf[3 * k + ch] : 0.f;
     for (int a = 0; a < 3; ++a) om[3 * i + a] = 0.f;
     if (degree > 0) {
       float dot = d[0] * vd[0] + d[1] * vd[1] + d[2] * vd[2];
@@ -492,7 +532,7 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor coeffs, tor
       for (int a = 0; a < 3; ++a) om[3 * i + a] = guarded ? vd[a] / n : (vd[a] - d[a] * dot) / n;
     }
   }
-  return {v_coeffs, v_means};
+  return {v_dc, v_rest, v_means};
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1042,22 +1082,27 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
 // ---------------------------------------------------------------------------------------------
 
 int64_t check_values(std::vector<torch::Tensor> ts) {
-  TORCH_CHECK(ts.size() == 8, "check_values expects 8 tensors");
+  // An optional 9th tensor: the higher SH coefficients [N, R, 3] of split colours (a NaN
+  // there is reported as one in the colours, bit 4).
+  TORCH_CHECK(ts.size() == 8 || ts.size() == 9, "check_values expects 8 or 9 tensors");
   const int64_t N = ts[0].size(0);
-  const float* p[8];
-  int64_t per[8];
-  for (int t = 0; t < 8; ++t) {
+  const int n_per = ts.size() == 9 ? 6 : 5;  // per-Gaussian tensors: 0-4 (and 8)
+  const int slot[6] = {0, 1, 2, 3, 4, 8}, bit[6] = {0, 1, 2, 3, 4, 4};
+  const float* p[9];
+  int64_t per[9];
+  for (size_t t = 0; t < ts.size(); ++t) {
     p[t] = ts[t].data_ptr<float>();
-    per[t] = t < 5 ? (N ? ts[t].numel() / N : 0) : 0;
+    per[t] = (t < 5 || t == 8) ? (N ? ts[t].numel() / N : 0) : 0;
   }
   int64_t flags = 0;
 #pragma omp parallel for schedule(static) reduction(| : flags) if (N > 20000)
   for (int64_t i = 0; i < N; ++i) {
-    for (int t = 0; t < 5; ++t) {
+    for (int j = 0; j < n_per; ++j) {
+      const int t = slot[j];
       const float* x = p[t] + i * per[t];
       bool bad = false;
       for (int64_t k = 0; k < per[t]; ++k) bad |= !std::isfinite(x[k]);
-      if (bad) flags |= int64_t(1) << t;
+      if (bad) flags |= int64_t(1) << bit[j];
     }
     const float* s = p[2] + 3 * i;
     if (s[0] < 0.f || s[1] < 0.f || s[2] < 0.f) flags |= 1 << 8;

@@ -223,14 +223,16 @@ class DefaultStrategy:
         if grad is None:  # nothing visible this step
             return
         visible = info["radii"] > 0
-        g = grad[visible]
-        scale = torch.tensor([info["width"] / 2.0, info["height"] / 2.0], device=g.device)
-        norm = (g * scale).norm(dim=-1)
+        # Dense [N] operations, zero where culled: masked indexing (a gather and a scatter per
+        # statistic) cost ~4x more at 230k Gaussians. Adding +0 leaves every sum's bits as they
+        # were (the statistics are sums of norms, never -0).
+        scale = torch.tensor([info["width"] / 2.0, info["height"] / 2.0], device=grad.device)
+        norm = (grad * scale).norm(dim=-1)
         weight = info.get("densify_weight")  # [N], from a plug-in (edge-aware densification)
         if weight is not None:
-            norm = norm * weight[visible]
-        self.grad2d[visible] += norm
-        self.count[visible] += 1
+            norm = norm * weight
+        self.grad2d += torch.where(visible, norm, 0.0)
+        self.count += visible
         if self.track_radii:
             r = info["radii"].to(self.max_radii.dtype)
             torch.maximum(self.max_radii, r, out=self.max_radii)

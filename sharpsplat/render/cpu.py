@@ -125,12 +125,15 @@ class _Rasterize(torch.autograd.Function):
         ctx, means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax,
         absgrad,
     ):  # fmt: skip
-        image, alpha, depth, offsets, ids, last, tfinal, order = load_extension().rasterize_forward(
+        ext = load_extension()
+        image, alpha, depth, offsets, ids, last, tfinal, order, packed = ext.rasterize_forward(
             means2d, conics, colors, opacities, depths, radii, rects, width, height, bg, amax
         )
+        # packed: each visible Gaussian's record as the tile loops read it; the backward reuses
+        # it instead of gathering it again
         ctx.save_for_backward(
-            means2d, conics, colors, opacities, depths, bg, offsets, ids, order, last, tfinal,
-            depth,
+            means2d, conics, colors, opacities, depths, bg, offsets, ids, order, packed, last,
+            tfinal, depth,
         )  # fmt: skip
         ctx.cfg = (width, height, amax, absgrad)
         ctx.n_isect = int(ids.numel())
@@ -138,11 +141,13 @@ class _Rasterize(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, v_image, v_alpha, v_depth, _v_ids):
-        m2, con, col, op, dep, bg, offsets, ids, order, last, tfinal, depth = ctx.saved_tensors
+        m2, con, col, op, dep, bg, offsets, ids, order, packed, last, tfinal, depth = (
+            ctx.saved_tensors
+        )
         width, height, amax, absgrad = ctx.cfg
         v_m2, v_con, v_col, v_op, v_dep, v_abs = load_extension().rasterize_backward(
-            m2, con, col, op, dep, width, height, bg, amax, offsets, ids, order, last, tfinal,
-            depth,
+            m2, con, col, op, dep, width, height, bg, amax, offsets, ids, order, packed, last,
+            tfinal, depth,
             _dense(v_image), _dense(v_alpha), _dense(v_depth), absgrad,
         )  # fmt: skip
         if absgrad:  # m2 is the caller's means2d (a saved input unpacks as the same tensor)

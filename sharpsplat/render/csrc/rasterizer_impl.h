@@ -227,6 +227,12 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
 
 #pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
+    // No gradient arrives (culled, or covering no pixel that matters): the outputs stay zero
+    // (the chain below would give +-0; Adam and every sum treat both alike). In a view of part
+    // of a scene that is most Gaussians.
+    if (g2[2 * i] == 0.f && g2[2 * i + 1] == 0.f && gc[3 * i] == 0.f && gc[3 * i + 1] == 0.f &&
+        gc[3 * i + 2] == 0.f && gd[i] == 0.f && (gcomp == nullptr || gcomp[i] == 0.f))
+      continue;
     const float* m = pm + 3 * i;
     float p[3];
     for (int r = 0; r < 3; ++r) p[r] = cam.R.m[r][0] * m[0] + cam.R.m[r][1] * m[1] + cam.R.m[r][2] * m[2] + cam.t[r];
@@ -632,9 +638,8 @@ struct Packed {
 
 // P[s] = Gaussian order[s]: packed in depth order, so each tile's depth-sorted list walks P
 // forwards (prefetch-friendly) instead of jumping around it.
-static void pack(std::vector<Packed>& P, const int32_t* order, int64_t V, const float* m2, const float* con,
+static void pack(Packed* P, const int32_t* order, int64_t V, const float* m2, const float* con,
                  const float* col, const float* op, const float* dep) {
-  P.resize(V);
 #pragma omp parallel for schedule(static) if (V > 20000)
   for (int64_t s = 0; s < V; ++s) {
     const int64_t i = order[s];
@@ -729,7 +734,8 @@ static inline auto px_valid(F power, F al) { return msk(power <= 0.f) & msk(al >
 }  // namespace
 
 // -> image [H,W,3], alpha [H,W,1], depth [H,W,1], tile offsets, tile ids, last [H*W] (number of
-// list entries up to and including each pixel's last contributor), T_final [H*W]
+// list entries up to and including each pixel's last contributor), T_final [H*W], the depth
+// order [V] and the packed records [V, 12] (for the backward, which reads the same ones)
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                              torch::Tensor opacities, torch::Tensor depths, torch::Tensor radii,
                                              torch::Tensor rects, int64_t width, int64_t height,
@@ -763,9 +769,12 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   for (int l = 0; l < LANES; ++l) lane[l] = (float)l + 0.5f;
   // Reused across calls (no fresh pages to fault in). thread_local belongs to the calling
   // thread: the parallel regions below must use these pointers, never the names.
-  static thread_local std::vector<Packed> P_store;
-  pack(P_store, bins.order.data(), (int64_t)bins.order.size(), m2, con, col, op, dep);
-  const Packed* P = P_store.data();
+  // Returned to the caller for the backward, which reads the same records (no second pack).
+  static_assert(sizeof(Packed) == 12 * sizeof(float), "Packed is 12 floats");
+  auto packed = torch::empty({(int64_t)bins.order.size(), 12}, f32);
+  pack(reinterpret_cast<Packed*>(packed.data_ptr<float>()), bins.order.data(), (int64_t)bins.order.size(), m2,
+       con, col, op, dep);
+  const Packed* P = reinterpret_cast<const Packed*>(packed.data_ptr<float>());
 
 #pragma omp parallel num_threads(at::get_num_threads())
   {
@@ -850,7 +859,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   auto offsets = torch::from_blob(bins.offsets.data(), {(int64_t)bins.offsets.size()}, i32).clone();
   auto ids = torch::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, i32).clone();
   auto order = torch::from_blob(bins.order.data(), {(int64_t)bins.order.size()}, i32).clone();
-  return {image, alpha, depth, offsets, ids, last, tfinal, order};
+  return {image, alpha, depth, offsets, ids, last, tfinal, order, packed};
 }
 
 // -> v_means2d [N,2], v_conics [N,3], v_colors [N,3], v_opacities [N], v_depths [N], and
@@ -859,7 +868,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
                                               torch::Tensor opacities, torch::Tensor depths, int64_t width,
                                               int64_t height, torch::Tensor background, double alpha_max,
                                               torch::Tensor offsets, torch::Tensor ids, torch::Tensor order,
-                                              torch::Tensor last, torch::Tensor tfinal, torch::Tensor depth_out,
+                                              torch::Tensor packed, torch::Tensor last, torch::Tensor tfinal,
+                                              torch::Tensor depth_out,
                                               torch::Tensor v_image,
                                               torch::Tensor v_alpha, torch::Tensor v_depth, bool absgrad) {
   const int64_t N = means2d.size(0);
@@ -877,11 +887,6 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   static thread_local std::vector<float> buf;
   buf.resize((size_t)nt * V * (absgrad ? 12 : 10));  // indexed by depth-sorted position
   float* bufp = buf.data();
-  const float* m2 = means2d.data_ptr<float>();
-  const float* con = conics.data_ptr<float>();
-  const float* col = colors.data_ptr<float>();
-  const float* op = opacities.data_ptr<float>();
-  const float* dep = depths.data_ptr<float>();
   const float* bgp = background.data_ptr<float>();
   const float bg[3] = {bgp[0], bgp[1], bgp[2]};
   const float amax = (float)alpha_max;
@@ -899,9 +904,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   float lane[LANES];
   for (int l = 0; l < LANES; ++l) lane[l] = (float)l + 0.5f;
 
-  static thread_local std::vector<Packed> P_store;
-  pack(P_store, pord, V, m2, con, col, op, dep);
-  const Packed* P = P_store.data();
+  TORCH_CHECK(packed.numel() == V * 12, "rasterize_backward: packed records do not match the order");
+  const Packed* P = reinterpret_cast<const Packed*>(packed.data_ptr<float>());
 
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
   auto v_means2d = torch::zeros({N, 2}, f32);  // culled Gaussians keep zeros

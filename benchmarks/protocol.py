@@ -21,6 +21,7 @@ confidence interval of the difference of means (Welch).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import platform
@@ -28,6 +29,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -129,8 +131,31 @@ CURVE_WINDOW = 50  # steps per stored training-curve point (the log's values ave
 CURVE_PHASES = (0, 250, 500, 1000, 2000, 3500, 7000, 15000)
 
 
+@contextlib.contextmanager
+def _prepare_lock(what: str) -> Iterator[None]:
+    """Held while one process prepares a scene or its edge cache: two `run`s started side by
+    side (one per method) would otherwise both prepare it, and SfM is not deterministic across
+    processes (entry-P10 gave 3662 and 3678 points), so the two methods could train on
+    different point sets, or one read the folder while the other replaced it."""
+    import fcntl
+
+    path = BUILD / "locks" / f"{what}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def scene_dir(name: str) -> Path:
     """The dataset folder of a scene, prepared once under build/protocol/scenes/."""
+    with _prepare_lock(f"scene-{name}"):
+        return _scene_dir(name)
+
+
+def _scene_dir(name: str) -> Path:
     spec = SCENES[name]
     out = BUILD / "scenes" / name
     if (out / "sparse" / "0").is_dir():
@@ -164,9 +189,10 @@ def edge_cache(name: str, data: Path) -> Path:
     from sharpsplat.scene import load_scene
 
     out = BUILD / "edges" / name
-    scene = load_scene(data, downscale=SCENES[name]["downscale"])
-    build_cache(scene.views, make_mask_source(mask_source(name)), out, previews=False,
-                progress=False)  # fmt: skip
+    with _prepare_lock(f"edges-{name}"):
+        scene = load_scene(data, downscale=SCENES[name]["downscale"])
+        build_cache(scene.views, make_mask_source(mask_source(name)), out, previews=False,
+                    progress=False)  # fmt: skip
     return out
 
 

@@ -82,3 +82,41 @@ def test_an_interrupted_run_resumes_and_scores_as_an_uninterrupted_one(protocol,
     (path,) = protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30)
     assert "resumed_from_step" not in json.loads(path.read_text())
     assert _ply(protocol) == reference
+
+
+def test_runs_started_side_by_side_prepare_a_scene_once(tmp_path, monkeypatch):
+    """Two `run`s of one scene (one per method, started together) must not both prepare it: SfM
+    differs between processes, so the methods would train on different point sets."""
+    import threading
+    import time
+
+    spec = importlib.util.spec_from_file_location(
+        "protocol_lock", REPO / "benchmarks" / "protocol.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    monkeypatch.setattr(mod, "BUILD", tmp_path / "build")
+    out = tmp_path / "scene"
+    inside, overlaps, prepared = [0], [], []
+
+    def slow_prepare(name):  # the real one: return the folder if prepared, else prepare it
+        inside[0] += 1
+        overlaps.append(inside[0] > 1)
+        if not out.is_dir():
+            time.sleep(0.3)
+            out.mkdir()
+            prepared.append(name)
+        inside[0] -= 1
+        return out
+
+    monkeypatch.setattr(mod, "_scene_dir", slow_prepare)
+    got = []
+    threads = [
+        threading.Thread(target=lambda: got.append(mod.scene_dir("town96"))) for _ in range(2)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert got == [out, out]
+    assert prepared == ["town96"] and overlaps == [False, False]

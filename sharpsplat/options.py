@@ -69,6 +69,13 @@ class Validated:
     def __post_init__(self) -> None:
         check_fields(self)
 
+    def __setattr__(self, name: str, value: Any) -> None:
+        # A misspelt key (cfg.densify.densify_start for start_iter) would otherwise be a new
+        # attribute that nothing reads: the setting silently not applied.
+        if name not in getattr(self, "__dataclass_fields__", {name: None}):
+            raise AttributeError(f"{type(self).__name__} has no option {name!r}")
+        object.__setattr__(self, name, value)
+
 
 def _meta(f: dataclasses.Field) -> dict[str, Any] | None:
     return f.metadata.get(_META)

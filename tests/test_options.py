@@ -143,3 +143,16 @@ def test_with_values_sets_dotted_keys_and_validates():
         with_values(TrainConfig(), {"loss": 1})
     with pytest.raises(ValueError, match="max_gaussians must be >= 1"):
         with_values(TrainConfig(), {"densify.max_gaussians": 0})
+
+
+def test_a_misspelt_setting_is_refused_instead_of_ignored():
+    """Setting an attribute no option has (a benchmark once wrote densify.densify_start for
+    densify.start_iter) raises, instead of adding a field nothing reads."""
+    cfg = TrainConfig()
+    cfg.densify.start_iter = 7
+    assert cfg.densify.start_iter == 7
+    with pytest.raises(AttributeError, match="DensifyConfig has no option 'densify_start'"):
+        cfg.densify.densify_start = 7
+    with pytest.raises(AttributeError, match="TrainConfig has no option 'lamda_edge'"):
+        cfg.lamda_edge = 0.1
+    assert dataclasses.replace(cfg, seed=3).seed == 3

@@ -34,17 +34,65 @@ inline SsimTerms ssim_terms(const float* mp, int64_t HW, size_t i) {
 
 inline int reflect(int i, int n) { return i < 0 ? -i : (i > n - 1 ? 2 * (n - 1) - i : i); }
 
+// The build's native float vector (GCC/Clang vector extensions), for the blurs' x loops.
+#if defined(__AVX512F__)
+constexpr int kVL = 16;
+#elif defined(__AVX__)
+constexpr int kVL = 8;
+#else
+constexpr int kVL = 4;
+#endif
+typedef float vfl __attribute__((vector_size(kVL * sizeof(float))));
+inline vfl vload(const float* p) {
+  vfl v;
+  __builtin_memcpy(&v, p, sizeof v);
+  return v;
+}
+inline void vstore(float* p, vfl v) { __builtin_memcpy(p, &v, sizeof v); }
+
+// o[x] = sum over taps t, in order t = 0 .. T-1, of w[t] * src[t][x], for x in [0, n): every
+// blur below is this with its own tap rows. Each output is summed in registers, starting from
+// zero, tap by tap (one multiply-add each): the same float operations in the same order as
+// adding each tap into o in memory, which the earlier loops did (and paid a load and a store
+// of o per tap), so the results are bit for bit the same.
+inline void taps_sum(float* o, int n, const float* const* src, const float* w, int T) {
+  int x = 0;
+  for (; x + 4 * kVL <= n; x += 4 * kVL) {  // four independent sums hide the FMA latency
+    vfl a0 = {}, a1 = {}, a2 = {}, a3 = {};
+    for (int t = 0; t < T; ++t) {
+      const float* s = src[t] + x;
+      const float wt = w[t];
+      a0 += wt * vload(s);
+      a1 += wt * vload(s + kVL);
+      a2 += wt * vload(s + 2 * kVL);
+      a3 += wt * vload(s + 3 * kVL);
+    }
+    vstore(o + x, a0);
+    vstore(o + x + kVL, a1);
+    vstore(o + x + 2 * kVL, a2);
+    vstore(o + x + 3 * kVL, a3);
+  }
+  for (; x + kVL <= n; x += kVL) {
+    vfl a = {};
+    for (int t = 0; t < T; ++t) a += w[t] * vload(src[t] + x);
+    vstore(o + x, a);
+  }
+  for (; x < n; ++x) {  // fmaf spelt out: a reduction over t may not be contracted
+    float a = 0.f;
+    for (int t = 0; t < T; ++t) a = __builtin_fmaf(w[t], src[t][x], a);
+    o[x] = a;
+  }
+}
+
+constexpr int kMaxTaps = 64;  // window <= 63 (checked)
+
 // One output row y of the column (vertical) blur of `m` maps laid out [m][H][W], reflect padding.
 inline void blur_column_row(const float* src, float* dst, int m, int H, int W, int y,
                             const float* g, int R) {
+  const float* rows[kMaxTaps];
   for (int c = 0; c < m; ++c) {
-    float* o = dst + ((size_t)c * H + y) * W;
-    std::fill(o, o + W, 0.f);
-    for (int k = -R; k <= R; ++k) {
-      const float* s = src + ((size_t)c * H + reflect(y + k, H)) * W;
-      const float gk = g[k + R];
-      for (int x = 0; x < W; ++x) o[x] += gk * s[x];
-    }
+    for (int k = -R; k <= R; ++k) rows[k + R] = src + ((size_t)c * H + reflect(y + k, H)) * W;
+    taps_sum(dst + ((size_t)c * H + y) * W, W, rows, g, 2 * R + 1);
   }
 }
 
@@ -59,9 +107,9 @@ void check(const torch::Tensor& pred, const torch::Tensor& target, const torch::
                   (weight.scalar_type() == torch::kFloat32 && weight.is_contiguous() &&
                    weight.numel() == pred.size(0) * pred.size(2) * pred.size(3)),
               "weight must be empty or contiguous float32 [B, 1, H, W]");
-  TORCH_CHECK(kernel.dim() == 1 && kernel.size(0) % 2 == 1 &&
+  TORCH_CHECK(kernel.dim() == 1 && kernel.size(0) % 2 == 1 && kernel.size(0) < kMaxTaps &&
                   kernel.scalar_type() == torch::kFloat32,
-              "kernel must be an odd-length float32 vector");
+              "kernel must be an odd-length float32 vector (at most 63 taps)");
   const int R = (int)kernel.size(0) / 2;
   TORCH_CHECK(pred.size(2) > R && pred.size(3) > R, "image smaller than the window's radius");
 }
@@ -89,7 +137,11 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
   auto maps = torch::empty({B, C, kMaps, H, W}, f32);
   // Row-blurred moments of every channel of one image, [C][5][H][W]. Each parallel loop runs
   // over all C x H rows at once: few barriers, which matters when other work shares the cores.
-  std::vector<float> rows((size_t)C * kMaps * HW);
+  // Reused across calls (every element is written before it is read; fresh pages cost more).
+  // thread_local belongs to the calling thread: parallel regions use the pointer, not the name.
+  static thread_local std::vector<float> rows_buf;
+  rows_buf.resize((size_t)C * kMaps * HW);
+  float* rows = rows_buf.data();
   std::vector<double> row_sum((size_t)C * H);
   const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
   const int PW = W + 2 * R;
@@ -118,13 +170,10 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
           pad[4 * PW + i] = a * t;
         }
         for (int m = 0; m < kMaps; ++m) {
-          float* o = rows.data() + (((size_t)c * kMaps + m) * H + y) * W;
           const float* pm = pad.data() + (size_t)m * PW;
-          std::fill(o, o + W, 0.f);
-          for (int k = 0; k <= 2 * R; ++k) {
-            const float gk = g[k];
-            for (int x = 0; x < W; ++x) o[x] += gk * pm[x + k];
-          }
+          const float* taps[kMaxTaps];
+          for (int k = 0; k <= 2 * R; ++k) taps[k] = pm + k;
+          taps_sum(rows + (((size_t)c * kMaps + m) * H + y) * W, W, taps, g, 2 * R + 1);
         }
       }
     }
@@ -133,7 +182,7 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
     for (int cy = 0; cy < C * H; ++cy) {
       const int c = cy / H, y = cy % H;
       float* mp = mb + (size_t)c * kMaps * HW;
-      blur_column_row(rows.data() + (size_t)c * kMaps * HW, mp, kMaps, H, W, y, g, R);
+      blur_column_row(rows + (size_t)c * kMaps * HW, mp, kMaps, H, W, y, g, R);
       double s = 0.0;
       for (int x = 0; x < W; ++x) {
         const size_t i = (size_t)y * W + x;
@@ -164,7 +213,12 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
   auto out = torch::empty_like(pred);
   // d loss / d (mu_x, e_xx, e_xy) of every channel of one image, [C][3][H][W]; then their
   // adjoint column blurs. Loops run over all C x H rows at once (few barriers).
-  std::vector<float> d((size_t)C * 3 * HW), cols((size_t)C * 3 * HW);
+  // Reused across calls and wholly written before read (see the forward's rows).
+  static thread_local std::vector<float> d_buf, cols_buf;
+  d_buf.resize((size_t)C * 3 * HW);
+  cols_buf.resize((size_t)C * 3 * HW);
+  float* const d = d_buf.data();
+  float* const cols = cols_buf.data();
   const int PW = W + 2 * R;
   for (int b = 0; b < B; ++b) {
     const float* xb = pred.data_ptr<float>() + (size_t)b * C * HW;
@@ -176,7 +230,7 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
     for (int cy = 0; cy < C * H; ++cy) {
       const int c = cy / H, y = cy % H;
       const float* mp = mb + (size_t)c * kMaps * HW;
-      float* dc = d.data() + (size_t)c * 3 * HW;
+      float* dc = d + (size_t)c * 3 * HW;
       for (int x = 0; x < W; ++x) {
         const size_t i = (size_t)y * W + x;
         const float mx = mp[i], my = mp[HW + i];
@@ -194,23 +248,26 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
 #pragma omp parallel for schedule(static) if (par)
     for (int cj = 0; cj < C * H; ++cj) {
       const int c = cj / H, j = cj % H;
-      for (int m = 0; m < 3; ++m) {
-        const float* dm = d.data() + ((size_t)c * 3 + m) * HW;
-        float* o = cols.data() + ((size_t)c * 3 + m) * HW + (size_t)j * W;
-        std::fill(o, o + W, 0.f);
-        const int srcs[3] = {j, -j, 2 * (H - 1) - j};
-        for (int s = 0; s < 3; ++s) {
-          if (s == 1 && !(j >= 1 && j <= R)) continue;
-          if (s == 2 && !(j >= H - 1 - R && j <= H - 2)) continue;
-          // Padded row p received g[k] d[y] from every output row y = p - k.
-          for (int k = -R; k <= R; ++k) {
-            const int y = srcs[s] - k;
-            if (y < 0 || y >= H) continue;
-            const float gk = g[k + R];
-            const float* src = dm + (size_t)y * W;
-            for (int x = 0; x < W; ++x) o[x] += gk * src[x];
-          }
+      // The taps of row j, in the order they are summed: padded rows p = j, -j, 2(H-1) - j
+      // in turn, each receiving g[k] d[y] from every output row y = p - k.
+      int ys[3 * kMaxTaps], nt = 0;
+      float ws[3 * kMaxTaps];
+      const int srcs[3] = {j, -j, 2 * (H - 1) - j};
+      for (int s = 0; s < 3; ++s) {
+        if (s == 1 && !(j >= 1 && j <= R)) continue;
+        if (s == 2 && !(j >= H - 1 - R && j <= H - 2)) continue;
+        for (int k = -R; k <= R; ++k) {
+          const int y = srcs[s] - k;
+          if (y < 0 || y >= H) continue;
+          ys[nt] = y;
+          ws[nt++] = g[k + R];
         }
+      }
+      for (int m = 0; m < 3; ++m) {
+        const float* dm = d + ((size_t)c * 3 + m) * HW;
+        const float* taps[3 * kMaxTaps];
+        for (int t = 0; t < nt; ++t) taps[t] = dm + (size_t)ys[t] * W;
+        taps_sum(cols + ((size_t)c * 3 + m) * HW + (size_t)j * W, W, taps, ws, nt);
       }
     }
     // Adjoint of the row blur (scatter into a padded row, fold the reflection), then
@@ -222,11 +279,21 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
       for (int cy = 0; cy < C * H; ++cy) {
         const int c = cy / H, y = cy % H;
         for (int m = 0; m < 3; ++m) {
-          const float* src = cols.data() + ((size_t)c * 3 + m) * HW + (size_t)y * W;
-          std::fill(pad.begin(), pad.end(), 0.f);
-          for (int k = 0; k <= 2 * R; ++k) {
-            const float gk = g[k];
-            for (int x = 0; x < W; ++x) pad[x + k] += gk * src[x];
+          const float* src = cols + ((size_t)c * 3 + m) * HW + (size_t)y * W;
+          // Padded entry p received g[k] src[p - k] for k = 0 .. 2R (those with 0 <= p - k < W),
+          // summed in that order: all taps for p in [2R, W), fewer at the two ends.
+          const int lo = std::min(2 * R, W), hi = std::max(W, lo);
+          if (hi > lo) {
+            const float* taps[kMaxTaps];
+            for (int k = 0; k <= 2 * R; ++k) taps[k] = src + lo - k;
+            taps_sum(pad.data() + lo, hi - lo, taps, g, 2 * R + 1);
+          }
+          for (int p = 0; p < PW; ++p) {
+            if (p >= lo && p < hi) continue;
+            float a = 0.f;
+            for (int k = 0; k <= 2 * R; ++k)
+              if (p - k >= 0 && p - k < W) a = __builtin_fmaf(g[k], src[p - k], a);
+            pad[p] = a;
           }
           float* o = adj.data() + (size_t)m * W;
           for (int x = 0; x < W; ++x) o[x] = pad[x + R];

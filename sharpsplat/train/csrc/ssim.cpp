@@ -11,6 +11,8 @@
 // tests/train/test_fused_ssim.py checks values and gradients against the tensor version.
 #include <torch/extension.h>
 
+#include <omp.h>
+
 #include <algorithm>
 #include <cmath>
 #include <vector>
@@ -114,6 +116,54 @@ void check(const torch::Tensor& pred, const torch::Tensor& target, const torch::
   TORCH_CHECK(pred.size(2) > R && pred.size(3) > R, "image smaller than the window's radius");
 }
 
+// d loss / d (mu_x, e_xx, e_xy) along one row (pixels r0 .. r0 + W - 1) of one channel, from its
+// moments mp [5][H][W] and d loss / d S (per pixel with a mask, else gs_all). A function of its
+// own, restrict-qualified and without a branch inside, so the compiler vectorises it.
+// S along one row (pixels r0 .. r0 + W - 1) of one channel's moments mp [5][H][W] -> out [W]:
+// ssim_terms' expressions on row pointers, so the compiler vectorises the loop.
+inline void ssim_row(const float* __restrict mp, float* __restrict out, int64_t HW, size_t r0,
+                     int W) {
+  const float* __restrict pmx = mp + r0;
+  const float* __restrict pmy = mp + HW + r0;
+  const float* __restrict pxx = mp + 2 * HW + r0;
+  const float* __restrict pyy = mp + 3 * HW + r0;
+  const float* __restrict pxy = mp + 4 * HW + r0;
+  for (int x = 0; x < W; ++x) {
+    const float mx = pmx[x], my = pmy[x];
+    const float a1 = 2.f * mx * my + kC1, a2 = 2.f * (pxy[x] - mx * my) + kC2;
+    const float b1 = mx * mx + my * my + kC1, b2 = (pxx[x] - mx * mx) + (pyy[x] - my * my) + kC2;
+    out[x] = a1 * a2 / (b1 * b2);
+  }
+}
+
+template <bool MASK>
+inline void grad_moments_row(const float* __restrict mp, float* __restrict dc,
+                             const float* __restrict gsr, float gs_all, int64_t HW, size_t r0,
+                             int W) {
+  // The five moment rows and three output rows as their own pointers (the vectoriser gives up
+  // on the combined indexing).
+  const float* __restrict pmx = mp + r0;
+  const float* __restrict pmy = mp + HW + r0;
+  const float* __restrict pxx = mp + 2 * HW + r0;
+  const float* __restrict pyy = mp + 3 * HW + r0;
+  const float* __restrict pxy = mp + 4 * HW + r0;
+  float* __restrict o0 = dc + r0;
+  float* __restrict o1 = dc + HW + r0;
+  float* __restrict o2 = dc + 2 * HW + r0;
+  for (int x = 0; x < W; ++x) {
+    const float mx = pmx[x], my = pmy[x];
+    // ssim_terms, spelt out on the row pointers (the same expressions)
+    const float a1 = 2.f * mx * my + kC1, a2 = 2.f * (pxy[x] - mx * my) + kC2;
+    const float b1 = mx * mx + my * my + kC1, b2 = (pxx[x] - mx * mx) + (pyy[x] - my * my) + kC2;
+    const float den = b1 * b2;
+    const float s = a1 * a2 / den;
+    const float gs = MASK ? gsr[x] : gs_all;
+    o0[x] = gs * (2.f * my * (a2 - a1) / den - 2.f * mx * s * (1.f / b1 - 1.f / b2));
+    o1[x] = gs * (-s / b2);
+    o2[x] = gs * (2.f * a1 / den);
+  }
+}
+
 double weight_sum(const float* w, int64_t B, int64_t C, int64_t HW) {
   if (!w) return (double)(B * C * HW);
   double s = 0.0;
@@ -143,6 +193,8 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
   rows_buf.resize((size_t)C * kMaps * HW);
   float* rows = rows_buf.data();
   std::vector<double> row_sum((size_t)C * H);
+  std::vector<float> ssim_row_buf((size_t)(par ? omp_get_max_threads() : 1) * W);
+  float* const ssim_buf = ssim_row_buf.data();
   const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
   const int PW = W + 2 * R;
   double total = 0.0;
@@ -183,13 +235,10 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
       const int c = cy / H, y = cy % H;
       float* mp = mb + (size_t)c * kMaps * HW;
       blur_column_row(rows + (size_t)c * kMaps * HW, mp, kMaps, H, W, y, g, R);
+      float* srow = ssim_buf + (size_t)omp_get_thread_num() * W;
+      ssim_row(mp, srow, HW, (size_t)y * W, W);  // vectorised; the sum below stays in order
       double s = 0.0;
-      for (int x = 0; x < W; ++x) {
-        const size_t i = (size_t)y * W + x;
-        const SsimTerms t = ssim_terms(mp, HW, i);
-        const float ssim = t.a1 * t.a2 / (t.b1 * t.b2);
-        s += wb ? (double)wb[i] * ssim : ssim;
-      }
+      for (int x = 0; x < W; ++x) s += wb ? (double)wb[(size_t)y * W + x] * srow[x] : srow[x];
       row_sum[cy] = s;
     }
     for (int cy = 0; cy < C * H; ++cy) total += row_sum[cy];  // in order: thread-count independent
@@ -226,21 +275,24 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
     const float* mb = maps.data_ptr<float>() + (size_t)b * C * kMaps * HW;
     const float* wb = w ? w + (size_t)b * HW : nullptr;
     float* ob = out.data_ptr<float>() + (size_t)b * C * HW;
-#pragma omp parallel for schedule(static) if (par)
-    for (int cy = 0; cy < C * H; ++cy) {
-      const int c = cy / H, y = cy % H;
-      const float* mp = mb + (size_t)c * kMaps * HW;
-      float* dc = d + (size_t)c * 3 * HW;
-      for (int x = 0; x < W; ++x) {
-        const size_t i = (size_t)y * W + x;
-        const float mx = mp[i], my = mp[HW + i];
-        const auto [a1, a2, b1, b2] = ssim_terms(mp, HW, i);
-        const float den = b1 * b2;
-        const float s = a1 * a2 / den;
-        const float gs = (float)(-(double)G * (wb ? wb[i] : 1.f) / wsum);  // d loss / d S
-        dc[i] = gs * (2.f * my * (a2 - a1) / den - 2.f * mx * s * (1.f / b1 - 1.f / b2));
-        dc[HW + i] = gs * (-s / b2);
-        dc[2 * HW + i] = gs * (2.f * a1 / den);
+    // d loss / d S per pixel: one value without a mask, else per pixel (the same expression
+    // either way), taken out of the loop below so that loop is plain float and vectorises.
+    const float gs_all = (float)(-(double)G * 1.f / wsum);
+#pragma omp parallel if (par)
+    {
+      std::vector<float> gsrow(wb ? W : 0);
+#pragma omp for schedule(static)
+      for (int cy = 0; cy < C * H; ++cy) {
+        const int c = cy / H, y = cy % H;
+        const float* mp = mb + (size_t)c * kMaps * HW;
+        float* dc = d + (size_t)c * 3 * HW;
+        const size_t r0 = (size_t)y * W;
+        if (wb)
+          for (int x = 0; x < W; ++x) gsrow[x] = (float)(-(double)G * wb[r0 + x] / wsum);
+        if (wb)
+          grad_moments_row<true>(mp, dc, gsrow.data(), gs_all, HW, r0, W);
+        else
+          grad_moments_row<false>(mp, dc, nullptr, gs_all, HW, r0, W);
       }
     }
     // Adjoint of the column blur: row j gathers the window rows p with reflect(p) == j, i.e.
@@ -290,9 +342,9 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
           }
           for (int p = 0; p < PW; ++p) {
             if (p >= lo && p < hi) continue;
-            float a = 0.f;
-            for (int k = 0; k <= 2 * R; ++k)
-              if (p - k >= 0 && p - k < W) a = __builtin_fmaf(g[k], src[p - k], a);
+            float a = 0.f;  // taps k with 0 <= p - k < W, ascending
+            for (int k = std::max(0, p - W + 1), k1 = std::min(2 * R, p); k <= k1; ++k)
+              a = __builtin_fmaf(g[k], src[p - k], a);
             pad[p] = a;
           }
           float* o = adj.data() + (size_t)m * W;

@@ -212,14 +212,27 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
         const int c = cy / H, y = cy % H;
         const float* xr = xb + (size_t)c * HW + (size_t)y * W;
         const float* yr = yb + (size_t)c * HW + (size_t)y * W;
-        for (int i = 0; i < PW; ++i) {
+        // padded entry i is pixel reflect(i - R): the R entries at each end by reflection, the
+        // W between them straight (a loop without indirection, which vectorises)
+        float* __restrict p0 = pad.data();
+        auto end_entry = [&](int i) {
           const int j = reflect(i - R, W);
           const float a = xr[j], t = yr[j];
-          pad[i] = a;
-          pad[PW + i] = t;
-          pad[2 * PW + i] = a * a;
-          pad[3 * PW + i] = t * t;
-          pad[4 * PW + i] = a * t;
+          p0[i] = a;
+          p0[PW + i] = t;
+          p0[2 * PW + i] = a * a;
+          p0[3 * PW + i] = t * t;
+          p0[4 * PW + i] = a * t;
+        };
+        for (int i = 0; i < R; ++i) end_entry(i);
+        for (int i = R + W; i < PW; ++i) end_entry(i);
+        for (int x = 0; x < W; ++x) {
+          const float a = xr[x], t = yr[x];
+          p0[R + x] = a;
+          p0[PW + R + x] = t;
+          p0[2 * PW + R + x] = a * a;
+          p0[3 * PW + R + x] = t * t;
+          p0[4 * PW + R + x] = a * t;
         }
         for (int m = 0; m < kMaps; ++m) {
           const float* pm = pad.data() + (size_t)m * PW;

@@ -24,14 +24,13 @@ constexpr int kMaps = 5;  // mu_x, mu_y, e_xx, e_yy, e_xy
 // Below this many pixels per image the threads' start-up costs more than they save.
 constexpr int64_t kParallelPixels = 16384;
 
-// The four factors of S = a1 a2 / (b1 b2) at pixel i of one channel's moments mp [5][H][W].
+// The four factors of S = a1 a2 / (b1 b2) from one pixel's five moments.
 struct SsimTerms {
   float a1, a2, b1, b2;
 };
-inline SsimTerms ssim_terms(const float* mp, int64_t HW, size_t i) {
-  const float mx = mp[i], my = mp[HW + i];
-  return {2.f * mx * my + kC1, 2.f * (mp[4 * HW + i] - mx * my) + kC2, mx * mx + my * my + kC1,
-          (mp[2 * HW + i] - mx * mx) + (mp[3 * HW + i] - my * my) + kC2};
+inline SsimTerms ssim_terms(float mx, float my, float exx, float eyy, float exy) {
+  return {2.f * mx * my + kC1, 2.f * (exy - mx * my) + kC2, mx * mx + my * my + kC1,
+          (exx - mx * mx) + (eyy - my * my) + kC2};
 }
 
 inline int reflect(int i, int n) { return i < 0 ? -i : (i > n - 1 ? 2 * (n - 1) - i : i); }
@@ -120,7 +119,7 @@ void check(const torch::Tensor& pred, const torch::Tensor& target, const torch::
 // moments mp [5][H][W] and d loss / d S (per pixel with a mask, else gs_all). A function of its
 // own, restrict-qualified and without a branch inside, so the compiler vectorises it.
 // S along one row (pixels r0 .. r0 + W - 1) of one channel's moments mp [5][H][W] -> out [W]:
-// ssim_terms' expressions on row pointers, so the compiler vectorises the loop.
+// row pointers (restrict), so the compiler vectorises the loop.
 inline void ssim_row(const float* __restrict mp, float* __restrict out, int64_t HW, size_t r0,
                      int W) {
   const float* __restrict pmx = mp + r0;
@@ -129,9 +128,7 @@ inline void ssim_row(const float* __restrict mp, float* __restrict out, int64_t 
   const float* __restrict pyy = mp + 3 * HW + r0;
   const float* __restrict pxy = mp + 4 * HW + r0;
   for (int x = 0; x < W; ++x) {
-    const float mx = pmx[x], my = pmy[x];
-    const float a1 = 2.f * mx * my + kC1, a2 = 2.f * (pxy[x] - mx * my) + kC2;
-    const float b1 = mx * mx + my * my + kC1, b2 = (pxx[x] - mx * mx) + (pyy[x] - my * my) + kC2;
+    const auto [a1, a2, b1, b2] = ssim_terms(pmx[x], pmy[x], pxx[x], pyy[x], pxy[x]);
     out[x] = a1 * a2 / (b1 * b2);
   }
 }
@@ -152,9 +149,7 @@ inline void grad_moments_row(const float* __restrict mp, float* __restrict dc,
   float* __restrict o2 = dc + 2 * HW + r0;
   for (int x = 0; x < W; ++x) {
     const float mx = pmx[x], my = pmy[x];
-    // ssim_terms, spelt out on the row pointers (the same expressions)
-    const float a1 = 2.f * mx * my + kC1, a2 = 2.f * (pxy[x] - mx * my) + kC2;
-    const float b1 = mx * mx + my * my + kC1, b2 = (pxx[x] - mx * mx) + (pyy[x] - my * my) + kC2;
+    const auto [a1, a2, b1, b2] = ssim_terms(mx, my, pxx[x], pyy[x], pxy[x]);
     const float den = b1 * b2;
     const float s = a1 * a2 / den;
     const float gs = MASK ? gsr[x] : gs_all;

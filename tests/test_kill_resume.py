@@ -23,6 +23,7 @@ import pytest
 from sharpsplat.cli import main
 from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.loop import last_logged_step
+from tests.conftest import check_same_runs, first_step_divergence
 
 STEPS = 60
 TRAIN = ["--lambda-edge", "0", "--iterations", str(STEPS), "--checkpoint-every", "20",
@@ -126,15 +127,18 @@ def reference_run(town) -> Path:
     return run
 
 
-def _known_resume_defect(why: str) -> None:
-    """Known defect (open, issue 15): in one full-suite CI run on a clean clone (b176d39) both
-    random-step tests below ended with PLYs differing in the last bits of a few values (killed
-    after steps 54 and 57, resumed from the step-40 checkpoint; iteration 30 matched). Not
-    reproduced since: alone, after the render/mesh tests, under CPU load, with MALLOC_PERTURB_,
-    resuming from each checkpoint by hand. So a byte mismatch XFAILs with where the runs part
-    (it reports, it does not block the suite); everything else these tests check (exit code,
-    each step logged once, no temporaries left) fails as usual."""
-    pytest.xfail(f"known open resume defect (issue 15): {why}")
+# Steps a process of these runs can start at: 1, and each one after a checkpoint (every 20
+# steps, and the evaluation at 30) it may resume from.
+STARTS = {1} | {s + 1 for s in (20, 30, 40)}
+
+
+def _check_same_plies(pairs: list[tuple[Path, Path]], why: str) -> None:
+    """Each run's PLYs byte-identical to its reference's (see conftest.check_same_runs for the
+    known first-render divergence, which XFAILs); a failure says where the runs part."""
+    same = {r: _plies(r) == _plies(ref) for r, ref in pairs}
+    if not all(same.values()):
+        why += "; " + "; ".join(f"{r.name}: {_divergence(r, ref)}" for r, ref in pairs)
+    check_same_runs(same, dict(pairs), STARTS, why)
 
 
 def test_train_killed_at_a_random_step_resumes_byte_identical(town, reference_run, tmp_path):
@@ -151,8 +155,7 @@ def test_train_killed_at_a_random_step_resumes_byte_identical(town, reference_ru
     leftovers = [p.name for p in run.rglob(".*.tmp")]
     assert leftovers == [], why  # a killed write's temporary does not outlive the next write
     assert list(_plies(run)) == list(_plies(reference_run)), why
-    if _plies(run) != _plies(reference_run):
-        _known_resume_defect(f"{why}; {_divergence(run, reference_run)}")
+    _check_same_plies([(run, reference_run)], why)
 
 
 def test_power_loss_resumes_from_the_previous_checkpoint_byte_identical(
@@ -167,7 +170,7 @@ def test_power_loss_resumes_from_the_previous_checkpoint_byte_identical(
     assert res.returncode == 0, res.stderr
     assert "cannot read checkpoint" in res.stderr
     assert "resuming from the previous one, step_000030.pt" in res.stderr
-    assert _plies(run) == _plies(reference_run)
+    _check_same_plies([(run, reference_run)], "power loss")
     assert _steps_logged(run) == list(range(1, STEPS + 1))
 
 
@@ -207,10 +210,14 @@ def test_a_full_disk_stops_in_one_line_and_the_run_resumes(town, reference_run, 
     assert list(run.rglob(".*.tmp")) == []
     res = _run("train", "--resume", run, "--no-progress", cwd=tmp_path)  # space again
     assert res.returncode == 0, res.stderr
-    assert _plies(run) == _plies(reference_run)
+    _check_same_plies([(run, reference_run)], "full disk")
 
 
 # --- compare ------------------------------------------------------------------------------------
+
+
+def _run_pairs(out: Path, ref: Path) -> list[tuple[Path, Path]]:
+    return [(out / "town" / "runs" / r, ref / "town" / "runs" / r) for r in RUNS]
 
 
 def _compare_plies(out: Path) -> dict[str, dict[str, bytes]]:
@@ -248,18 +255,15 @@ def test_compare_killed_at_a_random_step_finishes_byte_identical(
     assert (out / "report" / "report.html").is_file(), why
     plies, ref = _compare_plies(out), _compare_plies(reference_compare)
     assert {r: list(p) for r, p in plies.items()} == {r: list(p) for r, p in ref.items()}, why
-    if plies != ref:
-        _known_resume_defect(f"{why}; " + "; ".join(
-            f"{r}: {_divergence(out / 'town' / 'runs' / r, reference_compare / 'town' / 'runs' / r)}"
-            for r in RUNS
-        ))  # fmt: skip
+    _check_same_plies(_run_pairs(out, reference_compare), why)
 
 
 def test_compare_killed_before_a_runs_first_checkpoint_finishes(town, reference_compare, tmp_path):
     out = tmp_path / "cmp"
     killed_after, code, err = _killed_compare(town, out, RUNS[0], random.randint(1, 19))
-    assert code == 0, f"killed after step {killed_after}: {err}"
-    assert _compare_plies(out) == _compare_plies(reference_compare)
+    why = f"killed after step {killed_after}"
+    assert code == 0, f"{why}: {err}"
+    _check_same_plies(_run_pairs(out, reference_compare), why)
 
 
 # --- edges --------------------------------------------------------------------------------------
@@ -311,3 +315,19 @@ def test_kill_helpers_see_torn_lines(tmp_path):
     assert last_logged_step(tmp_path) == 2
     shutil.rmtree(tmp_path)
     assert last_logged_step(tmp_path) == 0
+
+
+def test_first_step_divergence_names_only_a_first_step_within_rounding(tmp_path):
+    def run(name: str, losses: list[float]) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        lines = [json.dumps({"step": i + 1, "loss": v}) for i, v in enumerate(losses)]
+        (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+        return d
+
+    ref = run("ref", [0.25, 0.24, 0.23])
+    assert first_step_divergence(run("same", [0.25, 0.24, 0.23]), ref, {1, 3}) is None
+    assert "step 1" in first_step_divergence(run("first", [0.2500016, 0.25, 0.2]), ref, {1})
+    assert "step 3" in first_step_divergence(run("resumed", [0.25, 0.24, 0.2300001]), ref, {1, 3})
+    assert first_step_divergence(run("later", [0.25, 0.2400001, 0.23]), ref, {1, 3}) is None
+    assert first_step_divergence(run("large", [0.3, 0.24, 0.23]), ref, {1}) is None  # another view

@@ -19,8 +19,8 @@ def strecha_root() -> Path:
 
 
 # --- the known first-render divergence (issue 15) ----------------------------------------------
-# Under CPU load, about one training process in 30-40 (measured: 4 of 120 plain 60-step runs of
-# a 12-view 64x48 town, four processes at once on 2 cores) renders its *first* step slightly
+# Under CPU load, about one training process in 30-40 (measured: 4 of 151 60-step runs of a
+# 12-view 64x48 town, four or five processes at once on 2 cores) renders its *first* step slightly
 # differently: the same parameters, view, background and projected means, an image ~1e-6 off
 # in nearly every pixel, and always the same alternative image. Later renders of that process
 # are normal, and none of 4,900 repeated renders inside running processes differed. Not the

@@ -23,12 +23,17 @@ def strecha_root() -> Path:
 # 12-view 64x48 town, four or five processes at once on 2 cores) renders its *first* step slightly
 # differently: the same parameters, view, background and projected means, an image ~1e-6 off
 # in nearly every pixel, and always the same alternative image. Later renders of that process
-# are normal, and none of 4,900 repeated renders inside running processes differed. Not the
+# are normal, and none of 4,891 repeated renders inside running processes differed. Not the
 # hash seed, not the heap's contents (MALLOC_PERTURB_), not the thread count. Cause open. Runs
 # that must match byte for byte then part at the first step of one process: step 1, or the
 # step after the checkpoint a process resumed from. A defect of resuming or restarting shows
 # otherwise: at a later step, or as a large difference (another view, another state).
 FIRST_STEP_REL = 1e-4  # the measured first-render divergence moves step 1's loss by ~7e-6
+
+
+def process_first_steps(checkpoints: tuple[int, ...]) -> set[int]:
+    """The steps a process of a run can start at: 1, and each one after a checkpoint step."""
+    return {1} | {s + 1 for s in checkpoints}
 
 
 def first_step_divergence(run: Path, ref: Path, starts: set[int]) -> str | None:

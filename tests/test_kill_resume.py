@@ -23,7 +23,7 @@ import pytest
 from sharpsplat.cli import main
 from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.loop import last_logged_step
-from tests.conftest import check_same_runs, first_step_divergence
+from tests.conftest import check_same_runs, first_step_divergence, process_first_steps
 
 STEPS = 60
 TRAIN = ["--lambda-edge", "0", "--iterations", str(STEPS), "--checkpoint-every", "20",
@@ -127,9 +127,7 @@ def reference_run(town) -> Path:
     return run
 
 
-# Steps a process of these runs can start at: 1, and each one after a checkpoint (every 20
-# steps, and the evaluation at 30) it may resume from.
-STARTS = {1} | {s + 1 for s in (20, 30, 40)}
+STARTS = process_first_steps((20, 30, 40))  # checkpoints: every 20 steps, and the eval at 30
 
 
 def _check_same_plies(pairs: list[tuple[Path, Path]], why: str) -> None:

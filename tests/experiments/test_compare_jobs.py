@@ -19,7 +19,7 @@ import pytest
 from sharpsplat.cli import main
 from sharpsplat.experiments.parallel import resolve_jobs
 from sharpsplat.train.loop import last_logged_step
-from tests.conftest import check_same_runs
+from tests.conftest import check_same_runs, process_first_steps
 
 STEPS = 60
 COMPARE = ["--iterations", str(STEPS), "--eval-at", "30", "--no-lpips", "--masks", "scene",
@@ -42,7 +42,7 @@ def _compare(town: Path, out: Path, *extra: object, threads: int) -> subprocess.
                           capture_output=True, text=True, env=_env(threads), timeout=600)  # fmt: skip
 
 
-STARTS = {1} | {s + 1 for s in (20, 30, 40)}  # steps a process can start at (checkpoints)
+STARTS = process_first_steps((20, 30, 40))  # checkpoints: every 20 steps, and the eval at 30
 
 
 def _check_same(out: Path, ref_plies: dict[str, bytes], town: Path, why: str) -> None:

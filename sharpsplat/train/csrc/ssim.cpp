@@ -115,9 +115,6 @@ void check(const torch::Tensor& pred, const torch::Tensor& target, const torch::
   TORCH_CHECK(pred.size(2) > R && pred.size(3) > R, "image smaller than the window's radius");
 }
 
-// d loss / d (mu_x, e_xx, e_xy) along one row (pixels r0 .. r0 + W - 1) of one channel, from its
-// moments mp [5][H][W] and d loss / d S (per pixel with a mask, else gs_all). A function of its
-// own, restrict-qualified and without a branch inside, so the compiler vectorises it.
 // S along one row (pixels r0 .. r0 + W - 1) of one channel's moments mp [5][H][W] -> out [W]:
 // row pointers (restrict), so the compiler vectorises the loop.
 inline void ssim_row(const float* __restrict mp, float* __restrict out, int64_t HW, size_t r0,
@@ -133,6 +130,9 @@ inline void ssim_row(const float* __restrict mp, float* __restrict out, int64_t 
   }
 }
 
+// d loss / d (mu_x, e_xx, e_xy) along one row (pixels r0 .. r0 + W - 1) of one channel, from its
+// moments mp [5][H][W] and d loss / d S (per pixel with a mask, else gs_all). A function of its
+// own, restrict-qualified and without a branch inside, so the compiler vectorises it.
 template <bool MASK>
 inline void grad_moments_row(const float* __restrict mp, float* __restrict dc,
                              const float* __restrict gsr, float gs_all, int64_t HW, size_t r0,

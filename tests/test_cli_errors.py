@@ -137,12 +137,11 @@ def test_a_run_stopped_before_its_first_checkpoint_starts_again(tmp_path, capsys
 # --- Bad inputs, one subprocess each, as a user meets them ---------------------------------------
 # Each case: the exit code (1, or 2 for a flag argparse refuses), exactly one line on stderr
 # (`sharpsplat VERB: error: ...`, no traceback), and nothing half-written (the case's outputs
-# absent). The cases run two at a time in one fixture (a subprocess is mostly Python and torch
-# starting up), each test then checks its own. docs/data.md, "What each input problem gives",
+# absent). The cases run two at a time in one fixture, through tests/cli_server.py (a real
+# subprocess per case is mostly torch being imported), each test then checks its own. docs/data.md, "What each input problem gives",
 # lists them with what to do.
 
 import dataclasses  # noqa: E402
-import os  # noqa: E402
 import shutil  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from concurrent.futures import ThreadPoolExecutor  # noqa: E402
@@ -150,6 +149,8 @@ from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from PIL import Image  # noqa: E402
+
+from tests.cli_server import run_cli  # noqa: E402
 
 _QUICK = ["--lambda-edge", "0", "--iterations", "2", "--no-progress"]
 
@@ -412,18 +413,9 @@ CASES = [
 ]  # fmt: skip
 
 
-def _cli_env() -> dict[str, str]:
-    env = {**os.environ, "PYTHONWARNINGS": "default"}
-    for k in ("SHARPSPLAT_DEBUG", "SHARPSPLAT_CACHE"):
-        env.pop(k, None)
-    return env
-
-
 def _run_cli(args: list, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "sharpsplat.cli", *map(str, args)],
-        capture_output=True, text=True, cwd=cwd, env=_cli_env(), timeout=300,
-    )  # fmt: skip
+    """`python -m sharpsplat.cli ARGS` in CWD, as from a user's shell (tests/cli_server.py)."""
+    return run_cli(args, cwd)
 
 
 @pytest.fixture(scope="module")

@@ -5,13 +5,13 @@ with at most one line saying what was done. docs/data.md, "What each input probl
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from tests.cli_server import run_cli
 
 from .test_reader import H, W, encode, grey16, photo, png16, target, write_dataset
 
@@ -19,17 +19,8 @@ TRAIN = ["--iterations", "2", "--lambda-edge", "0", "--test-every", "0", "--no-p
 
 
 def cli(*args: object, cwd: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONWARNINGS": "default"}
-    env.pop("SHARPSPLAT_DEBUG", None)
-    env.pop("SHARPSPLAT_CACHE", None)
-    return subprocess.run(
-        [sys.executable, "-m", "sharpsplat.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        env=env,
-        timeout=300,
-    )
+    """`python -m sharpsplat.cli ARGS` in CWD, as from a user's shell (tests/cli_server.py)."""
+    return run_cli(list(args), cwd)
 
 
 def error_line(res: subprocess.CompletedProcess, verb: str) -> str:

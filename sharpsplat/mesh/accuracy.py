@@ -80,20 +80,43 @@ class Crop:
     z_min: float = Z_MIN_M
 
     def mask(self, pts: np.ndarray) -> np.ndarray:
+        """``pts`` [P, 3] -> [P] bool, inside some footprint's crop."""
         keep = np.zeros(len(pts), bool)
+        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
         for fp in self.footprints:
             h = fp.hull
             edge = np.roll(h, -1, axis=0) - h
             out_n = np.stack([edge[:, 1], -edge[:, 0]], 1)  # outward for counter-clockwise
             out_n /= np.linalg.norm(out_n, axis=1, keepdims=True)
-            signed = np.einsum("pkj,kj->pk", pts[:, None, :2] - h[None], out_n)
-            inside = signed.max(1) <= self.margin
-            inside &= (pts[:, 2] >= self.z_min) & (pts[:, 2] <= fp.top + self.margin)
-            keep |= inside
+            # The half-plane test runs only on points it could keep (the full test on every
+            # point cost ~1 s per call for a 64x48 town): not kept yet, in the z range, and in
+            # the hull's box grown by how far the grown half-planes reach past a corner.
+            cand = ~keep & (z >= self.z_min) & (z <= fp.top + self.margin)
+            reach = _corner_reach(out_n, self.margin)
+            if reach is not None:
+                lo, hi = h.min(0) - reach, h.max(0) + reach
+                cand &= (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
+            idx = np.flatnonzero(cand)
+            signed = np.einsum("pkj,kj->pk", pts[idx, None, :2] - h[None], out_n)
+            keep[idx[signed.max(1) <= self.margin]] = True
         return keep
 
     def to_json(self) -> dict[str, Any]:
         return {"margin": self.margin, "z_min": self.z_min, "footprints": len(self.footprints)}
+
+
+def _corner_reach(out_n: np.ndarray, margin: float) -> float | None:
+    """How far beyond its convex polygon (unit outward edge normals ``out_n`` [k, 2]) the
+    region {p : n_k . (p - h_k) <= margin for all k} reaches: a corner whose normals turn by
+    phi moves out by margin / cos(phi / 2). None when that is unbounded or not finite."""
+    if margin <= 0:
+        return 0.0  # the region lies inside the polygon
+    cos_turn = np.sum(out_n * np.roll(out_n, 1, axis=0), axis=1)
+    cos_half = np.sqrt(np.clip((1.0 + cos_turn) / 2.0, 0.0, 1.0))
+    c = float(cos_half.min()) if len(cos_half) else 0.0
+    if not (math.isfinite(c) and c > 1e-6):
+        return None
+    return margin / c * (1 + 1e-6) + 1e-9  # slack for rounding: a candidate too many is fine
 
 
 def footprints_from_groups(v: np.ndarray, t: np.ndarray, group: np.ndarray) -> list[Footprint]:

@@ -89,6 +89,40 @@ def test_an_empty_prediction_and_the_crop():
     assert inside.tolist() == [True, True, False, False]
 
 
+def _mask_every_point(crop: Crop, pts: np.ndarray) -> np.ndarray:
+    """The crop's definition, tested on every point against every footprint."""
+    keep = np.zeros(len(pts), bool)
+    for fp in crop.footprints:
+        edge = np.roll(fp.hull, -1, axis=0) - fp.hull
+        n = np.stack([edge[:, 1], -edge[:, 0]], 1)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        signed = np.einsum("pkj,kj->pk", pts[:, None, :2] - fp.hull[None], n)
+        z_ok = (pts[:, 2] >= crop.z_min) & (pts[:, 2] <= fp.top + crop.margin)
+        keep |= (signed.max(1) <= crop.margin) & z_ok
+    return keep
+
+
+def test_the_crop_keeps_what_testing_every_point_keeps():
+    # The crop tests only candidates near each footprint; near sharp corners the grown
+    # half-planes reach far beyond the footprint's box (margin / cos(turn / 2)), so the
+    # candidates must reach as far. Thin triangles and random hulls, points dense at corners.
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(3)
+    fps = [Footprint(np.array([[0, 0], [10, 0], [10, 0.3]], float), top=5.0)]  # a 1.7 deg corner
+    for _ in range(6):
+        p = rng.normal(size=(8, 2)) * rng.uniform(0.5, 4, 2) + rng.uniform(-20, 20, 2)
+        fps.append(Footprint(p[ConvexHull(p).vertices], top=float(rng.uniform(1, 8))))
+    crop = Crop(fps, margin=1.0, z_min=0.5)
+    corners = np.concatenate([fp.hull for fp in fps])
+    near = corners[rng.integers(0, len(corners), 40_000)] + rng.normal(size=(40_000, 2)) * 8
+    pts = np.concatenate([near, rng.uniform(-30, 30, (20_000, 2))])
+    pts = np.concatenate([pts, rng.uniform(0, 9, (len(pts), 1))], 1)
+    got, want = crop.mask(pts), _mask_every_point(crop, pts)
+    assert want.sum() > 1000 and (~want).sum() > 1000
+    np.testing.assert_array_equal(got, want)
+
+
 def test_the_town_surface_is_the_outside_of_every_building(tmp_path):
     town = layout.build_town(0)
     v, t, owner = building_surface(town)

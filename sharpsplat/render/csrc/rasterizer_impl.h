@@ -22,7 +22,13 @@
 // contributes nothing, and keep every formula's expression as it is (GCC contracts a * b + c
 // into fused multiply-adds by expression shape under the default -ffp-contract=fast).
 
-#include <torch/extension.h>
+// ATen, its thread count and the pybind11 bindings: <torch/extension.h> also pulls in the
+// whole C++ frontend (torch/all.h: nn, optim, data), which none of this uses and which cost
+// about a third of the extensions' compile time (docs/rendering.md).
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/csrc/utils/pybind.h>
+#include <torch/types.h>
 
 #include <omp.h>
 

@@ -20,7 +20,13 @@
 // per-thread buffers (static round-robin tiles) summed in thread order, so gradients are
 // bitwise reproducible for a thread count.
 
-#include <torch/extension.h>
+// ATen, its thread count and the pybind11 bindings: <torch/extension.h> also pulls in the
+// whole C++ frontend (torch/all.h: nn, optim, data), which none of this uses and which cost
+// about a third of the extensions' compile time (docs/rendering.md).
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/csrc/utils/pybind.h>
+#include <torch/types.h>
 #include <omp.h>
 
 #include <algorithm>

@@ -7,7 +7,13 @@
 // it per-op overhead rather than arithmetic. tests/train checks it against the tensor version.
 // Rows are shared among OpenMP threads; sums are taken per row and then added in row order, so
 // the result does not depend on the thread count.
-#include <torch/extension.h>
+// ATen, its thread count and the pybind11 bindings: <torch/extension.h> also pulls in the
+// whole C++ frontend (torch/all.h: nn, optim, data), which none of this uses and which cost
+// about a third of the extensions' compile time (docs/rendering.md).
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/csrc/utils/pybind.h>
+#include <torch/types.h>
 
 #include <algorithm>
 #include <cmath>

@@ -9,7 +9,13 @@
 // blur is a 1D pass along rows and one along columns. Rows are shared among OpenMP threads;
 // sums are taken per row and added in row order, so results do not depend on the thread count.
 // tests/train/test_fused_ssim.py checks values and gradients against the tensor version.
-#include <torch/extension.h>
+// ATen, its thread count and the pybind11 bindings: <torch/extension.h> also pulls in the
+// whole C++ frontend (torch/all.h: nn, optim, data), which none of this uses and which cost
+// about a third of the extensions' compile time (docs/rendering.md).
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/csrc/utils/pybind.h>
+#include <torch/types.h>
 
 #include <omp.h>
 

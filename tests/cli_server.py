@@ -1,6 +1,6 @@
 """`python -m sharpsplat.cli ...` for the bad-input tests, without importing torch each time.
 
-A real subprocess spends ~2-4 s of its life importing torch; the bad-input tests run ~70 of
+A real subprocess spends ~2-4 s of its life importing torch; the bad-input tests run ~75 of
 them, each of which fails within a second of starting. A server process (this file, run as a
 script) imports torch once, then forks one child per command: the child takes the command's
 working folder, environment and argv, points its stdout/stderr at files, and runs the CLI

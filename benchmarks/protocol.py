@@ -969,6 +969,17 @@ def main() -> int:
         n = rescore(args.runs, args.scene, geometry=args.geometry, configs=configs)
         print(f"{n} results rescored", file=sys.stderr)
         return 0
+    try:
+        return _run_seeds(args)
+    except KeyboardInterrupt as e:  # TrainingInterrupted too: its checkpoint is saved
+        where = f" at step {e.step}" if hasattr(e, "step") else ""
+        print(f"protocol: interrupted{where}; the same command goes on from the last "
+              "checkpoint", file=sys.stderr)  # fmt: skip
+        return 130
+
+
+def _run_seeds(args: argparse.Namespace) -> int:
+    """`run`: train and score each seed of ``args`` that has no result yet (or all: --rerun)."""
     for seed in (int(s) for s in args.seeds.split(",")):
         path = result_path(args.scene, args.config, args.method, args.iterations, seed)
         previous = json.loads(path.read_text()) if path.is_file() else None

@@ -120,3 +120,23 @@ def test_runs_started_side_by_side_prepare_a_scene_once(tmp_path, monkeypatch):
         t.join()
     assert got == [out, out]
     assert prepared == ["town96"] and overlaps == [False, False]
+
+
+def test_an_interrupted_protocol_run_says_so_in_one_line(protocol, monkeypatch, capsys):
+    """Ctrl-C of `protocol.py run` (the trainer saves, then raises TrainingInterrupted): exit
+    130 and one line saying the same command goes on, not a traceback."""
+    import sys
+
+    import sharpsplat.experiments.runs as compare
+    from sharpsplat.train.loop import TrainingInterrupted
+
+    def interrupted(cfg, scene=None):
+        raise TrainingInterrupted("interrupted", Path(cfg.out), 17)
+
+    monkeypatch.setattr(compare, "train", interrupted)
+    monkeypatch.setattr(sys, "argv", ["protocol.py", "run", "--scene", "tiny", "--seeds", "1",
+                                      "--iterations", "30"])  # fmt: skip
+    assert protocol.main() == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["protocol: interrupted at step 17; the same command goes on from the last "
+                   "checkpoint"]  # fmt: skip

@@ -23,7 +23,7 @@ import pytest
 from sharpsplat.cli import main
 from sharpsplat.train import checkpoint as ckpt
 from sharpsplat.train.loop import last_logged_step
-from tests.conftest import check_same_runs, first_step_divergence, process_first_steps
+from tests.conftest import check_same_runs, first_difference
 
 STEPS = 60
 TRAIN = ["--lambda-edge", "0", "--iterations", str(STEPS), "--checkpoint-every", "20",
@@ -127,16 +127,12 @@ def reference_run(town) -> Path:
     return run
 
 
-STARTS = process_first_steps((20, 30, 40))  # checkpoints: every 20 steps, and the eval at 30
-
-
 def _check_same_plies(pairs: list[tuple[Path, Path]], why: str) -> None:
-    """Each run's PLYs byte-identical to its reference's (see conftest.check_same_runs for the
-    known first-render divergence, which XFAILs); a failure says where the runs part."""
+    """Each run's PLYs byte-identical to its reference's; a failure says where the runs part."""
     same = {r: _plies(r) == _plies(ref) for r, ref in pairs}
     if not all(same.values()):
         why += "; " + "; ".join(f"{r.name}: {_divergence(r, ref)}" for r, ref in pairs)
-    check_same_runs(same, dict(pairs), STARTS, why)
+    check_same_runs(same, dict(pairs), why)
 
 
 def test_train_killed_at_a_random_step_resumes_byte_identical(town, reference_run, tmp_path):
@@ -315,7 +311,7 @@ def test_kill_helpers_see_torn_lines(tmp_path):
     assert last_logged_step(tmp_path) == 0
 
 
-def test_first_step_divergence_names_only_a_first_step_within_rounding(tmp_path):
+def test_first_difference_names_the_first_step_whose_loss_differs(tmp_path):
     def run(name: str, losses: list[float]) -> Path:
         d = tmp_path / name
         d.mkdir()
@@ -324,8 +320,9 @@ def test_first_step_divergence_names_only_a_first_step_within_rounding(tmp_path)
         return d
 
     ref = run("ref", [0.25, 0.24, 0.23])
-    assert first_step_divergence(run("same", [0.25, 0.24, 0.23]), ref, {1, 3}) is None
-    assert "step 1" in first_step_divergence(run("first", [0.2500016, 0.25, 0.2]), ref, {1})
-    assert "step 3" in first_step_divergence(run("resumed", [0.25, 0.24, 0.2300001]), ref, {1, 3})
-    assert first_step_divergence(run("later", [0.25, 0.2400001, 0.23]), ref, {1, 3}) is None
-    assert first_step_divergence(run("large", [0.3, 0.24, 0.23]), ref, {1}) is None  # another view
+    assert first_difference(run("same", [0.25, 0.24, 0.23]), ref) == (
+        "the losses of all 3 common logged steps agree"
+    )
+    assert first_difference(run("later", [0.25, 0.2400001, 0.2]), ref) == (
+        "losses part at step 2 (0.2400001 vs 0.24)"
+    )

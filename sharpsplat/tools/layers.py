@@ -21,6 +21,7 @@ ROOT_PACKAGE = "sharpsplat"
 # Bottom to top (see ../shared/ARCHITECTURE.md and the README's "How it is built"). A unit may
 # import its own modules and any unit of a lower layer; units of one layer stay independent.
 LAYERS: tuple[tuple[str, ...], ...] = (
+    ("sharpsplat.vml_warmup",),  # the package's __init__ runs it as torch is imported
     ("sharpsplat", "sharpsplat.atomic", "sharpsplat.options", "sharpsplat.extensions"),
     ("sharpsplat.config",),
     ("sharpsplat.scene", "sharpsplat.render"),

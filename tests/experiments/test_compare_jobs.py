@@ -19,7 +19,7 @@ import pytest
 from sharpsplat.cli import main
 from sharpsplat.experiments.parallel import resolve_jobs
 from sharpsplat.train.loop import last_logged_step
-from tests.conftest import check_same_runs, process_first_steps
+from tests.conftest import check_same_runs
 
 STEPS = 60
 COMPARE = ["--iterations", str(STEPS), "--eval-at", "30", "--no-lpips", "--masks", "scene",
@@ -42,19 +42,16 @@ def _compare(town: Path, out: Path, *extra: object, threads: int) -> subprocess.
                           capture_output=True, text=True, env=_env(threads), timeout=600)  # fmt: skip
 
 
-STARTS = process_first_steps((20, 30, 40))  # checkpoints: every 20 steps, and the eval at 30
-
-
 def _check_same(out: Path, ref_plies: dict[str, bytes], town: Path, why: str) -> None:
-    """The runs' PLYs equal the one-thread sequential compare's (tests/conftest.py
-    check_same_runs: the known first-render divergence XFAILs, anything else fails)."""
+    """The runs' PLYs equal the one-thread sequential compare's (a failure says at which
+    logged step each differing run parts: tests/conftest.py check_same_runs)."""
     plies = _plies(out)
     assert plies.keys() == ref_plies.keys(), why
     ref = town.parent / "sequential"  # one_thread_sequential's compare
     runs = {out / "town" / "runs" / r: ref / "town" / "runs" / r for r in RUNS}
     same = {d: all(plies[k] == ref_plies[k] for k in plies if k.startswith(d.name + "/"))
             for d in runs}  # fmt: skip
-    check_same_runs(same, runs, STARTS, why)
+    check_same_runs(same, runs, why)
 
 
 def _plies(out: Path) -> dict[str, bytes]:

@@ -633,14 +633,17 @@ static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* 
   return bins;
 }
 
-// Everything the tile loops read about one Gaussian, packed into 48 bytes so a tile's gather
-// touches one cache line per Gaussian. dymax bounds the rows it can reach: along a row at
-// offset dy the largest power is -dy^2 (c - b^2/a) / 2, so rows with |dy| > dymax have no
-// pixel with alpha >= 1/255. Margins make the bound conservative (a row too many costs time,
-// never one too few); dymax < 0 means no row at all (opacity below 1/255).
+// Everything the tile loops read about one Gaussian, packed into 64 bytes (one cache line per
+// Gaussian in a tile's gather). dymax bounds the rows it can reach: along a row at offset dy
+// the largest power is -dy^2 (c - b^2/a) / 2, so rows with |dy| > dymax have no pixel with
+// alpha >= 1/255. Margins make the bound conservative (a row too many costs time, never one
+// too few); dymax < 0 means no row at all (opacity below 1/255). pmin: no pixel whose power
+// is below it reaches alpha 1/255 (o e^power < 1/255), with a margin: a row segment with every
+// power below it is skipped before its exp (it would change nothing).
 struct Packed {
-  float x, y, a, b, c, o, r, g, bl, z, dymax, dxmax;
+  float x, y, a, b, c, o, r, g, bl, z, dymax, dxmax, pmin, pad0, pad1, pad2;
 };
+constexpr int PACKED_FLOATS = (int)(sizeof(Packed) / sizeof(float));
 
 // P[s] = Gaussian order[s]: packed in depth order, so each tile's depth-sorted list walks P
 // forwards (prefetch-friendly) instead of jumping around it.
@@ -663,6 +666,8 @@ static void pack(Packed* P, const int32_t* order, int64_t V, const float* m2, co
     const float q = std::max(p.c - p.b * p.b / p.a, 0.f) * (1.f - 1e-4f);
     const float thr = p.o > ALPHA_MIN ? std::log(p.o * 255.f) + 1e-3f : -1.f;
     p.dymax = thr < 0.f ? -1.f : (q > 0.f ? std::sqrt(2.f * thr / q) + 1e-3f : 1e30f);
+    p.pmin = thr < 0.f ? 0.f : -thr;  // o e^power >= 1/255 needs power >= -log(255 o) > -thr
+    p.pad0 = p.pad1 = p.pad2 = 0.f;
     // The same bound by columns (largest power along a column at offset dx: -dx^2 (a - b^2/c) / 2).
     const float qx = std::max(p.a - p.b * p.b / p.c, 0.f) * (1.f - 1e-4f);
     p.dxmax = thr < 0.f ? -1.f : (qx > 0.f ? std::sqrt(2.f * thr / qx) + 1e-3f : 1e30f);
@@ -672,11 +677,11 @@ static void pack(Packed* P, const int32_t* order, int64_t V, const float* m2, co
 // Per-tile copy of the Gaussians' data, structure-of-arrays, so the lane loops read
 // contiguously, plus for each Gaussian the tile rows [row0, row1) it can reach.
 struct TileData {
-  std::vector<float> x, y, a, b, c, o, r, g, bl, z;
+  std::vector<float> x, y, a, b, c, o, r, g, bl, z, pmin;
   std::vector<int32_t> row0, row1;
   // Pixel centres of the tile: rows y0 + 0.5 .. y0 + rows - 0.5, columns cx0 .. cx1.
   void load(const int32_t* ids, int n, const Packed* P, int y0, int rows, float cx0, float cx1) {
-    for (auto* v : {&x, &y, &a, &b, &c, &o, &r, &g, &bl, &z}) v->resize(n);
+    for (auto* v : {&x, &y, &a, &b, &c, &o, &r, &g, &bl, &z, &pmin}) v->resize(n);
     row0.resize(n);
     row1.resize(n);
     const float lo_y = (float)y0 + 0.5f;
@@ -693,6 +698,7 @@ struct TileData {
       g[k] = p.g;
       bl[k] = p.bl;
       z[k] = p.z;
+      pmin[k] = p.pmin;
       // Nothing in this tile can reach alpha 1/255 (a pixel of margin on top of the bound's):
       // skipping it changes no pixel, forward or backward.
       if (p.dymax < 0.f || p.x + p.dxmax + 1.f < cx0 || p.x - p.dxmax - 1.f > cx1) {
@@ -737,11 +743,26 @@ static inline F px_eval(const GK& g, F px, float dy, F& dx, F& power, F& oa) {
 template <class F>
 static inline auto px_valid(F power, F al) { return msk(power <= 0.f) & msk(al >= ALPHA_MIN); }
 
+// Whether any pixel of segment px on the row at dy can pass px_valid: its power (the same
+// expression as px_eval's) at least pmin. A segment without one is skipped whole, exactly (no
+// lane would change), and without its exp.
+static inline bool seg_reaches(const GK& g, const vf& px, float dy, float pmin) {
+  vi reach;
+  lanewise(
+      [&](auto px, auto& reach) {
+        const auto dx = g.x - px;
+        const auto power = -0.5f * (g.a * dx * dx + g.c * dy * dy) - g.b * dx * dy;
+        reach = msk(power >= pmin);
+      },
+      px, reach);
+  return any(reach);
+}
+
 }  // namespace
 
 // -> image [H,W,3], alpha [H,W,1], depth [H,W,1], tile offsets, tile ids, last [H*W] (number of
 // list entries up to and including each pixel's last contributor), T_final [H*W], the depth
-// order [V] and the packed records [V, 12] (for the backward, which reads the same ones)
+// order [V] and the packed records [V, 16] (for the backward, which reads the same ones)
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                              torch::Tensor opacities, torch::Tensor depths, torch::Tensor radii,
                                              torch::Tensor rects, int64_t width, int64_t height,
@@ -776,8 +797,8 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   // Reused across calls (no fresh pages to fault in). thread_local belongs to the calling
   // thread: the parallel regions below must use these pointers, never the names.
   // Returned to the caller for the backward, which reads the same records (no second pack).
-  static_assert(sizeof(Packed) == 12 * sizeof(float), "Packed is 12 floats");
-  auto packed = torch::empty({(int64_t)bins.order.size(), 12}, f32);
+  static_assert(sizeof(Packed) == 64, "Packed is one cache line");
+  auto packed = torch::empty({(int64_t)bins.order.size(), PACKED_FLOATS}, f32);
   pack(reinterpret_cast<Packed*>(packed.data_ptr<float>()), bins.order.data(), (int64_t)bins.order.size(), m2,
        con, col, op, dep);
   const Packed* P = reinterpret_cast<const Packed*>(packed.data_ptr<float>());
@@ -814,10 +835,12 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       for (int k = 0; k < n && n_alive > 0; ++k) {
         const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
         const GK g{td.x[k], td.y[k], td.a[k], td.b[k], td.c[k], td.o[k]};
+        const float pmin = td.pmin[k];
         for (int r = td.row0[k] * SEGS; r < td.row1[k] * SEGS; ++r) {
           if (!seg_alive[r]) continue;
           const float py = (float)(y0 + r / SEGS) + 0.5f;
           const float dy = g.y - py;
+          if (!seg_reaches(g, PX[r % SEGS], dy, pmin)) continue;
           vi stop;
           lanewise(
               [&](auto px, auto& T, auto& Cr, auto& Cg, auto& Cb, auto& Cd, auto& lst, auto& alive, auto& stop) {
@@ -910,7 +933,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   float lane[LANES];
   for (int l = 0; l < LANES; ++l) lane[l] = (float)l + 0.5f;
 
-  TORCH_CHECK(packed.numel() == V * 12, "rasterize_backward: packed records do not match the order");
+  TORCH_CHECK(packed.numel() == V * PACKED_FLOATS, "rasterize_backward: packed records do not match the order");
   const Packed* P = reinterpret_cast<const Packed*>(packed.data_ptr<float>());
 
   auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
@@ -984,7 +1007,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         for (int k = kmax - 1; k >= 0; --k) {
           const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
           const GK g{td.x[k], td.y[k], td.a[k], td.b[k], td.c[k], td.o[k]};
-          const float ga = g.a, gb = g.b, gc = g.c, go = g.o;
+          const float ga = g.a, gb = g.b, gc = g.c, go = g.o, pmin = td.pmin[k];
           // per-Gaussian sums over the tile, by lane: mx my a b c r g b o z (|mx| |my|)
           vf acc[NG];
           for (int j = 0; j < NG; ++j) acc[j] = splat(0.f);
@@ -993,6 +1016,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
             if (k >= row_kmax[r]) continue;
             const float py = (float)(y0 + r / SEGS) + 0.5f;
             const float dy = g.y - py;
+            if (!seg_reaches(g, PX[r % SEGS], dy, pmin)) continue;
             vf dx, G, oa, al;
             vi valid;
             lanewise(

@@ -16,8 +16,8 @@ imported (or at once if torch already is), so every entry point gets it without 
 from __future__ import annotations
 
 # The float ops whose results depend on MKL's instruction set on torch 2.13 (so they run through
-# VML: tests/test_vml_warmup.py finds them afresh), plus abs, sin and cos, which ATen's vml.h
-# also routes there. Warming an op that does not use VML costs nothing but the call.
+# VML: tests/test_vml_warmup.py finds them afresh), plus abs and float32 sin / cos, whose bits did
+# not change with it here (VML may compute them all the same); an op outside VML costs the call.
 VML_OPS = ("abs", "acos", "asin", "atan", "cos", "erf", "erfc", "erfinv", "exp", "log", "log10",
            "log2", "sin", "sqrt", "tan", "tanh")  # fmt: skip
 
@@ -26,7 +26,8 @@ _warmed = False
 
 def warm_up() -> None:
     """Call every VML op once on one element (below ATen's grain: this thread only), for
-    float32 and float64. Idempotent; a few hundred microseconds the first time."""
+    float32 and float64. Idempotent; 3-50 ms the first time (measured under load, the larger
+    where MKL initialises in it)."""
     global _warmed
     if _warmed:
         return

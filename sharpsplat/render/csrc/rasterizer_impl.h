@@ -728,13 +728,16 @@ struct GK {
   float x, y, a, b, c, o;
 };
 
-// The one formula for power and alpha of Gaussian g at a pixel (or segment) column px, on the
-// row with dy = g.y - py; shared by forward and backward so both make the same skip decisions
-// bit for bit. Returns G = exp(power); alpha (unclamped) via oa.
+// The one formula for the power of Gaussian g at a pixel (or segment) column px, on the row
+// with dy = g.y - py, and from it G = exp(power) and alpha (unclamped) oa = o G; shared by
+// forward and backward so both make the same skip decisions bit for bit.
 template <class F>
-static inline F px_eval(const GK& g, F px, float dy, F& dx, F& power, F& oa) {
+static inline F px_power(const GK& g, F px, float dy, F& dx) {
   dx = g.x - px;
-  power = -0.5f * (g.a * dx * dx + g.c * dy * dy) - g.b * dx * dy;
+  return -0.5f * (g.a * dx * dx + g.c * dy * dy) - g.b * dx * dy;
+}
+template <class F>
+static inline F px_alpha(const GK& g, F power, F& oa) {
   F G = vexp(power);
   oa = g.o * G;
   return G;
@@ -743,18 +746,17 @@ static inline F px_eval(const GK& g, F px, float dy, F& dx, F& power, F& oa) {
 template <class F>
 static inline auto px_valid(F power, F al) { return msk(power <= 0.f) & msk(al >= ALPHA_MIN); }
 
-// Whether any pixel of segment px on the row at dy can pass px_valid: its power (the same
-// expression as px_eval's) at least pmin. A segment without one is skipped whole, exactly (no
-// lane would change), and without its exp.
-static inline bool seg_reaches(const GK& g, const vf& px, float dy, float pmin) {
+// Segment px's dx and power on the row at dy, and whether any of its pixels can pass
+// px_valid: power at least pmin. A segment without one is skipped whole, exactly (no lane
+// would change), and without its exp.
+static inline bool seg_power(const GK& g, const vf& px, float dy, float pmin, vf& dx, vf& power) {
   vi reach;
   lanewise(
-      [&](auto px, auto& reach) {
-        const auto dx = g.x - px;
-        const auto power = -0.5f * (g.a * dx * dx + g.c * dy * dy) - g.b * dx * dy;
+      [&](auto px, auto& dx, auto& power, auto& reach) {
+        power = px_power(g, px, dy, dx);
         reach = msk(power >= pmin);
       },
-      px, reach);
+      px, dx, power, reach);
   return any(reach);
 }
 
@@ -840,13 +842,14 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
           if (!seg_alive[r]) continue;
           const float py = (float)(y0 + r / SEGS) + 0.5f;
           const float dy = g.y - py;
-          if (!seg_reaches(g, PX[r % SEGS], dy, pmin)) continue;
+          vf sdx, spow;
+          if (!seg_power(g, PX[r % SEGS], dy, pmin, sdx, spow)) continue;
           vi stop;
           lanewise(
-              [&](auto px, auto& T, auto& Cr, auto& Cg, auto& Cb, auto& Cd, auto& lst, auto& alive, auto& stop) {
+              [&](auto power, auto& T, auto& Cr, auto& Cg, auto& Cb, auto& Cd, auto& lst, auto& alive, auto& stop) {
                 using F = std::decay_t<decltype(T)>;
-                F dx, power, al;
-                px_eval(g, px, dy, dx, power, al);
+                F al;
+                px_alpha(g, power, al);
                 al = sel(al < amax, al, bc<F>(amax));
                 const auto valid = alive & px_valid(power, al);
                 const F testT = T * (1.f - al);
@@ -861,7 +864,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
                 lst = sel(contrib, bci<std::decay_t<decltype(lst)>>(k + 1), lst);
                 alive &= ~stop;
               },
-              PX[r % SEGS], T[r], Cr[r], Cg[r], Cb[r], Cd[r], lst[r], alive[r], stop);
+              spow, T[r], Cr[r], Cg[r], Cb[r], Cd[r], lst[r], alive[r], stop);
           if (any(stop) && !any(alive[r])) {
             seg_alive[r] = false;
             --n_alive;
@@ -1016,18 +1019,18 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
             if (k >= row_kmax[r]) continue;
             const float py = (float)(y0 + r / SEGS) + 0.5f;
             const float dy = g.y - py;
-            if (!seg_reaches(g, PX[r % SEGS], dy, pmin)) continue;
-            vf dx, G, oa, al;
+            vf dx, spow;
+            if (!seg_power(g, PX[r % SEGS], dy, pmin, dx, spow)) continue;
+            vf G, oa, al;
             vi valid;
             lanewise(
-                [&](auto px, auto lst, auto& dx, auto& G, auto& oa, auto& al, auto& valid) {
-                  using F = std::decay_t<decltype(dx)>;
-                  F power;
-                  G = px_eval(g, px, dy, dx, power, oa);
+                [&](auto power, auto lst, auto& G, auto& oa, auto& al, auto& valid) {
+                  using F = std::decay_t<decltype(G)>;
+                  G = px_alpha(g, power, oa);
                   al = sel(oa < amax, oa, bc<F>(amax));
                   valid = msk(bci<std::decay_t<decltype(lst)>>(k) < lst) & px_valid(power, al);
                 },
-                PX[r % SEGS], lst[r], dx, G, oa, al, valid);
+                spow, lst[r], G, oa, al, valid);
             if (!any(valid)) continue;
             touched = true;
             lanewise(

@@ -196,6 +196,30 @@ def edge_cache(name: str, data: Path) -> Path:
     return out
 
 
+def scene_fingerprint(data: Path) -> str:
+    """A short hash of the prepared scene's SfM model (cameras, poses, points: sparse/0).
+
+    `prepare` does not give the same points in two processes, so a scene prepared again on a
+    new machine is a different reconstruction; results record this hash so that seeds added
+    later are known to have trained on the same one (`report` flags a mix)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted((data / "sparse" / "0").iterdir()):
+        if f.is_file():
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def fingerprints_of(scene: str) -> dict[str, int]:
+    """The scene fingerprints the stored results of ``scene`` carry, with how many each."""
+    counts: dict[str, int] = {}
+    for r in load_results(scene):
+        if r.get("scene_sha"):
+            counts[r["scene_sha"]] = counts.get(r["scene_sha"], 0) + 1
+    return counts
+
+
 def mask_source(name: str) -> str:
     """The mask source of a scene's edge maps: "scene" (its own exact masks) or "none"."""
     return SCENES[name].get("masks", "none")
@@ -231,6 +255,13 @@ def run_one(
 
     data = scene_dir(scene)
     spec = SCENES[scene]
+    scene_sha = scene_fingerprint(data)
+    others = sorted(set(fingerprints_of(scene)) - {scene_sha})
+    if others:  # said before hours of training, not only in the report
+        print(f"protocol: warning: {scene} was prepared again here (scene {scene_sha}); stored "
+              f"results come from scene {', '.join(others)}: seeds added now train on different "
+              f"SfM points (copy the prepared build/protocol/scenes/{scene} of those runs to keep "
+              "one reconstruction)", file=sys.stderr)  # fmt: skip
     eval_at = tuple(s for s in (2000, 7000, 15000) if s < iterations) + (iterations,)
     cfg = with_values(
         TrainConfig(
@@ -278,6 +309,7 @@ def run_one(
             "iterations": iterations,
             "iteration": it,
             "downscale": spec["downscale"],
+            "scene_sha": scene_sha,
             "train_views": len(scene_obj.train),
             "test_views": len(scene_obj.test),
             "num_gaussians": res.info.get("num_gaussians"),
@@ -820,6 +852,29 @@ def curve_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str
     return lines
 
 
+def reconstructions(recs: list[dict]) -> list[str]:
+    """Report lines for each scene whose results come from more than one preparation (scene
+    fingerprints), or partly from results stored before fingerprints were recorded."""
+    lines = []
+    for sc in sorted({r["scene"] for r in recs}):
+        shas: dict[str, int] = {}
+        unknown = 0
+        for r in recs:
+            if r["scene"] == sc:
+                if r.get("scene_sha"):
+                    shas[r["scene_sha"]] = shas.get(r["scene_sha"], 0) + 1
+                else:
+                    unknown += 1
+        if len(shas) > 1:
+            parts = ", ".join(f"{sha} ({n})" for sha, n in sorted(shas.items()))
+            lines.append(f"- {sc}: results from {len(shas)} different preparations of the "
+                         f"scene (SfM points differ between them): {parts}")  # fmt: skip
+        elif shas and unknown:
+            lines.append(f"- {sc}: {unknown} results stored before the scene fingerprint was "
+                         f"recorded; {sum(shas.values())} from scene {next(iter(shas))}")  # fmt: skip
+    return ["", "Reconstructions:", *lines] if lines else []
+
+
 def report(scene: str | None) -> str:
     recs = load_results(scene)
     groups: dict[tuple, list[dict]] = {}
@@ -844,6 +899,7 @@ def report(scene: str | None) -> str:
         f"{sc} {mask_source(sc)}" + (" (the town's exact building masks)" if mask_source(sc) == "scene"
                                      else " (whole image: no building masks)")
         for sc in shown if sc in SCENES)]  # fmt: skip
+    lines += reconstructions(recs)
     lines += ["", "| scene | iter | A − B | seeds | metric | Δ (A − B) | 95 % CI | verdict |",
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     verdicts = []

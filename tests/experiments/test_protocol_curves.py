@@ -204,3 +204,30 @@ def test_report_compares_methods_budgets_and_names_the_mask_source(protocol, tmp
         ln for ln in text.splitlines() if "nearcam/3dgs 7000 − 2000 iterations | 3/3 | PSNR" in ln
     ]
     assert len(budget) == 1 and budget[0].endswith("| worse |")
+
+
+def test_report_flags_results_from_different_preparations(protocol, tmp_path, monkeypatch):
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+
+    def write(seed, sha):
+        m = {"psnr": 20.0 + seed, "ssim": 0.8, "lpips": 0.2, "edge_psnr": 18.0}
+        rec = {"scene": "fountain-P11", "config": "nearcam", "method": "3dgs", "seed": seed,
+               "iterations": 2000, "iteration": 2000, "mean": m, "num_gaussians": 10,
+               "train_wall_s": 1.0, "per_view": {"a": {"psnr": 20.0}},
+               **({"scene_sha": sha} if sha else {})}  # fmt: skip
+        protocol._write_json(
+            protocol.result_path("fountain-P11", "nearcam", "3dgs", 2000, seed), rec
+        )
+
+    write(1, None)
+    write(2, "aaaa")
+    text = protocol.report("fountain-P11")
+    assert "- fountain-P11: 1 results stored before the scene fingerprint was recorded; 1 from " \
+           "scene aaaa" in text  # fmt: skip
+    write(3, "bbbb")
+    text = protocol.report("fountain-P11")
+    assert "- fountain-P11: results from 2 different preparations of the scene" in text
+    assert "aaaa (1), bbbb (1)" in text
+    write(1, "aaaa")
+    write(3, "aaaa")
+    assert "Reconstructions:" not in protocol.report("fountain-P11")

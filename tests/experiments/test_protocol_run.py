@@ -48,6 +48,7 @@ def test_an_interrupted_run_resumes_and_scores_as_an_uninterrupted_one(protocol,
     (path,) = protocol.run_one("tiny", "nearcam", "sharpsplat", 1, 30)
     reference, ref_rec = _ply(protocol), json.loads(path.read_text())
     assert "resumed_from_step" not in ref_rec
+    assert ref_rec["scene_sha"] == protocol.scene_fingerprint(protocol.scene_dir("tiny"))
 
     real_train = compare.train
 
@@ -140,3 +141,34 @@ def test_an_interrupted_protocol_run_says_so_in_one_line(protocol, monkeypatch, 
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["protocol: interrupted at step 17; the same command goes on from the last "
                    "checkpoint"]  # fmt: skip
+
+
+def test_a_scene_prepared_again_is_named_before_training(protocol, monkeypatch, capsys):
+    """Seeds added on a machine that prepared the scene again (different SfM points) would mix
+    reconstructions: `run` says so before it trains, and not when the scene is the same."""
+    import sharpsplat.experiments.runs as compare
+
+    town = protocol.scene_dir("tiny")
+    sha = protocol.scene_fingerprint(town)
+    assert len(sha) == 16 and sha == protocol.scene_fingerprint(town)
+
+    def stop(cfg, scene=None):  # what is said before training is all this test needs
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(compare, "train", stop)
+    old = {"scene": "tiny", "config": "nearcam", "method": "3dgs", "seed": 1, "iterations": 30,
+           "iteration": 30, "scene_sha": sha}  # fmt: skip
+    protocol._write_json(protocol.result_path("tiny", "nearcam", "3dgs", 30, 1), old)
+    with pytest.raises(KeyboardInterrupt):
+        protocol.run_one("tiny", "nearcam", "3dgs", 2, 30)
+    assert "prepared again" not in capsys.readouterr().err
+    old["scene_sha"] = "0123456789abcdef"
+    protocol._write_json(protocol.result_path("tiny", "nearcam", "3dgs", 30, 1), old)
+    with pytest.raises(KeyboardInterrupt):
+        protocol.run_one("tiny", "nearcam", "3dgs", 2, 30)
+    err = capsys.readouterr().err
+    assert f"tiny was prepared again here (scene {sha})" in err and "0123456789abcdef" in err
+    # a changed point file is a different reconstruction
+    points = town / "sparse" / "0" / "points3D.bin"
+    points.write_bytes(points.read_bytes() + b"\0")
+    assert protocol.scene_fingerprint(town) != sha

@@ -126,6 +126,14 @@ def test_absgrad_parity(sh_degree, seed, aa):
     assert (a_abs[~vis] == 0).all() and (a_abs.sum(-1) > 1.5 * a_grad.abs().sum(-1)).any()
 
 
+def test_absgrad_parity_small_gaussians():
+    # 0.5-3 px footprints: mostly half-segment passes (simd.h), whose |.| sums must match too
+    sc = random_scene(2000, 70, 52, sh_degree=None, radius_px=(0.5, 3.0), seed=33)
+    a_abs, a_grad, _ = _absgrad("cpu", sc)
+    b_abs, b_grad, _ = _absgrad("reference", sc)
+    assert rel_err(a_abs, b_abs) < 1e-4 and rel_err(a_grad, b_grad) < 1e-4
+
+
 @pytest.mark.parametrize("backend", ["cpu", "reference"])
 def test_absgrad_is_the_sum_of_per_pixel_gradient_magnitudes(backend):
     # Definition, by hand: one backward per pixel of a weighted-sum loss gives that pixel's

@@ -32,6 +32,18 @@ def test_parity_random_scenes(n, w, h, sh_degree, seed, fx_ratio, principal):
     assert 0.3 < b.alpha.mean().item() < 1.0
 
 
+@pytest.mark.parametrize("absgrad", [False, True])
+def test_parity_small_gaussians_half_segments(absgrad):
+    # Footprints of 0.5-3 px mostly reach one half of a 16-pixel tile row only, which the
+    # kernels then process as half-width vectors (simd.h, "Half segments"); some straddle the
+    # middle or the tile edges, some reach both halves. (absgrad: its instantiation of the
+    # backward; its own sums are held to the reference in test_antialias.py.)
+    sc = random_scene(2500, 70, 52, sh_degree=3, radius_px=(0.5, 3.0), seed=31)
+    kw = dict(sh_degree=3, background=BG, absgrad=absgrad)
+    a, b, _, _ = compare(sc.args(), kw)
+    assert 0.3 < b.alpha.mean().item() < 1.0
+
+
 def test_parity_alpha_max_and_extra_sh_coefficients():
     # gsplat's alpha_max, and a degree-1 render of degree-3 coefficients (extra ones ignored,
     # their gradient zero).

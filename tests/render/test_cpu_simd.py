@@ -19,6 +19,8 @@ CASES = [
     (400, 75, 53, 3, dict(sh_degree=3, background=BG)),
     (300, 40, 33, None, dict(antialiased=True, eps2d=0.1, absgrad=True)),
     (6, 50, 40, None, dict(alpha_max=0.999)),
+    # small footprints: the half-segment passes (simd.h, "Half segments")
+    (2000, 70, 52, 3, dict(sh_degree=3, background=BG, absgrad=True), (0.5, 3.0)),
 ]
 
 
@@ -31,8 +33,8 @@ def builds():
     return cpu.load_extension_variant(True), cpu.load_extension_variant(False)
 
 
-def _render(monkeypatch, ext, n, w, h, sh_degree, kw):
-    sc = random_scene(n, w, h, sh_degree=sh_degree, seed=n + w)
+def _render(monkeypatch, ext, n, w, h, sh_degree, kw, radius_px=(1.0, 20.0)):
+    sc = random_scene(n, w, h, sh_degree=sh_degree, seed=n + w, radius_px=radius_px)
     monkeypatch.setattr(cpu, "load_extension", lambda: ext)
     out, grads = render_with_grads("cpu", *sc.args(), **kw)
     return out, grads

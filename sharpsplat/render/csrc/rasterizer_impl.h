@@ -11,7 +11,8 @@
 // this file to. Gaussians are binned into 16x16 tiles: one global radix sort by depth, then a
 // stable counting scatter into per-tile lists (so each list is depth-sorted, ties by index).
 // Pixels are processed a tile row segment (one native vector) at a time so the per-Gaussian
-// work vectorises across pixels; backward walks each row back to front from the saved
+// work vectorises across pixels (with AVX-512, half a segment where a Gaussian reaches only
+// that half: simd.h, "Half segments"); backward walks each row back to front from the saved
 // per-pixel stop index, accumulating into per-thread gradient buffers that are summed at the
 // end (no atomics). Optional, compile-time switched so the plain path is untouched: absgrad
 // (the backward also sums |each pixel's dL/dmeans2d|, gsplat's densification statistic).
@@ -39,6 +40,7 @@
 #include <cstdint>
 #include <cstring>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 #include "simd.h"  // native vectors (or scalar lanes), selects, sums, exp
@@ -746,10 +748,11 @@ static inline F px_alpha(const GK& g, F power, F& oa) {
 template <class F>
 static inline auto px_valid(F power, F al) { return msk(power <= 0.f) & msk(al >= ALPHA_MIN); }
 
-// Segment px's dx and power on the row at dy, and whether any of its pixels can pass
-// px_valid: power at least pmin. A segment without one is skipped whole, exactly (no lane
-// would change), and without its exp.
-static inline bool seg_power(const GK& g, const vf& px, float dy, float pmin, vf& dx, vf& power) {
+// Segment px's dx and power on the row at dy, and which halves of it have a pixel that can
+// pass px_valid (power at least pmin): bit 0 the first half, bit 1 the second (`halves`).
+// A segment without one is skipped whole, exactly (no lane would change), and without its
+// exp; one with a single such half runs the pixel kernels on that half (`lanewise_half`).
+static inline int seg_power(const GK& g, const vf& px, float dy, float pmin, vf& dx, vf& power) {
   vi reach;
   lanewise(
       [&](auto px, auto& dx, auto& power, auto& reach) {
@@ -757,7 +760,20 @@ static inline bool seg_power(const GK& g, const vf& px, float dy, float pmin, vf
         reach = msk(power >= pmin);
       },
       px, dx, power, reach);
-  return any(reach);
+  return halves(reach);
+}
+
+// Run kernel k on the whole segment (part 3) or on the one half a Gaussian reaches (part 1:
+// the first, 2: the second).
+template <class K, class... A>
+__attribute__((always_inline)) static inline void lanewise_part(int part, K&& k, A&&... a) {
+  if constexpr (HALVES) {
+    if (part != 3) {
+      lanewise_half(part >> 1, k, std::forward<A>(a)...);
+      return;
+    }
+  }
+  lanewise(k, std::forward<A>(a)...);
 }
 
 }  // namespace
@@ -843,9 +859,11 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
           const float py = (float)(y0 + r / SEGS) + 0.5f;
           const float dy = g.y - py;
           vf sdx, spow;
-          if (!seg_power(g, PX[r % SEGS], dy, pmin, sdx, spow)) continue;
-          vi stop;
-          lanewise(
+          const int part = seg_power(g, PX[r % SEGS], dy, pmin, sdx, spow);
+          if (!part) continue;
+          vi stop = splati(0);  // a half pass sets its half only
+          lanewise_part(
+              part,
               [&](auto power, auto& T, auto& Cr, auto& Cg, auto& Cb, auto& Cd, auto& lst, auto& alive, auto& stop) {
                 using F = std::decay_t<decltype(T)>;
                 F al;
@@ -864,7 +882,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
                 lst = sel(contrib, bci<std::decay_t<decltype(lst)>>(k + 1), lst);
                 alive &= ~stop;
               },
-              spow, T[r], Cr[r], Cg[r], Cb[r], Cd[r], lst[r], alive[r], stop);
+              std::as_const(spow), T[r], Cr[r], Cg[r], Cb[r], Cd[r], lst[r], alive[r], stop);
           if (any(stop) && !any(alive[r])) {
             seg_alive[r] = false;
             --n_alive;
@@ -1012,29 +1030,39 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
           const GK g{td.x[k], td.y[k], td.a[k], td.b[k], td.c[k], td.o[k]};
           const float ga = g.a, gb = g.b, gc = g.c, go = g.o, pmin = td.pmin[k];
           // per-Gaussian sums over the tile, by lane: mx my a b c r g b o z (|mx| |my|)
-          vf acc[NG];
-          for (int j = 0; j < NG; ++j) acc[j] = splat(0.f);
+          // (12 slots either way: without ABS the last two are passed but never written, and a
+          // half pass writes each argument back, so they must not alias acc[0 .. 9])
+          vf acc[12];
+          for (int j = 0; j < 12; ++j) acc[j] = splat(0.f);
           bool touched = false;
           for (int r = td.row0[k] * SEGS; r < td.row1[k] * SEGS; ++r) {
             if (k >= row_kmax[r]) continue;
             const float py = (float)(y0 + r / SEGS) + 0.5f;
             const float dy = g.y - py;
             vf dx, spow;
-            if (!seg_power(g, PX[r % SEGS], dy, pmin, dx, spow)) continue;
+            const int part = seg_power(g, PX[r % SEGS], dy, pmin, dx, spow);
+            if (!part) continue;
             vf G, oa, al;
-            vi valid;
-            lanewise(
+            vi valid = splati(0);  // a half pass sets its half only
+            lanewise_part(
+                part,
                 [&](auto power, auto lst, auto& G, auto& oa, auto& al, auto& valid) {
                   using F = std::decay_t<decltype(G)>;
                   G = px_alpha(g, power, oa);
                   al = sel(oa < amax, oa, bc<F>(amax));
                   valid = msk(bci<std::decay_t<decltype(lst)>>(k) < lst) & px_valid(power, al);
                 },
-                spow, lst[r], G, oa, al, valid);
+                std::as_const(spow), std::as_const(lst[r]), G, oa, al, valid);
             if (!any(valid)) continue;
             touched = true;
-            lanewise(
-                [&](auto dx, auto G, auto oa, auto al, auto valid, auto& T, auto Tf, auto gR, auto gG, auto gB,
+            // a dx and b dx as px_power rounds them: in a whole pass the compiler reuses those
+            // products (so a dx + b dy is not contracted into an FMA), and a half pass must see
+            // the same expressions to give the same bits.
+            vf adx, bdx;
+            lanewise([&](auto dx, auto& adx, auto& bdx) { adx = ga * dx, bdx = gb * dx; }, std::as_const(dx), adx, bdx);
+            lanewise_part(
+                part,
+                [&](auto dx, auto adx, auto bdx, auto G, auto oa, auto al, auto valid, auto& T, auto Tf, auto gR, auto gG, auto gB,
                     auto gD, auto gAb, auto& Sr, auto& Sg, auto& Sb, auto& Sd, auto& a_mx, auto& a_my, auto& a_a,
                     auto& a_b, auto& a_c, auto& a_r, auto& a_g, auto& a_bl, auto& a_o, auto& a_z, auto& a_ax,
                     auto& a_ay) {
@@ -1058,20 +1086,21 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
                   T = sel(valid, Tb, T);
                   const F vpow = go * G * dLda;
                   a_o += G * dLda;
-                  a_mx -= vpow * (ga * dx + gb * dy);
-                  a_my -= vpow * (gc * dy + gb * dx);
+                  a_mx -= vpow * (adx + gb * dy);
+                  a_my -= vpow * (gc * dy + bdx);
                   if constexpr (ABS) {  // |v x| = |v| |x| exactly; own expressions leave the above as is
                     const F avp = vabs(vpow);
-                    a_ax += avp * vabs(ga * dx + gb * dy);
-                    a_ay += avp * vabs(gc * dy + gb * dx);
+                    a_ax += avp * vabs(adx + gb * dy);
+                    a_ay += avp * vabs(gc * dy + bdx);
                   }
                   a_a -= 0.5f * vpow * dx * dx;
                   a_b -= vpow * dx * dy;
                   a_c -= 0.5f * vpow * dy * dy;
                 },
-                dx, G, oa, al, valid, T[r], Tf[r], gR[r], gG[r], gB[r], gD[r], gAb[r], Sr[r], Sg[r], Sb[r], Sd[r],
-                acc[0], acc[1], acc[2], acc[3], acc[4], acc[5], acc[6], acc[7], acc[8], acc[9], acc[ABS ? 10 : 0],
-                acc[ABS ? 11 : 0]);
+                std::as_const(dx), adx, bdx, std::as_const(G), std::as_const(oa), std::as_const(al), std::as_const(valid),
+                T[r], std::as_const(Tf[r]), std::as_const(gR[r]), std::as_const(gG[r]), std::as_const(gB[r]),
+                std::as_const(gD[r]), std::as_const(gAb[r]), Sr[r], Sg[r], Sb[r], Sd[r],
+                acc[0], acc[1], acc[2], acc[3], acc[4], acc[5], acc[6], acc[7], acc[8], acc[9], acc[10], acc[11]);
           }
           if (!touched) continue;
           add_hsums<NG>(mybuf + (size_t)pid[start + k] * NG, acc);  // position in depth order

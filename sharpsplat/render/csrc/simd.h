@@ -16,7 +16,9 @@
 
 #include <cstdint>
 #include <cstring>
+#include <tuple>
 #include <type_traits>
+#include <utility>
 
 namespace {
 
@@ -52,7 +54,7 @@ static inline F bc(float s) {
     return s;
   } else {
 #if SHARPSPLAT_SIMD
-    return vf{} + s;
+    return F{} + s;  // a whole or a half segment (vf, vh)
 #else
     F r;
     for (int l = 0; l < LANES; ++l) r[l] = s;
@@ -75,7 +77,11 @@ static inline I bci(int32_t s) {
   if constexpr (std::is_same_v<I, int32_t>) {
     return s;
   } else {
+#if SHARPSPLAT_SIMD
+    return I{} + s;
+#else
     return splati(s);
+#endif
   }
 }
 static inline int32_t msk(bool b) { return b ? -1 : 0; }
@@ -108,6 +114,46 @@ static inline vi to_int(vf x) { return __builtin_convertvector(x, vi); }
 static inline vf vabs(vf x) { return (vf)((vi)x & 0x7fffffff); }  // clears the sign bit
 #endif
 
+// Half segments. A Gaussian a few pixels wide reaches the 1/255 cut in one half of a 16-pixel
+// segment only; the pixel kernels then run on that half alone, as 256-bit vectors (on
+// AVX-512 machines with one 512-bit FMA unit, such as Skylake-SP, a 256-bit operation has
+// twice the throughput of a 512-bit one), or on half the lanes in the scalar build. Per-pixel
+// operations are independent across lanes and a lane that no pixel of the Gaussian reaches
+// adds exact zeros to every sum, so a half pass gives bitwise what the whole pass gives.
+// Not with 8-lane AVX2 vectors: 128-bit halves have the same throughput as 256-bit wholes,
+// and the half pass measured slower there (docs/rendering.md).
+constexpr bool HALVES = LANES == 16 || !SHARPSPLAT_SIMD;
+constexpr int HL = LANES / 2;
+#if SHARPSPLAT_SIMD
+typedef float vh __attribute__((vector_size(HL * 4)));
+typedef int32_t vhi __attribute__((vector_size(HL * 4)));
+static inline vhi msk(vhi m) { return m; }
+static inline vh fbits(vhi x) { return (vh)x; }
+static inline vhi to_int(vh x) { return __builtin_convertvector(x, vhi); }
+static inline vh vabs(vh x) { return (vh)((vhi)x & 0x7fffffff); }
+template <class T>
+struct half_of_t;
+template <>
+struct half_of_t<vf> {
+  typedef vh type;
+};
+template <>
+struct half_of_t<vi> {
+  typedef vhi type;
+};
+// Half h (0: lanes 0 .. HL-1, 1: the rest) of a segment value, and writing one back.
+template <class T>
+static inline typename half_of_t<T>::type get_half(const T& v, int h) {
+  typename half_of_t<T>::type r;
+  std::memcpy(&r, reinterpret_cast<const char*>(&v) + h * sizeof(r), sizeof(r));
+  return r;
+}
+template <class T, class H>
+static inline void put_half(T& v, int h, const H& x) {
+  std::memcpy(reinterpret_cast<char*>(&v) + h * sizeof(x), &x, sizeof(x));
+}
+#endif
+
 // Run kernel k on the given segment values: once on the native vectors, or lane by lane.
 template <class K, class... A>
 __attribute__((always_inline)) static inline void lanewise(K&& k, A&&... a) {
@@ -115,6 +161,30 @@ __attribute__((always_inline)) static inline void lanewise(K&& k, A&&... a) {
   k(a...);
 #else
   for (int l = 0; l < LANES; ++l) k(a[l]...);
+#endif
+}
+
+// Run kernel k on half h of the segment values only (HALVES builds); arguments passed const
+// are inputs and are not written back.
+#if SHARPSPLAT_SIMD
+template <class H, class T>
+__attribute__((always_inline)) static inline void put_half_unless_const(int h, const H& x, T& v) {
+  if constexpr (!std::is_const_v<T>) put_half(v, h, x);
+}
+template <class P, std::size_t... I, class... A>
+__attribute__((always_inline)) static inline void put_halves(int h, P& parts, std::index_sequence<I...>,
+                                                             A&... a) {
+  (put_half_unless_const(h, std::get<I>(parts), a), ...);
+}
+#endif
+template <class K, class... A>
+__attribute__((always_inline)) static inline void lanewise_half(int h, K&& k, A&&... a) {
+#if SHARPSPLAT_SIMD
+  auto parts = std::make_tuple(get_half(a, h)...);
+  std::apply(k, parts);
+  put_halves(h, parts, std::index_sequence_for<A...>{}, a...);
+#else
+  for (int l = h * HL; l < (h + 1) * HL; ++l) k(a[l]...);
 #endif
 }
 
@@ -139,6 +209,23 @@ static inline bool any(const vi& m) {
   return o != 0;
 #endif
 }
+// Which halves of a segment mask have a set lane: bit 0 the first half, bit 1 the second
+// (both bits whenever any lane is set without HALVES).
+static inline int halves(const vi& m) {
+#if SHARPSPLAT_SIMD && defined(__AVX512F__)
+  __m512i x;
+  std::memcpy(&x, &m, sizeof(x));
+  const unsigned b = _mm512_test_epi32_mask(x, x);
+  return (b & 0xFFu ? 1 : 0) | (b >> 8 ? 2 : 0);
+#elif SHARPSPLAT_SIMD
+  return any(m) ? 3 : 0;  // no halves at this width
+#else
+  int32_t lo = 0, hi = 0;
+  for (int l = 0; l < LANES; ++l) (l < HL ? lo : hi) |= m[l];
+  return (lo ? 1 : 0) | (hi ? 2 : 0);
+#endif
+}
+
 static inline float hsum(const vf& v) {
 #if SHARPSPLAT_SIMD && defined(__AVX512F__)
   __m512 x;

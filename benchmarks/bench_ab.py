@@ -1,0 +1,178 @@
+"""This checkout's ``cpu`` rasterizer against another checkout's, in one process, interleaved.
+
+Two versions timed in separate runs drift apart with the machine's load (the same code has
+measured 11.8 and 13.9 it/s on a shared machine). Here both extensions are loaded side by
+side (the other one compiled from ``--against``'s sources under its own name) and calls
+alternate A B B A ..., so both see the same load, caches and model; the medians' ratio is the
+number to quote. The other checkout's C++ must keep this checkout's function signatures (the
+Python side is this checkout's).
+
+    .venv/bin/python benchmarks/bench_ab.py --against ../old        # random scenes, fwd+bwd
+    .venv/bin/python benchmarks/bench_ab.py --against ../old --ply RUN/point_cloud/iteration_2000/point_cloud.ply \\
+        --data build/protocol/scenes/fountain-P11 --downscale 2     # a grown model's training step
+
+Random scenes (``--scenes``, N@WxH:RMIN-RMAX, footprints in px as bench_rasterizer's): also
+says whether the two give bitwise the same image and gradients. Grown model (``--ply``): the
+training step of bench_step.py (refinement off), timed per step, with its render and backward
+phases.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+DEFAULT_SCENES = "100000@320x240:1-4,100000@320x240:1-20"
+
+
+def load_against(checkout: Path):
+    """The other checkout's rasterizer extension, built from its sources with our flags."""
+    from sharpsplat import extensions
+
+    csrc = checkout / "sharpsplat" / "render" / "csrc"
+    if not (csrc / "rasterizer.cpp").is_file():
+        raise SystemExit(f"bench_ab: {checkout} has no sharpsplat/render/csrc/rasterizer.cpp")
+    return extensions.build_extension(
+        "sharpsplat_rasterizer_against", csrc, ("rasterizer.cpp",), f"{checkout}'s rasterizer"
+    )
+
+
+def order(i: int) -> str:
+    """A B B A A B B A ...: each version goes first as often as second."""
+    return "A" if i % 4 in (0, 3) else "B"
+
+
+def parse_scene(spec: str) -> tuple[int, int, int, float, float]:
+    try:
+        n, rest = spec.split("@")
+        size, radius = rest.split(":")
+        w, h = size.split("x")
+        lo, hi = radius.split("-")
+        return int(n), int(w), int(h), float(lo), float(hi)
+    except ValueError:
+        raise SystemExit(f"bench_ab: scene {spec!r} is not N@WxH:RMIN-RMAX") from None
+
+
+def _fwd_bwd(sc, params: list, weight) -> list:
+    """One forward + backward of a random scene -> [image, gradients of params]."""
+    from sharpsplat.render import rasterize
+
+    for p in params:
+        p.grad = None
+    out = rasterize(*sc.args(), sh_degree=3, backend="cpu")
+    (out.image * weight).sum().backward()
+    return [out.image.detach().clone()] + [p.grad.clone() for p in params]
+
+
+def random_scenes(exts: dict, specs: list[str], reps: int) -> list[dict]:
+    import torch
+
+    import sharpsplat.render.cpu as cpu
+    from sharpsplat.render.synthetic import random_scene
+
+    rows = []
+    for spec in specs:
+        n, w, h, lo, hi = parse_scene(spec)
+        sc = random_scene(n, w, h, sh_degree=3, radius_px=(lo, hi), seed=0)
+        params = [p.requires_grad_(True) for p in sc.params()]
+        weight = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(0))
+
+        results, times = {}, {"A": [], "B": []}
+        for k, ext in exts.items():
+            cpu.load_extension = lambda ext=ext: ext
+            results[k] = _fwd_bwd(sc, params, weight)  # also the warm-up
+        same = all(torch.equal(a, b) for a, b in zip(results["A"], results["B"], strict=True))
+        for i in range(2 * reps):
+            k = order(i)
+            cpu.load_extension = lambda ext=exts[k]: ext
+            t0 = time.perf_counter()
+            _fwd_bwd(sc, params, weight)
+            times[k].append(time.perf_counter() - t0)
+        med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+        rows.append({"scene": spec, "median_ms": med, "bitwise_same": same,
+                     "ratio_b_over_a": med["B"] / med["A"]})  # fmt: skip
+        print(f"{spec}: A {med['A']:.1f} ms, B {med['B']:.1f} ms fwd+bwd (medians of {reps}), "
+              f"B/A {med['B'] / med['A']:.3f}; bitwise {'the same' if same else 'different'}",
+              flush=True)  # fmt: skip
+    return rows
+
+
+def grown_model(exts: dict, args: argparse.Namespace) -> list[dict]:
+    import sharpsplat.render.cpu as cpu
+    from sharpsplat.config import TrainConfig
+    from sharpsplat.scene import load_scene
+    from sharpsplat.train.loop import Trainer
+
+    scene = load_scene(args.data, downscale=args.downscale)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = TrainConfig(
+            data=args.data, out=str(Path(tmp) / "run"), iterations=7000, eval_at=(),
+            progress=False, checkpoint_every=0, seed=1, downscale=args.downscale,
+        )  # fmt: skip
+        cfg.init.ply = args.ply
+        cfg.loss.lambda_edge = 0.0
+        cfg.densify.start_iter = cfg.iterations  # statistics gathered, no refinement
+        tr = Trainer(cfg, scene)
+        phases: dict[str, dict[str, list[float]]] = {k: {} for k in exts}
+        for i in range(4 + 2 * args.reps):  # the first four warm both up
+            k = order(i)
+            cpu.load_extension = lambda ext=exts[k]: ext
+            tm: dict[str, float] = {}
+            t0 = time.perf_counter()
+            tr.step(3001 + i, tm)
+            tm["step"] = time.perf_counter() - t0
+            if i >= 4:
+                for p in ("step", "render", "backward"):
+                    phases[k].setdefault(p, []).append(tm.get(p, 0.0))
+        n = tr.model.num_gaussians
+    med = {k: {p: 1e3 * statistics.median(v) for p, v in ph.items()} for k, ph in phases.items()}
+    for k in exts:
+        print(f"{k}: step {med[k]['step']:.1f} ms (render {med[k]['render']:.1f}, backward "
+              f"{med[k]['backward']:.1f}), medians of {args.reps}, {n} Gaussians")  # fmt: skip
+    ratio = med["B"]["step"] / med["A"]["step"]
+    print(f"step B/A {ratio:.3f}")
+    return [{"ply": args.ply, "gaussians": n, "median_ms": med, "ratio_b_over_a": ratio}]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--against", required=True, type=Path, help="the other checkout (B)")
+    ap.add_argument("--scenes", default=DEFAULT_SCENES, help="random scenes, comma-separated")
+    ap.add_argument("--ply", help="a grown model's PLY: time training steps instead")
+    ap.add_argument("--data", help="the dataset the PLY was trained on (with --ply)")
+    ap.add_argument("--downscale", type=int, default=1, help="image downscale (with --ply)")
+    ap.add_argument("--reps", type=int, default=20, help="timed calls or steps per version")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    ap.add_argument("--json", help="also write the result to this file")
+    args = ap.parse_args()
+    if args.ply and not args.data:
+        ap.error("--ply needs --data")
+    import torch
+
+    import sharpsplat.render.cpu as cpu
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    exts = {"A": cpu.load_extension(), "B": load_against(args.against.resolve())}
+    print(f"A = {REPO}, B = {args.against.resolve()}; {torch.get_num_threads()} threads")
+    if args.ply:
+        rows = grown_model(exts, args)
+    else:
+        rows = random_scenes(exts, args.scenes.split(","), args.reps)
+    if args.json:
+        res = {"a": str(REPO), "b": str(args.against.resolve()), "threads": torch.get_num_threads(),
+               "rows": rows}  # fmt: skip
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

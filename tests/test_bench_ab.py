@@ -1,0 +1,36 @@
+"""benchmarks/bench_ab.py's own logic (the timing itself is a benchmark, not a test)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ab():
+    spec = importlib.util.spec_from_file_location("bench_ab", REPO / "benchmarks" / "bench_ab.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_each_version_goes_first_as_often_as_second(ab):
+    seq = [ab.order(i) for i in range(16)]
+    assert "".join(seq[:8]) == "ABBAABBA"
+    pairs = [seq[i : i + 2] for i in range(0, 16, 2)]
+    assert pairs.count(["A", "B"]) == pairs.count(["B", "A"]) == 4
+
+
+def test_scene_specs(ab):
+    assert ab.parse_scene("100000@320x240:1-4") == (100000, 320, 240, 1.0, 4.0)
+    with pytest.raises(SystemExit, match="not N@WxH:RMIN-RMAX"):
+        ab.parse_scene("100000@320x240")
+
+
+def test_a_folder_without_the_rasterizer_is_refused(ab, tmp_path):
+    with pytest.raises(SystemExit, match="has no sharpsplat/render/csrc/rasterizer.cpp"):
+        ab.load_against(tmp_path)

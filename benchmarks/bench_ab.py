@@ -107,20 +107,10 @@ def random_scenes(exts: dict, specs: list[str], reps: int) -> list[dict]:
 
 def grown_model(exts: dict, args: argparse.Namespace) -> list[dict]:
     import sharpsplat.render.cpu as cpu
-    from sharpsplat.config import TrainConfig
-    from sharpsplat.scene import load_scene
-    from sharpsplat.train.loop import Trainer
+    from benchmarks.bench_step import grown_trainer
 
-    scene = load_scene(args.data, downscale=args.downscale)
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = TrainConfig(
-            data=args.data, out=str(Path(tmp) / "run"), iterations=7000, eval_at=(),
-            progress=False, checkpoint_every=0, seed=1, downscale=args.downscale,
-        )  # fmt: skip
-        cfg.init.ply = args.ply
-        cfg.loss.lambda_edge = 0.0
-        cfg.densify.start_iter = cfg.iterations  # statistics gathered, no refinement
-        tr = Trainer(cfg, scene)
+        tr = grown_trainer(args.ply, args.data, Path(tmp), args.downscale)
         phases: dict[str, dict[str, list[float]]] = {k: {} for k in exts}
         for i in range(4 + 2 * args.reps):  # the first four warm both up
             k = order(i)

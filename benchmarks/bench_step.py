@@ -29,6 +29,26 @@ sys.path.insert(0, str(REPO))
 PHASES = ("render", "loss", "backward", "optimizer", "densify")
 
 
+def grown_trainer(ply: str, data: str, tmp: Path, downscale: int = 1, iterations: int = 7000,
+                  strategy: str = "default"):  # fmt: skip
+    """A Trainer started from ``ply`` (a run's PLY) on ``data``, writing under ``tmp``: no edge
+    term, refinement off (its statistics still gathered), so the count stays fixed."""
+    from sharpsplat.config import TrainConfig
+    from sharpsplat.scene import load_scene
+    from sharpsplat.train.loop import Trainer
+
+    cfg = TrainConfig(
+        data=data, out=str(tmp / "run"), iterations=iterations, eval_at=(), progress=False,
+        checkpoint_every=0, seed=1, downscale=downscale,
+    )  # fmt: skip
+    cfg.init.ply = ply
+    cfg.loss.lambda_edge = 0.0
+    cfg.strategy = strategy
+    cfg.densify.start_iter = iterations  # statistics gathered, no refinement
+    cfg.mcmc.start_iter = iterations  # MCMC: position noise and L1 terms, no relocation
+    return Trainer(cfg, load_scene(data, downscale=downscale))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--ply", required=True, help="a 3DGS PLY (a run's point_cloud.ply)")
@@ -49,24 +69,11 @@ def main() -> int:
 
     import torch
 
-    from sharpsplat.config import TrainConfig
-    from sharpsplat.scene import load_scene
-    from sharpsplat.train.loop import Trainer
-
     if args.threads:
         torch.set_num_threads(args.threads)
-    scene = load_scene(args.data, downscale=args.downscale)
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = TrainConfig(
-            data=args.data, out=str(Path(tmp) / "run"), iterations=args.iterations, eval_at=(),
-            progress=False, checkpoint_every=0, seed=1, downscale=args.downscale,
-        )  # fmt: skip
-        cfg.init.ply = args.ply
-        cfg.loss.lambda_edge = 0.0
-        cfg.strategy = args.strategy
-        cfg.densify.start_iter = args.iterations  # statistics gathered, no refinement
-        cfg.mcmc.start_iter = args.iterations  # MCMC: position noise and L1 terms, no relocation
-        tr = Trainer(cfg, scene)
+        tr = grown_trainer(args.ply, args.data, Path(tmp), args.downscale, args.iterations,
+                           args.strategy)  # fmt: skip
         times: dict[str, list[float]] = {p: [] for p in (*PHASES, "step")}
         for step in range(args.step + 1, args.step + 1 + args.steps):
             tm: dict[str, float] = {}

@@ -211,13 +211,14 @@ def scene_fingerprint(data: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def fingerprints_of(scene: str) -> dict[str, int]:
-    """The scene fingerprints the stored results of ``scene`` carry, with how many each."""
+def fingerprints_of(recs: list[dict]) -> tuple[dict[str, int], int]:
+    """The scene fingerprints ``recs`` carry, with how many each, and how many carry none
+    (stored before fingerprints were recorded)."""
     counts: dict[str, int] = {}
-    for r in load_results(scene):
+    for r in recs:
         if r.get("scene_sha"):
             counts[r["scene_sha"]] = counts.get(r["scene_sha"], 0) + 1
-    return counts
+    return counts, sum(1 for r in recs if not r.get("scene_sha"))
 
 
 def mask_source(name: str) -> str:
@@ -256,7 +257,7 @@ def run_one(
     data = scene_dir(scene)
     spec = SCENES[scene]
     scene_sha = scene_fingerprint(data)
-    others = sorted(set(fingerprints_of(scene)) - {scene_sha})
+    others = sorted(set(fingerprints_of(load_results(scene))[0]) - {scene_sha})
     if others:  # said before hours of training, not only in the report
         print(f"protocol: warning: {scene} was prepared again here (scene {scene_sha}); stored "
               f"results come from scene {', '.join(others)}: seeds added now train on different "
@@ -857,14 +858,7 @@ def reconstructions(recs: list[dict]) -> list[str]:
     fingerprints), or partly from results stored before fingerprints were recorded."""
     lines = []
     for sc in sorted({r["scene"] for r in recs}):
-        shas: dict[str, int] = {}
-        unknown = 0
-        for r in recs:
-            if r["scene"] == sc:
-                if r.get("scene_sha"):
-                    shas[r["scene_sha"]] = shas.get(r["scene_sha"], 0) + 1
-                else:
-                    unknown += 1
+        shas, unknown = fingerprints_of([r for r in recs if r["scene"] == sc])
         if len(shas) > 1:
             parts = ", ".join(f"{sha} ({n})" for sha, n in sorted(shas.items()))
             lines.append(f"- {sc}: results from {len(shas)} different preparations of the "

@@ -2,13 +2,26 @@
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 STRECHA = SHARED / "data" / "strecha"
+
+
+def load_benchmark(name: str, module_name: str | None = None) -> ModuleType:
+    """A fresh instance of benchmarks/<name>.py (not a package), so a test may monkeypatch its
+    globals without touching another test's copy."""
+    spec = importlib.util.spec_from_file_location(
+        module_name or name, REPO / "benchmarks" / f"{name}.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 @pytest.fixture(scope="session")

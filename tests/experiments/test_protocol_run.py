@@ -3,22 +3,17 @@ exactly as an uninterrupted one; --rerun (fresh) trains again from scratch."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.conftest import load_benchmark
 
 
 @pytest.fixture
 def protocol(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location(
-        "protocol_run", REPO / "benchmarks" / "protocol.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("protocol", "protocol_run")
     from sharpsplat.cli import main
 
     town = tmp_path / "town"
@@ -91,11 +86,7 @@ def test_runs_started_side_by_side_prepare_a_scene_once(tmp_path, monkeypatch):
     import threading
     import time
 
-    spec = importlib.util.spec_from_file_location(
-        "protocol_lock", REPO / "benchmarks" / "protocol.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("protocol", "protocol_lock")
     monkeypatch.setattr(mod, "BUILD", tmp_path / "build")
     out = tmp_path / "scene"
     inside, overlaps, prepared = [0], [], []

@@ -46,6 +46,45 @@ def test_nan_is_rejected(args, index, name):
         rasterize(*args, backend="cpu")
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_bad_values_anywhere_in_large_inputs(threads):
+    # Above 20,000 Gaussians the C++ check splits each tensor among threads: a bad value in the
+    # last share, inf as well as NaN, is still found, and so are the per-Gaussian range checks.
+    from sharpsplat.render.types import SplitSH
+
+    sc = random_scene(30000, 64, 48, sh_degree=2, seed=0)
+    base = list(sc.args())
+    dc, rest = sc.colors[:, :1].clone(), sc.colors[:, 1:].clone()
+    cases = []
+    for index, name in [(0, "means"), (1, "quats"), (2, "scales"), (3, "opacities"), (4, "colors")]:
+        for value in (float("inf"), float("nan")):
+            a = list(base)
+            a[index] = a[index].clone()
+            a[index].view(-1)[-1] = value
+            cases.append((a, f"{name} contains (NaN|inf)"))
+    r = rest.clone()
+    r[-1, -1, -1] = float("-inf")
+    cases.append(([*base[:4], SplitSH(dc, r), *base[5:]], "colors contains"))
+    for index, value, match in [
+        (2, -1.0, "log-scales|exp"),
+        (3, 1.5, "sigmoid"),
+        (1, 0.0, "zero quaternion"),
+    ]:
+        a = list(base)
+        a[index] = a[index].clone()
+        a[index][-1] = value
+        cases.append((a, match))
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        rasterize(*base, sh_degree=2, backend="cpu")  # the untouched inputs pass
+        for a, match in cases:
+            with pytest.raises(ValueError, match=match):
+                rasterize(*a, sh_degree=2, backend="cpu")
+    finally:
+        torch.set_num_threads(old)
+
+
 def test_value_errors(args):
     a = list(args)
     a[2] = -a[2]

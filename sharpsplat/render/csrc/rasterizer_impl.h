@@ -1147,39 +1147,45 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
 // viewmat, K, background (float32, contiguous; validated shapes).
 // ---------------------------------------------------------------------------------------------
 
+namespace {
+// Whether x[lo .. hi) are all finite. x - x is 0 for a finite float and NaN for inf or NaN, and
+// a flat loop without an early exit vectorises (std::isfinite over short rows did not).
+static inline bool all_finite(const float* x, int64_t lo, int64_t hi) {
+  int bad = 0;
+  for (int64_t k = lo; k < hi; ++k) bad |= !(x[k] - x[k] == 0.f);
+  return bad == 0;
+}
+}  // namespace
+
 int64_t check_values(std::vector<torch::Tensor> ts) {
   // An optional 9th tensor: the higher SH coefficients [N, R, 3] of split colours (a NaN
   // there is reported as one in the colours, bit 4).
   TORCH_CHECK(ts.size() == 8 || ts.size() == 9, "check_values expects 8 or 9 tensors");
   const int64_t N = ts[0].size(0);
-  const int n_per = ts.size() == 9 ? 6 : 5;  // per-Gaussian tensors: 0-4 (and 8)
-  const int slot[6] = {0, 1, 2, 3, 4, 8}, bit[6] = {0, 1, 2, 3, 4, 4};
+  const int nts = (int)ts.size();
   const float* p[9];
-  int64_t per[9];
-  for (size_t t = 0; t < ts.size(); ++t) {
-    p[t] = ts[t].data_ptr<float>();
-    per[t] = (t < 5 || t == 8) ? (N ? ts[t].numel() / N : 0) : 0;
-  }
+  int64_t len[9];
+  for (int t = 0; t < nts; ++t) p[t] = ts[t].data_ptr<float>(), len[t] = ts[t].numel();
+  const float* s = p[2];
+  const float* o = p[3];
+  const float* q = p[1];
   int64_t flags = 0;
-#pragma omp parallel for schedule(static) reduction(| : flags) if (N > 20000)
-  for (int64_t i = 0; i < N; ++i) {
-    for (int j = 0; j < n_per; ++j) {
-      const int t = slot[j];
-      const float* x = p[t] + i * per[t];
-      bool bad = false;
-      for (int64_t k = 0; k < per[t]; ++k) bad |= !std::isfinite(x[k]);
-      if (bad) flags |= int64_t(1) << bit[j];
+  // One parallel region (each one costs a wake-up and a barrier): every thread checks its
+  // share of each tensor and of the Gaussians.
+#pragma omp parallel reduction(| : flags) if (N > 20000)
+  {
+    const int t = omp_get_thread_num(), nth = omp_get_num_threads();
+    for (int j = 0; j < nts; ++j)
+      if (!all_finite(p[j], len[j] * t / nth, len[j] * (t + 1) / nth)) flags |= int64_t(1) << (j == 8 ? 4 : j);
+    int neg = 0, out = 0, zero = 0;
+    for (int64_t i = N * t / nth; i < N * (t + 1) / nth; ++i) {
+      neg |= (s[3 * i] < 0.f) | (s[3 * i + 1] < 0.f) | (s[3 * i + 2] < 0.f);
+      out |= (o[i] < 0.f) | (o[i] > 1.f);
+      const float* qi = q + 4 * i;
+      zero |= qi[0] * qi[0] + qi[1] * qi[1] + qi[2] * qi[2] + qi[3] * qi[3] == 0.f;  // as norm()
     }
-    const float* s = p[2] + 3 * i;
-    if (s[0] < 0.f || s[1] < 0.f || s[2] < 0.f) flags |= 1 << 8;
-    const float o = p[3][i];
-    if (o < 0.f || o > 1.f) flags |= 1 << 9;
-    const float* q = p[1] + 4 * i;
-    if (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] == 0.f) flags |= 1 << 10;  // as norm()
+    flags |= (int64_t)neg << 8 | (int64_t)out << 9 | (int64_t)zero << 10;
   }
-  for (int t = 5; t < 8; ++t)
-    for (int64_t k = 0; k < ts[t].numel(); ++k)
-      if (!std::isfinite(p[t][k])) flags |= int64_t(1) << t;
   return flags;
 }
 

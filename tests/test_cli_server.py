@@ -4,6 +4,7 @@ and a run that succeeds."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,11 @@ from tests.scene.test_reader import H, W, encode, photo
 def _real(args: list, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sharpsplat.cli", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd, env=cli_env(), timeout=300)  # fmt: skip
+
+
+def _untimed(text: str) -> str:
+    """``text`` with its wall times ("in 0.1 s") blanked: two runs take different times."""
+    return re.sub(r"\bin \d+(\.\d+)? s\b", "in _ s", text)
 
 
 def _rgba_photos(root: Path) -> Path:
@@ -46,8 +52,8 @@ def test_the_server_gives_what_a_real_subprocess_gives(args, tmp_path):
     (real_dir / "data").symlink_to(tmp_path / "data")
     (served_dir / "data").symlink_to(tmp_path / "data")
     real, served = _real(args, real_dir), run_cli(args, served_dir)
-    assert (served.returncode, served.stdout, served.stderr) == (
-        real.returncode, real.stdout, real.stderr.replace(str(real_dir), str(served_dir))
+    assert (served.returncode, _untimed(served.stdout), served.stderr) == (
+        real.returncode, _untimed(real.stdout), real.stderr.replace(str(real_dir), str(served_dir))
     )  # fmt: skip
     if args[0] == "edges":  # the case shows a warning, and the command did its work
         assert real.returncode == 0 and "alpha" in real.stderr, real.stderr

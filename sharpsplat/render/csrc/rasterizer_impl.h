@@ -1142,7 +1142,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
 }
 
 // ---------------------------------------------------------------------------------------------
-// Input values, in one pass: bit i = tensors[i] has NaN/inf, 1<<8 negative scale, 1<<9 opacity
+// Input values, in one parallel region: bit i = tensors[i] has NaN/inf, 1<<8 negative scale, 1<<9 opacity
 // outside [0, 1], 1<<10 zero quaternion. Tensors: means, quats, scales, opacities, colours,
 // viewmat, K, background (float32, contiguous; validated shapes).
 // ---------------------------------------------------------------------------------------------

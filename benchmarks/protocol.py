@@ -869,6 +869,103 @@ def reconstructions(recs: list[dict]) -> list[str]:
     return ["", "Reconstructions:", *lines] if lines else []
 
 
+# What the issues ask the protocol for (docs/evaluation.md), counted by `plan`:
+# (scene, configuration, method, iterations, seeds, why). Each scene's configuration is its
+# stable engine (the town's shell keeps its horizon from veiling views; the facades and the
+# flight did not need one).
+_SCENE_CONFIGS = (("town96", "nearcam-far"), ("entry-P10", "nearcam"),
+                  ("fountain-P11", "nearcam"), ("sheffield", "nearcam"))  # fmt: skip
+TARGETS: tuple[tuple[str, str, str, int, int, str], ...] = (
+    *((sc, cf, m, 7000, 5, "paper protocol") for sc, cf in _SCENE_CONFIGS
+      for m in ("3dgs", "sharpsplat")),
+    *(("town96", "nearcam-far", m, 15000, 3, "paper protocol") for m in ("3dgs", "sharpsplat")),
+    *((sc, cf, m, 7000, 3, "λ_edge sweep") for sc, cf in _SCENE_CONFIGS[:3:2]
+      for m in ("sharpsplat-l0.001", "sharpsplat-l0.1")),
+    *(("town96", "2dgs-far", m, 7000, 5, "2DGS") for m in ("3dgs", "sharpsplat")),
+)  # fmt: skip
+
+
+def _wall_estimate(recs: list[dict], scene: str, config: str, iterations: int) -> float | None:
+    """Median recorded training time of a finished run like this one: the same configuration
+    first (any method: the edge term costs a few per cent), else the same scene and primitive.
+    Recorded on a shared machine, mostly as 1-thread jobs two at a time: a rough guide."""
+    prim = CONFIGS[config].get("primitive", "3dgs")
+    for same in (lambda r: r["config"] == config,
+                 lambda r: CONFIGS.get(r["config"], {}).get("primitive", "3dgs") == prim):  # fmt: skip
+        walls = [r["train_wall_s"] for r in recs
+                 if r["scene"] == scene and r["iteration"] == iterations == r.get("iterations", iterations)
+                 and r.get("train_wall_s") and same(r)]  # fmt: skip
+        if walls:
+            return statistics.median(walls)
+    return None
+
+
+def plan(roots: list[Path], scene: str | None = None) -> str:
+    """The TARGETS' finished and missing seeds, the runs left part-way under ``roots`` (their
+    newest checkpoint: `run` goes on from it), the recorded time a run takes, the core-hours
+    still needed and the command for each group."""
+    from sharpsplat.train.checkpoint import list_checkpoints
+
+    recs = load_results(scene)
+    lines = [
+        "| scene | config | method | iter | for | done | missing seeds | part-way (step) | h per run | core-h left |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    commands, total, runs_left, unknown = [], 0.0, 0, 0
+    for sc, config, method, iters, n, why in TARGETS:
+        if scene and sc != scene:
+            continue
+        done = {r["seed"] for r in recs if (r["scene"], r["config"], r["method"]) == (sc, config, method)
+                and r["iteration"] == iters == r.get("iterations", iters)}  # fmt: skip
+        missing = [s for s in range(1, n + 1) if s not in done]
+        part = {}
+        for s in missing:
+            for root in roots:
+                steps = [
+                    st
+                    for st, _ in list_checkpoints(
+                        root / sc / config / method / f"it{iters}_seed{s}"
+                    )
+                ]
+                if steps:
+                    part[s] = max(part.get(s, 0), max(steps))
+        wall = _wall_estimate(recs, sc, config, iters)
+        left = sum(1 - part.get(s, 0) / iters for s in missing)
+        runs_left += len(missing)
+        if wall is None:
+            unknown += len(missing)
+        else:
+            total += wall * left
+        lines.append(
+            f"| {sc} | {config} | {method} | {iters} | {why} | {len(done & set(range(1, n + 1)))}/{n} | "
+            f"{','.join(map(str, missing)) or '-'} | "
+            f"{', '.join(f'{s} ({st})' for s, st in part.items()) or '-'} | "
+            f"{'?' if wall is None else f'{wall / 3600:.2f}'} | "
+            f"{'-' if not missing else '?' if wall is None else f'{wall * left / 3600:.1f}'} |"
+        )
+        if missing:
+            commands.append(f"python benchmarks/protocol.py run --scene {sc} --config {config} "
+                            f"--method {method} --seeds {','.join(map(str, missing))} --iterations {iters}")  # fmt: skip
+    lines += [
+        "",
+        f"{runs_left} runs missing: about {total / 3600:.0f} core-hours at the recorded times"
+        + (
+            f", plus {unknown} runs with no finished run of their kind to time them by"
+            if unknown
+            else ""
+        )
+        + " (recorded as 1-thread jobs on a shared 2-core machine; a part-way run counts the steps"
+        " it has left at the run's average rate; later steps are slower than early ones).",
+    ]
+    if commands:
+        lines += [
+            "",
+            "Commands (one job per core: OMP_NUM_THREADS=1):",
+            *(f"    {c}" for c in commands),
+        ]
+    return "\n".join(lines)
+
+
 def report(scene: str | None) -> str:
     recs = load_results(scene)
     groups: dict[tuple, list[dict]] = {}
@@ -980,6 +1077,12 @@ def main() -> int:
     )  # fmt: skip
     f.add_argument("--iteration", type=int, default=2000)
     f.add_argument("--out", type=Path, default=REPO / "docs" / "images" / "protocol_mechanism.png")
+    pl = sub.add_parser("plan", help="what the protocol still needs, and how long it takes")
+    pl.add_argument("--scene", choices=sorted(SCENES))
+    pl.add_argument(
+        "--runs", type=Path, action="append",
+        help="run folders' root, for runs left part-way (repeatable; default build/protocol/runs)",
+    )  # fmt: skip
     w = sub.add_parser("sweep", help="plot each lambda_edge's difference from 3DGS")
     w.add_argument("--scene", choices=sorted(SCENES), required=True)
     w.add_argument("--config", choices=sorted(CONFIGS), default="nearcam")
@@ -1010,6 +1113,9 @@ def main() -> int:
         path, names = crop_figure(args.scene, args.config, methods, args.seed, args.iterations,
                                   it, args.runs or [BUILD / "runs"], out, views=args.views)  # fmt: skip
         print(f"{path} (held-out views {', '.join(names)})")
+        return 0
+    if args.cmd == "plan":
+        print(plan(args.runs or [BUILD / "runs"], args.scene))
         return 0
     if args.cmd == "report":
         print(report(args.scene))

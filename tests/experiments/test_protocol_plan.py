@@ -1,0 +1,67 @@
+"""benchmarks/protocol.py plan: the protocol's missing seeds, part-way runs and time left."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.conftest import load_benchmark
+
+
+@pytest.fixture
+def protocol(tmp_path):
+    mod = load_benchmark("protocol", "protocol_plan_test")
+    mod.RESULTS = tmp_path / "results"
+    mod.TARGETS = (("town96", "nearcam-far", "3dgs", 7000, 3, "protocol"),
+                   ("town96", "nearcam-far", "sharpsplat", 7000, 3, "protocol"),
+                   ("town96", "2dgs-far", "3dgs", 7000, 2, "2DGS"))  # fmt: skip
+    return mod
+
+
+def _result(mod, method: str, seed: int, iteration: int, iterations: int, wall: float) -> None:
+    path = mod.result_path("town96", "nearcam-far", method, iteration, seed, iterations)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"scene": "town96", "config": "nearcam-far", "method": method,
+                                "seed": seed, "iteration": iteration, "iterations": iterations,
+                                "train_wall_s": wall}))  # fmt: skip
+
+
+def _rows(text: str) -> dict[tuple[str, str], list[str]]:
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.splitlines()
+            if ln.startswith("| town96")]  # fmt: skip
+    return {(r[1], r[2]): r for r in rows}
+
+
+def test_plan_counts_missing_seeds_part_way_runs_and_hours(protocol, tmp_path):
+    _result(protocol, "3dgs", 1, 7000, 7000, 3600.0)
+    _result(protocol, "sharpsplat", 1, 7000, 7000, 7200.0)
+    _result(protocol, "3dgs", 2, 2000, 7000, 99999.0)  # iteration 2000 of a run: not finished
+    runs = tmp_path / "runs"
+    ck = runs / "town96" / "nearcam-far" / "3dgs" / "it7000_seed2" / "checkpoints"
+    ck.mkdir(parents=True)
+    for step in (1000, 3500):
+        (ck / f"step_{step:06d}.pt").write_bytes(b"")
+    text = protocol.plan([runs])
+    rows = _rows(text)
+    r = rows[("nearcam-far", "3dgs")]
+    # done 1/3; seeds 2 (half done) and 3 missing; the median wall of the configuration's
+    # finished runs (any method): 5400 s = 1.5 h; left 0.5 + 1 runs = 2.25 core-h
+    assert r[5:] == ["1/3", "2,3", "2 (3500)", "1.50", "2.2"]
+    assert rows[("nearcam-far", "sharpsplat")][5:] == ["1/3", "2,3", "-", "1.50", "3.0"]
+    # 2DGS: no finished 2DGS run to time it by (the 3DGS ones are another primitive)
+    assert rows[("2dgs-far", "3dgs")][5:] == ["0/2", "1,2", "-", "?", "?"]
+    assert "6 runs missing: about 5 core-hours" in text
+    assert "plus 2 runs with no finished run of their kind" in text
+    assert ("python benchmarks/protocol.py run --scene town96 --config nearcam-far --method 3dgs "
+            "--seeds 2,3 --iterations 7000") in text  # fmt: skip
+    assert protocol.plan([runs], scene="fountain-P11").count("| town96") == 0
+
+
+def test_plan_with_everything_done_lists_no_command(protocol):
+    protocol.TARGETS = protocol.TARGETS[:1]
+    for seed in (1, 2, 3):
+        _result(protocol, "3dgs", seed, 7000, 7000, 3600.0)
+    text = protocol.plan([])
+    assert _rows(text)[("nearcam-far", "3dgs")][5:] == ["3/3", "-", "-", "1.00", "-"]
+    assert "0 runs missing" in text and "Commands" not in text

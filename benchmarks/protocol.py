@@ -618,6 +618,9 @@ def _welch_ci(a: list[float], b: list[float]) -> tuple[float, float]:
 REPORT_METRICS = (
     ("psnr", "PSNR"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("edge_psnr", "edge PSNR"),
     ("edge_f1", "edge F1"), ("gmsd", "GMSD"), ("edge_loss", "L_edge held-out"),
+    # PSNR over the pixels training cameras see (each model's own set, from its depth: compare
+    # `covisible` too); tells a model worse where it was taught from one worse elsewhere
+    ("psnr_covisible", "covisible PSNR"),
     ("train_edge_loss", "L_edge train"),
     ("geometry.chamfer", "Chamfer"), ("geometry.fscore@0.616", "F-score@0.616"),
     ("geometry.normal_consistency", "mesh normal consistency"),
@@ -645,7 +648,8 @@ def verdict(key: str, lo: float, hi: float) -> str:
         return "not distinguishable"
     lower = ("edge_loss", "train_edge_loss", "geometry.chamfer")
     higher = {**HIGHER_IS_BETTER, **dict.fromkeys(lower, False),
-              "geometry.fscore@0.616": True, "geometry.normal_consistency": True}[key]  # fmt: skip
+              "geometry.fscore@0.616": True, "geometry.normal_consistency": True,
+              "psnr_covisible": True}[key]  # fmt: skip
     return "better" if (lo > 0) == higher else "worse"
 
 
@@ -1027,7 +1031,9 @@ def report(scene: str | None) -> str:
                              f"[{lo:+.4g}, {hi:+.4g}] | {v} |")  # fmt: skip
             parts = [f"{v}: {', '.join(m)}" for v, m in sorted(by_verdict.items())]
             verdicts.append(f"- {sc} @ {it}, {name}: " + "; ".join(parts))
-    lines += ["", "Verdicts (from the 95 % intervals, never from one run):", *verdicts]
+    lines += ["", "Verdicts (from the 95 % intervals, never from one run; each metric's interval "
+              "on its own: with a dozen metrics per comparison, one of them outside zero now and "
+              "then is what chance alone gives):", *verdicts]  # fmt: skip
     lines += ["", *mechanism(groups, order), "", *curve_table(groups, order)]
     lines += ["", *geometry_table(groups, order)]
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""benchmarks/protocol.py plan: the protocol's missing seeds, part-way runs and time left."""
+"""benchmarks/protocol.py: plan (missing seeds, part-way runs, hours left); verdict directions."""
 
 from __future__ import annotations
 
@@ -65,3 +65,12 @@ def test_plan_with_everything_done_lists_no_command(protocol):
     text = protocol.plan([])
     assert _rows(text)[("nearcam-far", "3dgs")][5:] == ["3/3", "-", "-", "1.00", "-"]
     assert "0 runs missing" in text and "Commands" not in text
+
+
+def test_every_report_metric_has_a_direction(protocol):
+    # verdict() must know, for each metric the report compares, which way is better
+    for key, _ in protocol.REPORT_METRICS:
+        assert protocol.verdict(key, -2.0, -1.0) != protocol.verdict(key, 1.0, 2.0)
+    assert protocol.verdict("psnr_covisible", 0.03, 1.9) == "better"
+    assert protocol.verdict("edge_loss", 0.03, 1.9) == "worse"
+    assert protocol.verdict("psnr_covisible", -0.1, 1.9) == "not distinguishable"

@@ -1,7 +1,8 @@
-"""SAM 3 on the CPU: float32 against bfloat16 (and int8 dynamic quantisation of the linear
-layers), on the full-size architecture with random weights (the real ones are not reachable
-here), through the production loader and pipeline (`Sam3Masks`: one vision pass per photo,
-the five prompts as one batch).
+"""SAM 3 on the CPU: float32 against bfloat16 and int8 (dynamic quantisation of the image
+encoder's linear layers, `--sam3-dtype int8`; mode `int8-all`: of every linear layer), on the
+full-size architecture with random weights (the real ones are not reachable here), through
+the production loader and pipeline (`Sam3Masks`: one vision pass per photo, the five prompts
+as one batch).
 
     .venv/bin/python benchmarks/bench_sam3.py [--repeats 3] [--modes float32,bfloat16]
         [--size full|tiny] [--json benchmarks/results/sam3_cpu.json]
@@ -79,9 +80,11 @@ def photo() -> torch.Tensor:
 
 
 def make_source(folder: Path, mode: str) -> Sam3Masks:
-    dtype = "float32" if mode == "int8" else mode
+    """The production source in one mode: float32, bfloat16, int8 (`--sam3-dtype int8`: the
+    image encoder quantized) or int8-all (every linear layer, as measured before)."""
+    dtype = "float32" if mode == "int8-all" else mode
     src = Sam3Masks(str(folder), device="cpu", dtype=dtype, score_threshold=0.02)
-    if mode == "int8":
+    if mode == "int8-all":
         m = src.load()
         m["model"] = torch.ao.quantization.quantize_dynamic(
             m["model"], {torch.nn.Linear}, dtype=torch.qint8

@@ -387,8 +387,9 @@ class MaskConfig(Validated):
     # auto: bfloat16 on a CPU with native bf16 (AMX / AVX512-BF16: ~2.6x faster than float32
     # for the full-size model, docs/edges.md), float32 elsewhere
     sam3_dtype: str = option(
-        "auto", "SAM 3 weights' dtype (auto: bfloat16 on CPUs with native bf16, else float32)",
-        choices=("auto", "float32", "bfloat16", "float16"),
+        "auto", "SAM 3 weights' dtype (auto: bfloat16 on CPUs with native bf16, else float32; "
+        "int8: the image encoder's linear layers as dynamic int8, CPU only)",
+        choices=("auto", "float32", "bfloat16", "float16", "int8"),
     )  # fmt: skip
     batch_size: int = option(1, "images per SAM 3 / CLIPSeg batch", ge=1)
     clipseg_model: str = option(

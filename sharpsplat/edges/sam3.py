@@ -37,7 +37,7 @@ from sharpsplat.edges.masks import MaskSource
 from sharpsplat.scene.types import View
 
 NO_QUERY = -1e4  # union logit of a photo where no query was kept: below any threshold
-SAM3_DTYPES = ("auto", "float32", "bfloat16", "float16")
+SAM3_DTYPES = ("auto", "float32", "bfloat16", "float16", "int8")
 
 
 def cpu_has_native_bf16() -> bool:
@@ -49,6 +49,23 @@ def cpu_has_native_bf16() -> bool:
     except OSError:
         return False
     return any(f in flags.split() for f in ("amx_bf16", "avx512_bf16"))
+
+
+def quantize_vision_int8(encoder: torch.nn.Module) -> torch.nn.Module:
+    """The image encoder with its linear layers as dynamic int8 (weights int8, activations
+    quantized per call; float32 in and out). Only the encoder, which runs once per photo and
+    holds almost all of the arithmetic: quantizing the text encoder and the mask heads too
+    moved the tiny test model's masks below the agreement the tests hold (IoU < 0.98).
+    torch.ao.quantization is deprecated in PyTorch (its warning is silenced here) but present
+    in the pinned version."""
+    import warnings as _w
+
+    with _w.catch_warnings():
+        _w.filterwarnings("ignore", category=UserWarning)
+        _w.filterwarnings("ignore", category=DeprecationWarning)
+        from torch.ao.quantization import quantize_dynamic
+
+        return quantize_dynamic(encoder, {torch.nn.Linear}, dtype=torch.qint8)
 
 
 # PIL resample codes used in preprocessor configs -> torch interpolate modes.
@@ -233,6 +250,8 @@ class Sam3Masks(MaskSource):
             want = "float32"
         elif want == "float16" and on_cpu:
             raise ValueError("--sam3-dtype float16 needs CUDA; use bfloat16 or float32 on a CPU")
+        elif want == "int8" and not on_cpu:
+            raise ValueError("--sam3-dtype int8 is for the CPU; use float16 or bfloat16 on CUDA")
         self._dtype = want
         return want
 
@@ -245,7 +264,8 @@ class Sam3Masks(MaskSource):
         folder = resolve_model_folder(self.model_id)
         check_model_folder(folder)
         device = self._device()
-        dtype = getattr(torch, self.resolved_dtype())
+        int8 = self.resolved_dtype() == "int8"
+        dtype = torch.float32 if int8 else getattr(torch, self.resolved_dtype())
         from transformers import AutoTokenizer, Sam3Model
 
         try:
@@ -261,6 +281,8 @@ class Sam3Masks(MaskSource):
                 f"cannot load the SAM 3 tokenizer from {folder} ({first_line(exc)})"
             ) from None
         model = model.to(device).eval()
+        if int8:
+            model.vision_encoder = quantize_vision_int8(model.vision_encoder)
         cfg = model.config
         pre = Preprocess.from_folder(folder, int(cfg.vision_config.backbone_config.image_size))
         max_len = int(getattr(cfg.text_config, "max_position_embeddings", 32))

@@ -152,6 +152,33 @@ def test_bfloat16_on_the_cpu_agrees_with_float32(tiny_sam3: Path) -> None:
         assert not np.array_equal(ma, mb) or not torch.equal(a, b)  # bf16 did run: not fp32
 
 
+def test_int8_image_encoder_agrees_with_float32(tiny_sam3: Path, monkeypatch) -> None:
+    # The same agreement as bfloat16's; only the image encoder's linear layers are int8.
+    g = torch.Generator().manual_seed(5)
+    images = [torch.rand(48, 64, 3, generator=g) for _ in range(4)]
+    views = [_view(f"{i}.png", 64, 48) for i in range(4)]
+    runs = {}
+    for dtype in ("float32", "int8"):
+        src = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cpu", dtype=dtype)
+        runs[dtype] = (src.union_logits(images, views), src.masks(images, views))
+    model = src.load()["model"]
+    kinds = {type(m).__module__ for m in model.vision_encoder.modules()}
+    assert "torch.ao.nn.quantized.dynamic.modules.linear" in kinds  # int8 did run
+    assert not any(isinstance(m, torch.nn.Linear) for m in model.vision_encoder.modules())
+    assert any(isinstance(m, torch.nn.Linear) for m in model.mask_decoder.modules())  # float
+    assert src.key()["dtype"] == "int8"  # a cache made in float32 is not taken for this one
+    (l32, m32), (l8, m8) = runs["float32"], runs["int8"]
+    for a, b, ma, mb in zip(l32, l8, m32, m8, strict=True):
+        assert a.min() > NO_QUERY
+        corr = float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])
+        iou = (ma & mb).sum() / (ma | mb).sum()
+        assert corr >= 0.99 and iou >= 0.98, (corr, iou)
+        assert not torch.equal(a, b)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # the dtype check, not a GPU
+    with pytest.raises(ValueError, match="int8 is for the CPU"):
+        Sam3Masks(str(tiny_sam3), device="cuda", dtype="int8").resolved_dtype()
+
+
 def test_dtype_auto_and_the_cpu_fallbacks(tiny_sam3: Path, monkeypatch) -> None:
     from sharpsplat.edges import sam3
 

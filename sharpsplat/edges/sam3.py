@@ -58,11 +58,9 @@ def quantize_vision_int8(encoder: torch.nn.Module) -> torch.nn.Module:
     moved the tiny test model's masks below the agreement the tests hold (IoU < 0.98).
     torch.ao.quantization is deprecated in PyTorch (its warning is silenced here) but present
     in the pinned version."""
-    import warnings as _w
-
-    with _w.catch_warnings():
-        _w.filterwarnings("ignore", category=UserWarning)
-        _w.filterwarnings("ignore", category=DeprecationWarning)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=UserWarning)
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
         from torch.ao.quantization import quantize_dynamic
 
         return quantize_dynamic(encoder, {torch.nn.Linear}, dtype=torch.qint8)

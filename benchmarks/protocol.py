@@ -897,7 +897,7 @@ def _wall_estimate(recs: list[dict], scene: str, config: str, iterations: int) -
     for same in (lambda r: r["config"] == config,
                  lambda r: CONFIGS.get(r["config"], {}).get("primitive", "3dgs") == prim):  # fmt: skip
         walls = [r["train_wall_s"] for r in recs
-                 if r["scene"] == scene and r["iteration"] == iterations == r.get("iterations", iterations)
+                 if r["scene"] == scene and _iter_label(r) == str(iterations)
                  and r.get("train_wall_s") and same(r)]  # fmt: skip
         if walls:
             return statistics.median(walls)
@@ -920,19 +920,14 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
         if scene and sc != scene:
             continue
         done = {r["seed"] for r in recs if (r["scene"], r["config"], r["method"]) == (sc, config, method)
-                and r["iteration"] == iters == r.get("iterations", iters)}  # fmt: skip
+                and _iter_label(r) == str(iters)}  # fmt: skip
         missing = [s for s in range(1, n + 1) if s not in done]
-        part = {}
+        part = {}  # seed -> newest checkpoint step of its run folder
         for s in missing:
-            for root in roots:
-                steps = [
-                    st
-                    for st, _ in list_checkpoints(
-                        root / sc / config / method / f"it{iters}_seed{s}"
-                    )
-                ]
-                if steps:
-                    part[s] = max(part.get(s, 0), max(steps))
+            run = find_run(roots, sc, config, method, iters, s)
+            steps = [st for st, _ in list_checkpoints(run)] if run else []
+            if steps:
+                part[s] = max(steps)
         wall = _wall_estimate(recs, sc, config, iters)
         left = sum(1 - part.get(s, 0) / iters for s in missing)
         runs_left += len(missing)
@@ -941,7 +936,7 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
         else:
             total += wall * left
         lines.append(
-            f"| {sc} | {config} | {method} | {iters} | {why} | {len(done & set(range(1, n + 1)))}/{n} | "
+            f"| {sc} | {config} | {method} | {iters} | {why} | {n - len(missing)}/{n} | "
             f"{','.join(map(str, missing)) or '-'} | "
             f"{', '.join(f'{s} ({st})' for s, st in part.items()) or '-'} | "
             f"{'?' if wall is None else f'{wall / 3600:.2f}'} | "

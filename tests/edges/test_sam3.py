@@ -132,47 +132,47 @@ def test_threshold_high_gives_empty_masks_with_stats(tiny_sam3: Path) -> None:
     assert sum(src.info(_view("x.png", 30, 20))["kept_per_prompt"].values()) == 0
 
 
-@pytest.mark.skipif(not cpu_has_native_bf16(), reason="this CPU has no native bf16")
-def test_bfloat16_on_the_cpu_agrees_with_float32(tiny_sam3: Path) -> None:
-    # Issue "Speed to the next level": mask logits' correlation >= 0.99, masks' IoU >= 0.98.
+def _agrees_with_float32(tiny_sam3: Path, dtype: str) -> tuple[Sam3Masks, Sam3Masks, list]:
+    """Both sources on four random images, and per image (logits, logits, mask, mask) of
+    float32 and ``dtype``, checked against the issue's agreement ("Speed to the next level":
+    mask logits' correlation >= 0.99, masks' IoU >= 0.98)."""
     g = torch.Generator().manual_seed(5)
     images = [torch.rand(48, 64, 3, generator=g) for _ in range(4)]
     views = [_view(f"{i}.png", 64, 48) for i in range(4)]
-    runs = {}
-    for dtype in ("float32", "bfloat16"):
-        src = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cpu", dtype=dtype)
-        runs[dtype] = (src.union_logits(images, views), src.masks(images, views))
-        assert src.load()["model"].dtype == getattr(torch, dtype)
-    (l32, m32), (l16, m16) = runs["float32"], runs["bfloat16"]
-    for a, b, ma, mb in zip(l32, l16, m32, m16, strict=True):
+    srcs, runs = [], []
+    for d in ("float32", dtype):
+        src = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cpu", dtype=d)
+        srcs.append(src)
+        runs.append((src.union_logits(images, views), src.masks(images, views)))
+    (l32, m32), (lx, mx) = runs
+    pairs = list(zip(l32, lx, m32, mx, strict=True))
+    for a, b, ma, mb in pairs:
         assert a.min() > NO_QUERY  # some query kept: the logits are compared, not the filler
         corr = float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])
         iou = (ma & mb).sum() / (ma | mb).sum()
         assert corr >= 0.99 and iou >= 0.98, (corr, iou)
+    return srcs[0], srcs[1], pairs
+
+
+@pytest.mark.skipif(not cpu_has_native_bf16(), reason="this CPU has no native bf16")
+def test_bfloat16_on_the_cpu_agrees_with_float32(tiny_sam3: Path) -> None:
+    f32, bf16, pairs = _agrees_with_float32(tiny_sam3, "bfloat16")
+    assert f32.load()["model"].dtype == torch.float32
+    assert bf16.load()["model"].dtype == torch.bfloat16
+    for a, b, ma, mb in pairs:
         assert not np.array_equal(ma, mb) or not torch.equal(a, b)  # bf16 did run: not fp32
 
 
 def test_int8_image_encoder_agrees_with_float32(tiny_sam3: Path, monkeypatch) -> None:
     # The same agreement as bfloat16's; only the image encoder's linear layers are int8.
-    g = torch.Generator().manual_seed(5)
-    images = [torch.rand(48, 64, 3, generator=g) for _ in range(4)]
-    views = [_view(f"{i}.png", 64, 48) for i in range(4)]
-    runs = {}
-    for dtype in ("float32", "int8"):
-        src = Sam3Masks(str(tiny_sam3), score_threshold=0.25, device="cpu", dtype=dtype)
-        runs[dtype] = (src.union_logits(images, views), src.masks(images, views))
+    _, src, pairs = _agrees_with_float32(tiny_sam3, "int8")
     model = src.load()["model"]
     kinds = {type(m).__module__ for m in model.vision_encoder.modules()}
     assert "torch.ao.nn.quantized.dynamic.modules.linear" in kinds  # int8 did run
     assert not any(isinstance(m, torch.nn.Linear) for m in model.vision_encoder.modules())
     assert any(isinstance(m, torch.nn.Linear) for m in model.mask_decoder.modules())  # float
     assert src.key()["dtype"] == "int8"  # a cache made in float32 is not taken for this one
-    (l32, m32), (l8, m8) = runs["float32"], runs["int8"]
-    for a, b, ma, mb in zip(l32, l8, m32, m8, strict=True):
-        assert a.min() > NO_QUERY
-        corr = float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])
-        iou = (ma & mb).sum() / (ma | mb).sum()
-        assert corr >= 0.99 and iou >= 0.98, (corr, iou)
+    for a, b, _, _ in pairs:
         assert not torch.equal(a, b)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # the dtype check, not a GPU
     with pytest.raises(ValueError, match="int8 is for the CPU"):

@@ -38,8 +38,10 @@ def test_plan_counts_missing_seeds_part_way_runs_and_hours(protocol, tmp_path):
     _result(protocol, "sharpsplat", 1, 7000, 7000, 7200.0)
     _result(protocol, "3dgs", 2, 2000, 7000, 99999.0)  # iteration 2000 of a run: not finished
     runs = tmp_path / "runs"
-    ck = runs / "town96" / "nearcam-far" / "3dgs" / "it7000_seed2" / "checkpoints"
+    run = runs / "town96" / "nearcam-far" / "3dgs" / "it7000_seed2"
+    ck = run / "checkpoints"
     ck.mkdir(parents=True)
+    (run / "config.json").write_text("{}")  # a run folder as `run` writes it
     for step in (1000, 3500):
         (ck / f"step_{step:06d}.pt").write_bytes(b"")
     text = protocol.plan([runs])

@@ -15,7 +15,8 @@ retraining. Runs that already have a result are skipped; the run folders themsel
 standard deviation over seeds, the worst run's gap between its mean and its worst test view
 (a veil shows as a gap of many dB), SSIM and LPIPS; then every method and configuration against
 its reference (3DGS of the same configuration; the `inria` configuration) with the 95 %
-confidence interval of the difference of means (Welch).
+confidence interval of the difference of means (Welch), and the same over the seeds both
+sides ran on one reconstruction (paired).
 """
 
 from __future__ import annotations
@@ -845,6 +846,28 @@ def paired_ci(diffs: list[float]) -> tuple[float, float, float]:
     return m, m - half, m + half
 
 
+def paired_rows(a: list[dict], b: list[dict], head: str) -> list[str]:
+    """Table rows (``head`` = its first cells) for A − B over the seeds that both ran on the
+    same reconstruction: a pair shares the seed's initial points and view order, so its
+    difference is free of what makes seeds differ. Nothing below two pairs."""
+    by_seed = {(r["seed"], r.get("scene_sha")): r for r in b}
+    pairs = [(r, by_seed[(r["seed"], r.get("scene_sha"))]) for r in a
+             if (r["seed"], r.get("scene_sha")) in by_seed]  # fmt: skip
+    if len(pairs) < 2:
+        return []
+    rows = []
+    for k, label in REPORT_METRICS:
+        diffs = [float(va) - float(vb) for ra, rb in pairs
+                 if (va := _value(ra, k)) is not None and (vb := _value(rb, k)) is not None
+                 and math.isfinite(float(va)) and math.isfinite(float(vb))]  # fmt: skip
+        if len(diffs) < 2:
+            continue
+        m, lo, hi = paired_ci(diffs)
+        rows.append(f"{head} {len(diffs)} | {label} | {m:+.4g} | [{lo:+.4g}, {hi:+.4g}] | "
+                    f"{verdict(k, lo, hi)} |")  # fmt: skip
+    return rows
+
+
 def curve_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
     """Training-view photometric L1 of each method against 3DGS of the same configuration and
     seed, per phase of training: the relative difference (%), mean and 95 % interval over
@@ -1021,6 +1044,7 @@ def report(scene: str | None) -> str:
     lines += ["", "| scene | iter | A − B | seeds | metric | Δ (A − B) | 95 % CI | verdict |",
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     verdicts = []
+    paired: list[str] = []  # the same comparisons over the seeds both sides ran
     for sc, config, method, it in order:
         group = groups[(sc, config, method, it)]
         refs = []
@@ -1054,9 +1078,17 @@ def report(scene: str | None) -> str:
                              f"[{lo:+.4g}, {hi:+.4g}] | {v} |")  # fmt: skip
             parts = [f"{v}: {', '.join(m)}" for v, m in sorted(by_verdict.items())]
             verdicts.append(f"- {sc} @ {it}, {name}: " + "; ".join(parts))
+            if ref[3] == it:
+                paired += paired_rows(group, groups[ref], f"| {sc} | {it} | {name} |")
     lines += ["", "Verdicts (from the 95 % intervals, never from one run; each metric's interval "
               "on its own: with a dozen metrics per comparison, one of them outside zero now and "
               "then is what chance alone gives):", *verdicts]  # fmt: skip
+    if paired:
+        lines += ["", "Paired over seeds: the runs of A and B with the same seed on the same "
+                  "reconstruction (scene fingerprint, or neither recorded), mean of the per-seed "
+                  "differences with its 95 % interval (Student t, pairs − 1 degrees of freedom):",
+                  "", "| scene | iter | A − B | pairs | metric | Δ (A − B) | 95 % CI | verdict |",
+                  "|---|---|---|---|---|---|---|---|", *paired]  # fmt: skip
     lines += ["", *mechanism(groups, order), "", *curve_table(groups, order)]
     lines += ["", *geometry_table(groups, order)]
     return "\n".join(lines)

@@ -227,3 +227,26 @@ def test_report_flags_results_from_different_preparations(protocol, tmp_path, mo
     write(1, "aaaa")
     write(3, "aaaa")
     assert "Reconstructions:" not in protocol.report("fountain-P11")
+
+
+def test_report_pairs_seeds_on_one_reconstruction(protocol, tmp_path, monkeypatch):
+    """Seeds that spread by dB with a constant +0.1 dB between methods: Welch cannot tell, the
+    pairs can; a seed whose two runs trained on different reconstructions is not a pair."""
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+    spread = {1: 20.0, 2: 22.0, 3: 21.0, 4: 23.5}
+    for method, delta in (("3dgs", 0.0), ("sharpsplat", 0.1)):
+        for seed, base in spread.items():
+            sha = "bbbb" if (seed == 4 and method == "sharpsplat") else "aaaa"
+            m = {"psnr": base + delta + 0.001 * seed, "ssim": 0.8, "lpips": 0.2,
+                 "edge_psnr": 18.0}  # fmt: skip
+            rec = {"scene": "town96", "config": "nearcam", "method": method, "seed": seed,
+                   "iterations": 2000, "iteration": 2000, "mean": m, "num_gaussians": 10,
+                   "train_wall_s": 1.0, "per_view": {"a": {"psnr": base}}, "scene_sha": sha}  # fmt: skip
+            protocol._write_json(protocol.result_path("town96", "nearcam", method, 2000, seed), rec)
+    lines = protocol.report("town96").splitlines()
+    name = "| town96 | 2000 | nearcam/sharpsplat − nearcam/3dgs |"
+    welch = [ln for ln in lines if ln.startswith(name + " 4/4 | PSNR |")]
+    pair = [ln for ln in lines if ln.startswith(name + " 3 | PSNR |")]  # seed 4 left out
+    assert len(welch) == 1 and welch[0].endswith("| not distinguishable |")
+    assert len(pair) == 1 and pair[0].endswith("| better |") and "| +0.1 |" in pair[0]
+    assert not [ln for ln in lines if ln.startswith(name + " 3 | SSIM |") and "better" in ln]

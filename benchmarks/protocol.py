@@ -93,6 +93,12 @@ CONFIGS: dict[str, dict[str, object]] = {
     # Gaussian dropout (gaussians/dropout.py) against the few-photo overfit of the Strecha
     # scenes at 7000 steps: up to 10 % of the Gaussians left out of each training render
     "nearcam-drop": {"densify.prune_near_camera": 5.0, "init.far_points": 0, "drop_rate": 0.1},
+    # ... and on the town's engine, to see whether it costs a scene that does not overfit
+    "nearcam-far-drop": {
+        "densify.prune_near_camera": 5.0,
+        "init.far_points": 10000,
+        "drop_rate": 0.1,
+    },
 }
 REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
 # ... and a primitive with its engine's Gaussians
@@ -104,6 +110,7 @@ CONFIG_BASE = {
     "nearcam-far-wsp": "nearcam-far",
     "nearcam-far-wspd": "nearcam-far-wsp",
     "nearcam-drop": "nearcam",
+    "nearcam-far-drop": "nearcam-far",
 }
 # ... and a method with its controls: edge-aware densification against the same loss without
 # it, and against plain 3DGS densifying to about as many Gaussians
@@ -925,18 +932,24 @@ def reconstructions(recs: list[dict]) -> list[str]:
 
 
 # What the issues ask the protocol for (docs/evaluation.md), counted by `plan`:
-# (scene, configuration, method, iterations, seeds, why). Each scene's configuration is its
+# (scene, configuration, method, iterations, seeds (a count n = seeds 1..n, or the seeds
+# themselves), why). Each scene's configuration is its
 # stable engine (the town's shell keeps its horizon from veiling views; the facades and the
 # flight did not need one).
 _SCENE_CONFIGS = (("town96", "nearcam-far"), ("entry-P10", "nearcam"),
                   ("fountain-P11", "nearcam"), ("sheffield", "nearcam"))  # fmt: skip
-TARGETS: tuple[tuple[str, str, str, int, int, str], ...] = (
+TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     *((sc, cf, m, 7000, 5, "paper protocol") for sc, cf in _SCENE_CONFIGS
       for m in ("3dgs", "sharpsplat")),
     *(("town96", "nearcam-far", m, 15000, 3, "paper protocol") for m in ("3dgs", "sharpsplat")),
     *((sc, cf, m, 7000, 3, "λ_edge sweep") for sc, cf in _SCENE_CONFIGS[:3:2]
       for m in ("sharpsplat-l0.001", "sharpsplat-l0.1")),
     *(("town96", "2dgs-far", m, 7000, 5, "2DGS") for m in ("3dgs", "sharpsplat")),
+    # Gaussian dropout against the same seeds without it on the one-thread reconstructions
+    # (fountain-P11's seeds 1-5 trained on one lost with its machine), and on the town
+    *(("fountain-P11", cf, "3dgs", 7000, (6, 7, 8, 9, 10), "dropout, paired")
+      for cf in ("nearcam", "nearcam-drop")),
+    ("town96", "nearcam-far-drop", "3dgs", 7000, (1, 2, 3), "dropout, paired"),
 )  # fmt: skip
 
 
@@ -972,7 +985,8 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
             continue
         done = {r["seed"] for r in recs if (r["scene"], r["config"], r["method"]) == (sc, config, method)
                 and _iter_label(r) == str(iters)}  # fmt: skip
-        missing = [s for s in range(1, n + 1) if s not in done]
+        seeds = range(1, n + 1) if isinstance(n, int) else n
+        missing = [s for s in seeds if s not in done]
         part = {}  # seed -> newest checkpoint step of its run folder
         for s in missing:
             run = find_run(roots, sc, config, method, iters, s)
@@ -987,7 +1001,7 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
         else:
             total += wall * left
         lines.append(
-            f"| {sc} | {config} | {method} | {iters} | {why} | {n - len(missing)}/{n} | "
+            f"| {sc} | {config} | {method} | {iters} | {why} | {len(seeds) - len(missing)}/{len(seeds)} | "
             f"{','.join(map(str, missing)) or '-'} | "
             f"{', '.join(f'{s} ({st})' for s, st in part.items()) or '-'} | "
             f"{'?' if wall is None else f'{wall / 3600:.2f}'} | "

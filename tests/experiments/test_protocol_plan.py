@@ -15,7 +15,7 @@ def protocol(tmp_path):
     mod.RESULTS = tmp_path / "results"
     mod.TARGETS = (("town96", "nearcam-far", "3dgs", 7000, 3, "protocol"),
                    ("town96", "nearcam-far", "sharpsplat", 7000, 3, "protocol"),
-                   ("town96", "2dgs-far", "3dgs", 7000, 2, "2DGS"))  # fmt: skip
+                   ("town96", "2dgs-far", "3dgs", 7000, (2, 5), "2DGS"))  # fmt: skip
     return mod
 
 
@@ -52,7 +52,8 @@ def test_plan_counts_missing_seeds_part_way_runs_and_hours(protocol, tmp_path):
     assert r[5:] == ["1/3", "2,3", "2 (3500)", "1.50", "2.2"]
     assert rows[("nearcam-far", "sharpsplat")][5:] == ["1/3", "2,3", "-", "1.50", "3.0"]
     # 2DGS: no finished 2DGS run to time it by (the 3DGS ones are another primitive)
-    assert rows[("2dgs-far", "3dgs")][5:] == ["0/2", "1,2", "-", "?", "?"]
+    # (its seeds named: 2 and 5)
+    assert rows[("2dgs-far", "3dgs")][5:] == ["0/2", "2,5", "-", "?", "?"]
     assert "6 runs missing: about 5 core-hours" in text
     assert "plus 2 runs with no finished run of their kind" in text
     assert ("python benchmarks/protocol.py run --scene town96 --config nearcam-far --method 3dgs "

@@ -855,8 +855,9 @@ def paired_ci(diffs: list[float]) -> tuple[float, float, float]:
 
 def paired_rows(a: list[dict], b: list[dict], head: str) -> list[str]:
     """Table rows (``head`` = its first cells) for A − B over the seeds that both ran on the
-    same reconstruction: a pair shares the seed's initial points and view order, so its
-    difference is free of what makes seeds differ. Nothing below two pairs."""
+    same reconstruction: a pair shares the seed's initial points and view order, so what of
+    the seed-to-seed spread comes from them cancels in its difference. Nothing below two
+    pairs."""
     by_seed = {(r["seed"], r.get("scene_sha")): r for r in b}
     pairs = [(r, by_seed[(r["seed"], r.get("scene_sha"))]) for r in a
              if (r["seed"], r.get("scene_sha")) in by_seed]  # fmt: skip
@@ -945,11 +946,11 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     *((sc, cf, m, 7000, 3, "λ_edge sweep") for sc, cf in _SCENE_CONFIGS[:3:2]
       for m in ("sharpsplat-l0.001", "sharpsplat-l0.1")),
     *(("town96", "2dgs-far", m, 7000, 5, "2DGS") for m in ("3dgs", "sharpsplat")),
-    # Gaussian dropout against the same seeds without it on the one-thread reconstructions
-    # (fountain-P11's seeds 1-5 trained on one lost with its machine), and on the town
+    # Gaussian dropout against the same seeds without it, on the reconstructions recorded
+    # since 2026-12-16 (fountain-P11's seeds 1-5 and the town's seed 1 trained on others)
     *(("fountain-P11", cf, "3dgs", 7000, (6, 7, 8, 9, 10), "dropout, paired")
       for cf in ("nearcam", "nearcam-drop")),
-    ("town96", "nearcam-far-drop", "3dgs", 7000, (1, 2, 3), "dropout, paired"),
+    ("town96", "nearcam-far-drop", "3dgs", 7000, (2, 3, 4), "dropout, paired"),
 )  # fmt: skip
 
 

@@ -671,9 +671,14 @@ def _value(record: dict, key: str) -> float | None:
     return record["mean"].get(key)
 
 
+def _finite(record: dict, key: str) -> float | None:
+    """`_value` as a float, None where it is missing or not finite."""
+    v = _value(record, key)
+    return float(v) if v is not None and math.isfinite(float(v)) else None
+
+
 def _values(records: list[dict], key: str) -> list[float]:
-    vals = [_value(r, key) for r in records]
-    return [float(v) for v in vals if v is not None and math.isfinite(float(v))]
+    return [v for r in records if (v := _finite(r, key)) is not None]
 
 
 def verdict(key: str, lo: float, hi: float) -> str:
@@ -865,9 +870,8 @@ def paired_rows(a: list[dict], b: list[dict], head: str) -> list[str]:
         return []
     rows = []
     for k, label in REPORT_METRICS:
-        diffs = [float(va) - float(vb) for ra, rb in pairs
-                 if (va := _value(ra, k)) is not None and (vb := _value(rb, k)) is not None
-                 and math.isfinite(float(va)) and math.isfinite(float(vb))]  # fmt: skip
+        diffs = [va - vb for ra, rb in pairs
+                 if (va := _finite(ra, k)) is not None and (vb := _finite(rb, k)) is not None]  # fmt: skip
         if len(diffs) < 2:
             continue
         m, lo, hi = paired_ci(diffs)

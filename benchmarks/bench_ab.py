@@ -14,7 +14,10 @@ Python side is this checkout's).
 Random scenes (``--scenes``, N@WxH:RMIN-RMAX, footprints in px as bench_rasterizer's): also
 says whether the two give bitwise the same image and gradients. Grown model (``--ply``): the
 training step of bench_step.py (refinement off), timed per step, with its render and backward
-phases.
+phases; with ``--kernels``, the rasterizer's forward and backward calls alone in the model's
+training views (and whether both give bitwise the same image and gradients). ``--clock cpu``
+times this process's CPU time instead of wall time: on a machine shared with other jobs it
+moves less with their load.
 """
 
 from __future__ import annotations
@@ -43,6 +46,9 @@ def load_against(checkout: Path):
     return extensions.build_extension(
         "sharpsplat_rasterizer_against", csrc, ("rasterizer.cpp",), f"{checkout}'s rasterizer"
     )
+
+
+CLOCK = time.perf_counter  # --clock cpu: time.process_time (less moved by other jobs)
 
 
 def order(i: int) -> str:
@@ -93,9 +99,9 @@ def random_scenes(exts: dict, specs: list[str], reps: int) -> list[dict]:
         for i in range(2 * reps):
             k = order(i)
             cpu.load_extension = lambda ext=exts[k]: ext
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             _fwd_bwd(sc, params, weight)
-            times[k].append(time.perf_counter() - t0)
+            times[k].append(CLOCK() - t0)
         med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
         rows.append({"scene": spec, "median_ms": med, "bitwise_same": same,
                      "ratio_b_over_a": med["B"] / med["A"]})  # fmt: skip
@@ -116,9 +122,9 @@ def grown_model(exts: dict, args: argparse.Namespace) -> list[dict]:
             k = order(i)
             cpu.load_extension = lambda ext=exts[k]: ext
             tm: dict[str, float] = {}
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             tr.step(3001 + i, tm)
-            tm["step"] = time.perf_counter() - t0
+            tm["step"] = CLOCK() - t0
             if i >= 4:
                 for p in ("step", "render", "backward"):
                     phases[k].setdefault(p, []).append(tm.get(p, 0.0))
@@ -132,6 +138,61 @@ def grown_model(exts: dict, args: argparse.Namespace) -> list[dict]:
     return [{"ply": args.ply, "gaussians": n, "median_ms": med, "ratio_b_over_a": ratio}]
 
 
+def grown_kernels(exts: dict, args: argparse.Namespace, n_views: int = 6) -> list[dict]:
+    """The rasterizer's forward and backward calls alone on a grown model, in its first
+    ``n_views`` training views (projected once by A), each timed per call, A B / B A per view;
+    also whether both give bitwise the same image and gradients."""
+    import torch
+
+    from sharpsplat.gaussians.model import GaussianModel
+    from sharpsplat.scene import load_scene
+
+    m = GaussianModel.from_ply(args.ply)
+    views = load_scene(args.data, downscale=args.downscale).train[:n_views]
+    g = torch.Generator().manual_seed(0)
+    times = {k: {"forward": [], "backward": []} for k in exts}
+    same = True
+    with torch.no_grad():
+        means, quats, scales = m.means.contiguous(), m.quats.contiguous(), m.scales.contiguous()
+        opac, bg, empty = m.opacities.contiguous(), torch.zeros(3), torch.empty(0)
+        for rep in range(args.reps):
+            for v in views:
+                vm, K = (torch.tensor(x, dtype=torch.float32) for x in (v.viewmat, v.K))
+                w, h = v.width, v.height
+                m2, con, dep, radii, rects, _, _ = exts["A"].project_forward(
+                    means, quats, scales, vm, K, w, h, 0.3, 0.01, 1e10, False
+                )
+                col = torch.rand(len(m2), 3, generator=g)
+                v_img = 1e-3 * torch.randn(h, w, 3, generator=g)
+                outs = {}
+                for k in "AB" if rep % 2 == 0 else "BA":
+                    ext = exts[k]
+                    t0 = CLOCK()
+                    fwd = ext.rasterize_forward(
+                        m2, con, col, opac, dep, radii, rects, w, h, bg, 0.99
+                    )
+                    t1 = CLOCK()
+                    image, _, depth, offsets, ids, last, tfinal, order_, packed = fwd
+                    grads = ext.rasterize_backward(
+                        m2, con, col, opac, dep, w, h, bg, 0.99, offsets, ids, order_, packed,
+                        last, tfinal, depth, v_img, empty, empty, False,
+                    )  # fmt: skip
+                    t2 = CLOCK()
+                    times[k]["forward"].append(t1 - t0)
+                    times[k]["backward"].append(t2 - t1)
+                    outs[k] = [image, *grads]
+                same &= all(torch.equal(a, b) for a, b in zip(outs["A"], outs["B"], strict=True))
+    med = {k: {p: 1e3 * statistics.median(v) for p, v in ph.items()} for k, ph in times.items()}
+    ratio = {p: med["B"][p] / med["A"][p] for p in ("forward", "backward")}
+    for k in exts:
+        print(f"{k}: forward {med[k]['forward']:.1f} ms, backward {med[k]['backward']:.1f} ms "
+              f"(medians of {args.reps * len(views)} calls, {m.num_gaussians} Gaussians)")  # fmt: skip
+    print(f"B/A forward {ratio['forward']:.3f}, backward {ratio['backward']:.3f}; bitwise "
+          f"{'the same' if same else 'different'}")  # fmt: skip
+    return [{"ply": args.ply, "gaussians": m.num_gaussians, "views": len(views),
+             "median_ms": med, "ratio_b_over_a": ratio, "bitwise_same": same}]  # fmt: skip
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--against", required=True, type=Path, help="the other checkout (B)")
@@ -141,8 +202,19 @@ def main() -> int:
     ap.add_argument("--downscale", type=int, default=1, help="image downscale (with --ply)")
     ap.add_argument("--reps", type=int, default=20, help="timed calls or steps per version")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    ap.add_argument("--kernels", action="store_true",
+                    help="with --ply: the rasterizer's forward and backward calls alone, in the "
+                    "model's training views, instead of whole training steps")  # fmt: skip
+    ap.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="wall time, or this process's CPU time (less moved by other jobs)",
+    )
     ap.add_argument("--json", help="also write the result to this file")
     args = ap.parse_args()
+    global CLOCK
+    CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
     if args.ply and not args.data:
         ap.error("--ply needs --data")
     import torch
@@ -154,12 +226,12 @@ def main() -> int:
     exts = {"A": cpu.load_extension(), "B": load_against(args.against.resolve())}
     print(f"A = {REPO}, B = {args.against.resolve()}; {torch.get_num_threads()} threads")
     if args.ply:
-        rows = grown_model(exts, args)
+        rows = (grown_kernels if args.kernels else grown_model)(exts, args)
     else:
         rows = random_scenes(exts, args.scenes.split(","), args.reps)
     if args.json:
         res = {"a": str(REPO), "b": str(args.against.resolve()), "threads": torch.get_num_threads(),
-               "rows": rows}  # fmt: skip
+               "clock": args.clock, "rows": rows}  # fmt: skip
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
     return 0
 

@@ -103,8 +103,10 @@ def compare(
 ):
     """Assert forward and gradient parity of ``backend`` against the reference.
 
-    ``exact_bins``: also require identical radii and intersection counts (not for gsplat,
-    whose radii are defined differently). Returns (out, ref_out, grads, ref_grads).
+    ``exact_bins``: also require identical radii and no more rasterized (tile, Gaussian)
+    pairs than the reference's 3-sigma rects give (not for gsplat, whose radii are defined
+    differently; the cpu backend leaves out the tiles its alpha-1/255 box misses).
+    Returns (out, ref_out, grads, ref_grads).
     """
     a, b, ga, gb, err = measure(scene_args, kw, backend=backend, device=device)
     for name, e in err.items():
@@ -112,5 +114,5 @@ def compare(
         assert e <= tol, f"{name}: error {e:.2e} > {tol:.0e}"
     if exact_bins:
         assert torch.equal(a.radii, b.radii)
-        assert a.n_intersections == b.n_intersections
+        assert a.n_intersections <= b.n_intersections
     return a, b, ga, gb

@@ -138,6 +138,19 @@ def test_opaque_stack_stops_compositing():
     assert (1 - a.alpha).min().item() >= 1e-4 - 1e-7
 
 
+def test_faint_gaussian_is_binned_to_the_tiles_it_reaches():
+    # Opacity 0.01 reaches alpha 1/255 only within 1.37 sigma of its mean, well inside its
+    # 3-sigma rect (64 tiles here): the cpu backend bins it to the ~16 tiles of that box and
+    # still renders the reference's image (compare checks forward and gradients).
+    vm, K, w, h = _cam(w=160, h=160, fx=40.0, fy=40.0)
+    a, b, _, _ = compare(
+        (*_one([0.0, 0.0, 3.0], scale=(1.5, 1.5, 1.5), opacity=0.01), vm, K, w, h),
+        dict(background=BG),
+    )
+    assert b.n_intersections == 64 and 0 < a.n_intersections <= 25
+    assert a.alpha.max() > 1.0 / 255
+
+
 def test_huge_and_degenerate_scales():
     vm, K, w, h = _cam(w=45, h=35)
     means = torch.tensor([[0.0, 0.0, 3.0], [0.2, 0.1, 2.0], [-0.3, 0.2, 2.5], [0.1, -0.2, 4.0]])

@@ -8,8 +8,9 @@
 //   sh        SH coefficients, means, camera centre -> clamped RGB
 //   rasterize means2d, conics, colours, opacities, depths -> image, alpha, expected depth
 // Semantics (docs/rendering.md) mirror sharpsplat/render/reference.py, which the tests hold
-// this file to. Gaussians are binned into 16x16 tiles: one global radix sort by depth, then a
-// stable counting scatter into per-tile lists (so each list is depth-sorted, ties by index).
+// this file to. Gaussians are binned into 16x16 tiles (the tiles of their projection rect
+// that their alpha-1/255 box reaches): one global radix sort by depth, then a stable counting
+// scatter into per-tile lists (so each list is depth-sorted, ties by index).
 // Pixels are processed a tile row segment (one native vector) at a time so the per-Gaussian
 // work vectorises across pixels (with AVX-512, half a segment where a Gaussian reaches only
 // that half: simd.h, "Half segments"); backward walks each row back to front from the saved
@@ -587,53 +588,6 @@ struct Bins {
   std::vector<int32_t> ids;      // [n_isect] depth-sorted positions (not ids), per tile
 };
 
-static Bins bin_tiles(const float* depths, const int32_t* radii, const int32_t* rects, int64_t N, int tiles_x,
-                      int tiles_y) {
-  const int n_tiles = tiles_x * tiles_y;
-  Bins bins;
-  bins.order = depth_order(depths, radii, N);
-  const std::vector<int32_t>& order = bins.order;
-  const int64_t n = (int64_t)order.size();
-  const int nt = at::get_num_threads();  // torch's count: see rasterize_backward
-  // Each thread takes a contiguous chunk of the depth order and counts per tile; a thread's
-  // slots in a tile come after those of earlier chunks, so per-tile lists stay depth-sorted.
-  std::vector<int64_t> counts((size_t)nt * n_tiles, 0);
-  bins.offsets.assign(n_tiles + 1, 0);
-#pragma omp parallel num_threads(nt)
-  {
-    // Chunk by the team actually granted (it can be smaller than asked, e.g. when nested).
-    const int t = omp_get_thread_num(), nth = omp_get_num_threads();
-    const int64_t lo = n * t / nth, hi = n * (t + 1) / nth;
-    int64_t* cnt = counts.data() + (size_t)t * n_tiles;
-    for (int64_t k = lo; k < hi; ++k) {
-      const int32_t* r = rects + 4 * order[k];
-      for (int ty = r[2]; ty < r[3]; ++ty)
-        for (int tx = r[0]; tx < r[1]; ++tx) ++cnt[ty * tiles_x + tx];
-    }
-#pragma omp barrier
-#pragma omp single
-    {
-      int64_t total = 0;
-      for (int tile = 0; tile < n_tiles; ++tile) {
-        bins.offsets[tile] = (int32_t)total;
-        for (int tt = 0; tt < nt; ++tt) {
-          int64_t c = counts[(size_t)tt * n_tiles + tile];
-          counts[(size_t)tt * n_tiles + tile] = total;  // becomes this thread's write cursor
-          total += c;
-        }
-      }
-      TORCH_CHECK(total < INT32_MAX, "too many tile-Gaussian intersections (", total, ")");
-      bins.offsets[n_tiles] = (int32_t)total;
-      bins.ids.resize(total);
-    }
-    for (int64_t k = lo; k < hi; ++k) {
-      const int32_t* r = rects + 4 * order[k];
-      for (int ty = r[2]; ty < r[3]; ++ty)
-        for (int tx = r[0]; tx < r[1]; ++tx) bins.ids[cnt[ty * tiles_x + tx]++] = (int32_t)k;
-    }
-  }
-  return bins;
-}
 
 // Everything the tile loops read about one Gaussian, packed into 64 bytes (one cache line per
 // Gaussian in a tile's gather). dymax bounds the rows it can reach: along a row at offset dy
@@ -674,6 +628,81 @@ static void pack(Packed* P, const int32_t* order, int64_t V, const float* m2, co
     const float qx = std::max(p.a - p.b * p.b / p.c, 0.f) * (1.f - 1e-4f);
     p.dxmax = thr < 0.f ? -1.f : (qx > 0.f ? std::sqrt(2.f * thr / qx) + 1e-3f : 1e30f);
   }
+}
+
+// Each visible Gaussian's tiles: its projection rect (the 3-sigma square, which defines what
+// is rendered) cut down to the tiles that its alpha-1/255 box reaches, i.e. the box that
+// TileData::load tests (dxmax, dymax from the packed record) widened by two pixels more. A
+// tile dropped here is one where load() would find no row to visit, so the lists are shorter
+// (a third fewer entries on a grown town model) and every pixel and gradient is bit for bit
+// what the full rect gives. Writes [V, 4] tile ranges x0, x1, y0, y1 (x1, y1 exclusive).
+static void tile_ranges(const Packed* P, const int32_t* order, int64_t V, const int32_t* rects, int32_t* out) {
+#pragma omp parallel for schedule(static) if (V > 20000)
+  for (int64_t s = 0; s < V; ++s) {
+    const Packed& p = P[s];
+    const int32_t* r = rects + 4 * order[s];
+    int32_t* o = out + 4 * s;
+    if (p.dymax < 0.f) {  // opacity below 1/255: reaches no pixel
+      o[0] = o[1] = o[2] = o[3] = 0;
+      continue;
+    }
+    // (constant first in max / min: a NaN bound falls back to the rect's)
+    auto clamp = [](float v, int32_t lo, int32_t hi) {
+      return (int32_t)std::min((float)hi, std::max((float)lo, v));
+    };
+    o[0] = clamp(std::floor((p.x - p.dxmax - 2.f) / TILE), r[0], r[1]);
+    o[1] = clamp(std::floor((p.x + p.dxmax + 2.f) / TILE) + 1.f, r[0], r[1]);
+    o[2] = clamp(std::floor((p.y - p.dymax - 2.f) / TILE), r[2], r[3]);
+    o[3] = clamp(std::floor((p.y + p.dymax + 2.f) / TILE) + 1.f, r[2], r[3]);
+  }
+}
+
+// Per-tile lists of depth-sorted positions from the tile ranges of tile_ranges().
+static Bins bin_tiles(std::vector<int32_t> depth_sorted, const int32_t* ranges, int tiles_x, int tiles_y) {
+  const int n_tiles = tiles_x * tiles_y;
+  Bins bins;
+  bins.order = std::move(depth_sorted);
+  const std::vector<int32_t>& order = bins.order;
+  const int64_t n = (int64_t)order.size();
+  const int nt = at::get_num_threads();  // torch's count: see rasterize_backward
+  // Each thread takes a contiguous chunk of the depth order and counts per tile; a thread's
+  // slots in a tile come after those of earlier chunks, so per-tile lists stay depth-sorted.
+  std::vector<int64_t> counts((size_t)nt * n_tiles, 0);
+  bins.offsets.assign(n_tiles + 1, 0);
+#pragma omp parallel num_threads(nt)
+  {
+    // Chunk by the team actually granted (it can be smaller than asked, e.g. when nested).
+    const int t = omp_get_thread_num(), nth = omp_get_num_threads();
+    const int64_t lo = n * t / nth, hi = n * (t + 1) / nth;
+    int64_t* cnt = counts.data() + (size_t)t * n_tiles;
+    for (int64_t k = lo; k < hi; ++k) {
+      const int32_t* r = ranges + 4 * k;
+      for (int ty = r[2]; ty < r[3]; ++ty)
+        for (int tx = r[0]; tx < r[1]; ++tx) ++cnt[ty * tiles_x + tx];
+    }
+#pragma omp barrier
+#pragma omp single
+    {
+      int64_t total = 0;
+      for (int tile = 0; tile < n_tiles; ++tile) {
+        bins.offsets[tile] = (int32_t)total;
+        for (int tt = 0; tt < nt; ++tt) {
+          int64_t c = counts[(size_t)tt * n_tiles + tile];
+          counts[(size_t)tt * n_tiles + tile] = total;  // becomes this thread's write cursor
+          total += c;
+        }
+      }
+      TORCH_CHECK(total < INT32_MAX, "too many tile-Gaussian intersections (", total, ")");
+      bins.offsets[n_tiles] = (int32_t)total;
+      bins.ids.resize(total);
+    }
+    for (int64_t k = lo; k < hi; ++k) {
+      const int32_t* r = ranges + 4 * k;
+      for (int ty = r[2]; ty < r[3]; ++ty)
+        for (int tx = r[0]; tx < r[1]; ++tx) bins.ids[cnt[ty * tiles_x + tx]++] = (int32_t)k;
+    }
+  }
+  return bins;
 }
 
 // Per-tile copy of the Gaussians' data, structure-of-arrays, so the lane loops read
@@ -795,8 +824,8 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   auto depth = torch::empty({H, W, 1}, f32);
   auto last = torch::empty({(int64_t)H * W}, i32);
   auto tfinal = torch::empty({(int64_t)H * W}, f32);
-  Bins bins = bin_tiles(depths.data_ptr<float>(), radii.data_ptr<int32_t>(), rects.data_ptr<int32_t>(), N,
-                        tiles_x, tiles_y);
+  std::vector<int32_t> sorted = depth_order(depths.data_ptr<float>(), radii.data_ptr<int32_t>(), N);
+  const int64_t V = (int64_t)sorted.size();
   const float* m2 = means2d.data_ptr<float>();
   const float* con = conics.data_ptr<float>();
   const float* col = colors.data_ptr<float>();
@@ -816,10 +845,12 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   // thread: the parallel regions below must use these pointers, never the names.
   // Returned to the caller for the backward, which reads the same records (no second pack).
   static_assert(sizeof(Packed) == 64, "Packed is one cache line");
-  auto packed = torch::empty({(int64_t)bins.order.size(), PACKED_FLOATS}, f32);
-  pack(reinterpret_cast<Packed*>(packed.data_ptr<float>()), bins.order.data(), (int64_t)bins.order.size(), m2,
-       con, col, op, dep);
+  auto packed = torch::empty({V, PACKED_FLOATS}, f32);
+  pack(reinterpret_cast<Packed*>(packed.data_ptr<float>()), sorted.data(), V, m2, con, col, op, dep);
   const Packed* P = reinterpret_cast<const Packed*>(packed.data_ptr<float>());
+  std::vector<int32_t> ranges((size_t)4 * V);
+  tile_ranges(P, sorted.data(), V, rects.data_ptr<int32_t>(), ranges.data());
+  Bins bins = bin_tiles(std::move(sorted), ranges.data(), tiles_x, tiles_y);
 
 #pragma omp parallel num_threads(at::get_num_threads())
   {

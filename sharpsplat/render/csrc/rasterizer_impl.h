@@ -601,12 +601,44 @@ struct Packed {
 };
 constexpr int PACKED_FLOATS = (int)(sizeof(Packed) / sizeof(float));
 
+// Gaussian p's tiles: its projection rect r (the 3-sigma square, which defines what is
+// rendered) cut down to the tiles that its alpha-1/255 box reaches, i.e. the box that
+// TileData::load tests (dxmax, dymax) widened by two pixels more. A tile dropped here is one
+// where load() would find no row to visit, so the lists are shorter (a third fewer entries on
+// a grown town model) and every pixel and gradient is bit for bit what the full rect gives.
+// Writes the tile range x0, x1, y0, y1 (x1, y1 exclusive) to o.
+static inline void tile_range(const Packed& p, const int32_t* r, int32_t* o) {
+  if (p.dymax < 0.f) {  // opacity below 1/255: reaches no pixel
+    o[0] = o[1] = o[2] = o[3] = 0;
+    return;
+  }
+  // (constant first in max / min: a NaN bound falls back to the rect's)
+  auto clamp = [](float v, int32_t lo, int32_t hi) { return (int32_t)std::min((float)hi, std::max((float)lo, v)); };
+  o[0] = clamp(std::floor((p.x - p.dxmax - 2.f) / TILE), r[0], r[1]);
+  o[1] = clamp(std::floor((p.x + p.dxmax + 2.f) / TILE) + 1.f, r[0], r[1]);
+  o[2] = clamp(std::floor((p.y - p.dymax - 2.f) / TILE), r[2], r[3]);
+  o[3] = clamp(std::floor((p.y + p.dymax + 2.f) / TILE) + 1.f, r[2], r[3]);
+}
+
 // P[s] = Gaussian order[s]: packed in depth order, so each tile's depth-sorted list walks P
-// forwards (prefetch-friendly) instead of jumping around it.
-static void pack(Packed* P, const int32_t* order, int64_t V, const float* m2, const float* con,
-                 const float* col, const float* op, const float* dep) {
+// forwards (prefetch-friendly) instead of jumping around it; ranges[4 s..] its tile range.
+// The depth order visits the inputs in random order: each of them a cache miss, so the rows
+// a few Gaussians ahead are prefetched (the gathers were about a quarter of a grown town
+// model's forward).
+static void pack(Packed* P, int32_t* ranges, const int32_t* order, int64_t V, const float* m2, const float* con,
+                 const float* col, const float* op, const float* dep, const int32_t* rects) {
+  constexpr int64_t AHEAD = 16;
 #pragma omp parallel for schedule(static) if (V > 20000)
   for (int64_t s = 0; s < V; ++s) {
+    if (s + AHEAD < V) {
+      const int64_t j = order[s + AHEAD];
+      __builtin_prefetch(m2 + 2 * j);
+      __builtin_prefetch(con + 3 * j);
+      __builtin_prefetch(col + 3 * j);
+      __builtin_prefetch(op + j);
+      __builtin_prefetch(dep + j);
+      __builtin_prefetch(rects + 4 * j);
+    }
     const int64_t i = order[s];
     Packed& p = P[s];
     p.x = m2[2 * i];
@@ -627,37 +659,11 @@ static void pack(Packed* P, const int32_t* order, int64_t V, const float* m2, co
     // The same bound by columns (largest power along a column at offset dx: -dx^2 (a - b^2/c) / 2).
     const float qx = std::max(p.a - p.b * p.b / p.c, 0.f) * (1.f - 1e-4f);
     p.dxmax = thr < 0.f ? -1.f : (qx > 0.f ? std::sqrt(2.f * thr / qx) + 1e-3f : 1e30f);
+    tile_range(p, rects + 4 * i, ranges + 4 * s);
   }
 }
 
-// Each visible Gaussian's tiles: its projection rect (the 3-sigma square, which defines what
-// is rendered) cut down to the tiles that its alpha-1/255 box reaches, i.e. the box that
-// TileData::load tests (dxmax, dymax from the packed record) widened by two pixels more. A
-// tile dropped here is one where load() would find no row to visit, so the lists are shorter
-// (a third fewer entries on a grown town model) and every pixel and gradient is bit for bit
-// what the full rect gives. Writes [V, 4] tile ranges x0, x1, y0, y1 (x1, y1 exclusive).
-static void tile_ranges(const Packed* P, const int32_t* order, int64_t V, const int32_t* rects, int32_t* out) {
-#pragma omp parallel for schedule(static) if (V > 20000)
-  for (int64_t s = 0; s < V; ++s) {
-    const Packed& p = P[s];
-    const int32_t* r = rects + 4 * order[s];
-    int32_t* o = out + 4 * s;
-    if (p.dymax < 0.f) {  // opacity below 1/255: reaches no pixel
-      o[0] = o[1] = o[2] = o[3] = 0;
-      continue;
-    }
-    // (constant first in max / min: a NaN bound falls back to the rect's)
-    auto clamp = [](float v, int32_t lo, int32_t hi) {
-      return (int32_t)std::min((float)hi, std::max((float)lo, v));
-    };
-    o[0] = clamp(std::floor((p.x - p.dxmax - 2.f) / TILE), r[0], r[1]);
-    o[1] = clamp(std::floor((p.x + p.dxmax + 2.f) / TILE) + 1.f, r[0], r[1]);
-    o[2] = clamp(std::floor((p.y - p.dymax - 2.f) / TILE), r[2], r[3]);
-    o[3] = clamp(std::floor((p.y + p.dymax + 2.f) / TILE) + 1.f, r[2], r[3]);
-  }
-}
-
-// Per-tile lists of depth-sorted positions from the tile ranges of tile_ranges().
+// Per-tile lists of depth-sorted positions from the tile ranges that pack() wrote.
 static Bins bin_tiles(std::vector<int32_t> depth_sorted, const int32_t* ranges, int tiles_x, int tiles_y) {
   const int n_tiles = tiles_x * tiles_y;
   Bins bins;
@@ -846,10 +852,10 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   // Returned to the caller for the backward, which reads the same records (no second pack).
   static_assert(sizeof(Packed) == 64, "Packed is one cache line");
   auto packed = torch::empty({V, PACKED_FLOATS}, f32);
-  pack(reinterpret_cast<Packed*>(packed.data_ptr<float>()), sorted.data(), V, m2, con, col, op, dep);
-  const Packed* P = reinterpret_cast<const Packed*>(packed.data_ptr<float>());
   std::vector<int32_t> ranges((size_t)4 * V);
-  tile_ranges(P, sorted.data(), V, rects.data_ptr<int32_t>(), ranges.data());
+  pack(reinterpret_cast<Packed*>(packed.data_ptr<float>()), ranges.data(), sorted.data(), V, m2, con, col, op, dep,
+       rects.data_ptr<int32_t>());
+  const Packed* P = reinterpret_cast<const Packed*>(packed.data_ptr<float>());
   Bins bins = bin_tiles(std::move(sorted), ranges.data(), tiles_x, tiles_y);
 
 #pragma omp parallel num_threads(at::get_num_threads())

@@ -1063,6 +1063,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         // Back to front: transmittance in front of Gaussian k is recovered as T / (1 - alpha_k),
         // and S* hold the normalised colour/depth composited behind it.
         for (int k = kmax - 1; k >= 0; --k) {
+          // The sums land at scattered positions of the buffer: fetch a few entries ahead.
+          if (k >= 8) __builtin_prefetch(mybuf + (size_t)pid[start + k - 8] * NG, 1);
           const float cr = td.r[k], cg = td.g[k], cbl = td.bl[k], cz = td.z[k];
           const GK g{td.x[k], td.y[k], td.a[k], td.b[k], td.c[k], td.o[k]};
           const float ga = g.a, gb = g.b, gc = g.c, go = g.o, pmin = td.pmin[k];

@@ -15,7 +15,8 @@ Random scenes (``--scenes``, N@WxH:RMIN-RMAX, footprints in px as bench_rasteriz
 says whether the two give bitwise the same image and gradients. Grown model (``--ply``): the
 training step of bench_step.py (refinement off), timed per step, with its render and backward
 phases; with ``--kernels``, the rasterizer's forward and backward calls alone in the model's
-training views (and whether both give bitwise the same image and gradients). ``--clock cpu``
+training views (and whether both give bitwise the same image and gradients). ``--sh N``: the SH
+colours' backward alone on N random Gaussians. ``--clock cpu``
 times this process's CPU time instead of wall time: on a machine shared with other jobs it
 moves less with their load.
 """
@@ -193,6 +194,34 @@ def grown_kernels(exts: dict, args: argparse.Namespace, n_views: int = 6) -> lis
              "median_ms": med, "ratio_b_over_a": ratio, "bitwise_same": same}]  # fmt: skip
 
 
+def sh_backward(exts: dict, args: argparse.Namespace) -> list[dict]:
+    """The SH colours' backward alone: ``--sh N`` random Gaussians at degree 3 (the model's two
+    tensors, as training passes them), a share of them culled; bitwise check included."""
+    import torch
+
+    n, g = args.sh, torch.Generator().manual_seed(0)
+    dc, rest = torch.randn(n, 1, 3, generator=g), 0.1 * torch.randn(n, 15, 3, generator=g)
+    means, campos = 10 * torch.randn(n, 3, generator=g), torch.tensor([0.0, 0.0, 50.0])
+    v_col = torch.randn(n, 3, generator=g)
+    rows = []
+    for share in (0.65, 0.3):
+        radii = (torch.rand(n, generator=g) < share).to(torch.int32) * 5
+        times, outs = {"A": [], "B": []}, {}
+        for i in range(2 * args.reps):
+            k = order(i)
+            t0 = CLOCK()
+            outs[k] = exts[k].sh_backward(3, dc, rest, True, means, campos, v_col, radii)
+            times[k].append(CLOCK() - t0)
+        same = all(torch.equal(a, b) for a, b in zip(outs["A"], outs["B"], strict=True))
+        med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+        rows.append({"sh_gaussians": n, "in_view": share, "median_ms": med, "bitwise_same": same,
+                     "ratio_b_over_a": med["B"] / med["A"]})  # fmt: skip
+        print(f"SH backward, {n} Gaussians, {share:.0%} in view: A {med['A']:.1f} ms, B "
+              f"{med['B']:.1f} ms, B/A {med['B'] / med['A']:.3f}; bitwise "
+              f"{'the same' if same else 'different'}")  # fmt: skip
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--against", required=True, type=Path, help="the other checkout (B)")
@@ -205,6 +234,8 @@ def main() -> int:
     ap.add_argument("--kernels", action="store_true",
                     help="with --ply: the rasterizer's forward and backward calls alone, in the "
                     "model's training views, instead of whole training steps")  # fmt: skip
+    ap.add_argument("--sh", type=int, default=0, metavar="N",
+                    help="time the SH colours' backward alone on N random Gaussians instead")  # fmt: skip
     ap.add_argument(
         "--clock",
         choices=("wall", "cpu"),
@@ -220,12 +251,16 @@ def main() -> int:
     import torch
 
     import sharpsplat.render.cpu as cpu
+    from sharpsplat import heap
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    heap.keep_large_blocks()  # as CPU training does (--heap keep): no fresh pages per call
     exts = {"A": cpu.load_extension(), "B": load_against(args.against.resolve())}
     print(f"A = {REPO}, B = {args.against.resolve()}; {torch.get_num_threads()} threads")
-    if args.ply:
+    if args.sh:
+        rows = sh_backward(exts, args)
+    elif args.ply:
         rows = (grown_kernels if args.kernels else grown_model)(exts, args)
     else:
         rows = random_scenes(exts, args.scenes.split(","), args.reps)

@@ -504,7 +504,18 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor dc, torch::
   float* odc = v_dc.data_ptr<float>();
   float* orest = split ? v_rest.data_ptr<float>() : odc + 3;
   const int64_t sdc = C.sdc, srest = C.srest;
-  auto vat = [&](int64_t i, int64_t k) { return k == 0 ? odc + i * sdc : orest + i * srest + 3 * (k - 1); };
+  // Gaussian i's gradient row: the nb coefficients of vals [nb][3] (nullptr: all zero), zeros
+  // beyond them. Whole-row copies and fills, the same values as element by element but
+  // about x1.2 faster for the whole backward (it is bound by these stores; docs/rendering.md).
+  auto write_row = [&](int64_t i, const float* vals) {
+    float* d0 = odc + i * sdc;
+    float* r0 = orest + i * srest;  // coefficient 1 (inside d0's row when not split)
+    const int64_t n_rest = KC - 1, have = vals ? nb - 1 : 0;
+    if (vals) std::memcpy(d0, vals, 3 * sizeof(float));
+    else std::memset(d0, 0, 3 * sizeof(float));
+    if (have > 0) std::memcpy(r0, vals + 3, (size_t)3 * have * sizeof(float));
+    if (n_rest > have) std::memset(r0 + 3 * have, 0, (size_t)3 * (n_rest - have) * sizeof(float));
+  };
   const float* pm = means.data_ptr<float>();
   const float* cp = campos.data_ptr<float>();
   const float* gv = v_colors.data_ptr<float>();
@@ -513,7 +524,7 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor dc, torch::
 #pragma omp parallel for schedule(static) if (N > 20000)  // small work: no thread round trip
   for (int64_t i = 0; i < N; ++i) {
     if (rad != nullptr && rad[i] == 0) {  // culled: no colour was used, no gradient
-      for (int64_t k = 0; k < KC; ++k) vat(i, k)[0] = vat(i, k)[1] = vat(i, k)[2] = 0.f;
+      write_row(i, nullptr);
       om[3 * i] = om[3 * i + 1] = om[3 * i + 2] = 0.f;
       continue;
     }
@@ -529,7 +540,7 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor dc, torch::
       g[ch] = (acc + 0.5f >= 0.f) ? gv[3 * i + ch] : 0.f;  // clamp at 0 passes only unclamped
     }
     float vd[3] = {0.f, 0.f, 0.f};
-    float vbuf[48];  // (written through vat() inside this loop, GCC contracted vd differently)
+    float vbuf[48];  // (written to the output inside this loop, GCC contracted vd differently)
     for (int k = 0; k < nb; ++k) {
       float s = 0.f;
       for (int ch = 0; ch < 3; ++ch) {
@@ -538,8 +549,7 @@ std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor dc, torch::
       }
       for (int a = 0; a < 3; ++a) vd[a] += s * db[k][a];
     }
-    for (int64_t k = 0; k < KC; ++k)  // zeros for the coefficients beyond the degree's bases
-      for (int ch = 0; ch < 3; ++ch) vat(i, k)[ch] = k < nb ? vbuf[3 * k + ch] : 0.f;
+    write_row(i, vbuf);
     for (int a = 0; a < 3; ++a) om[3 * i + a] = 0.f;
     if (degree > 0) {
       float dot = d[0] * vd[0] + d[1] * vd[1] + d[2] * vd[2];

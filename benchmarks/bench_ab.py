@@ -16,7 +16,8 @@ says whether the two give bitwise the same image and gradients. Grown model (``-
 training step of bench_step.py (refinement off), timed per step, with its render and backward
 phases; with ``--kernels``, the rasterizer's forward and backward calls alone in the model's
 training views (and whether both give bitwise the same image and gradients). ``--sh N``: the SH
-colours' backward alone on N random Gaussians. ``--clock cpu``
+colours' backward alone on N random Gaussians; ``--surfels``: the random scenes as 2DGS
+surfels through the surfel extension. ``--clock cpu``
 times this process's CPU time instead of wall time: on a machine shared with other jobs it
 moves less with their load.
 """
@@ -222,6 +223,61 @@ def sh_backward(exts: dict, args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def load_surfel_against(checkout: Path):
+    """The other checkout's surfel (2DGS) extension, built from its sources with our flags."""
+    from sharpsplat import extensions
+
+    csrc = checkout / "sharpsplat" / "render" / "csrc"
+    if not (csrc / "surfel.cpp").is_file():
+        raise SystemExit(f"bench_ab: {checkout} has no sharpsplat/render/csrc/surfel.cpp")
+    return extensions.build_extension(
+        "sharpsplat_surfel_against", csrc, ("surfel.cpp",), f"{checkout}'s surfel rasterizer"
+    )
+
+
+def surfel_scenes(against: Path, specs: list[str], reps: int) -> list[dict]:
+    """2DGS surfels (``--surfels``): the random scenes rendered as disks through this
+    checkout's surfel extension and the other's, forward + backward, with a bitwise check."""
+    import torch
+
+    import sharpsplat.render.surfel_cpu as scpu
+    from sharpsplat.render.surfel import rasterize_surfels
+    from sharpsplat.render.synthetic import random_scene
+
+    exts = {"A": scpu.load_extension(), "B": load_surfel_against(against)}
+    rows = []
+    for spec in specs:
+        n, w, h, lo, hi = parse_scene(spec)
+        sc = random_scene(n, w, h, sh_degree=None, radius_px=(lo, hi), seed=0)
+        weight = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(0))
+
+        def run(sc=sc, weight=weight) -> list:
+            ps = [p.detach().requires_grad_() for p in sc.params()]
+            ps[2] = sc.scales[:, :2].detach().requires_grad_()  # the disk's two axes
+            out = rasterize_surfels(*ps, sc.viewmat, sc.K, sc.width, sc.height, backend="cpu")
+            (out["feats"] * weight).sum().backward()
+            return [out["feats"].detach()] + [p.grad for p in ps]
+
+        results, times = {}, {"A": [], "B": []}
+        for k, ext in exts.items():
+            scpu.load_extension = lambda ext=ext: ext
+            results[k] = run()  # also the warm-up
+        same = all(torch.equal(a, b) for a, b in zip(results["A"], results["B"], strict=True))
+        for i in range(2 * reps):
+            k = order(i)
+            scpu.load_extension = lambda ext=exts[k]: ext
+            t0 = CLOCK()
+            run()
+            times[k].append(CLOCK() - t0)
+        med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+        rows.append({"surfels": spec, "median_ms": med, "bitwise_same": same,
+                     "ratio_b_over_a": med["B"] / med["A"]})  # fmt: skip
+        print(f"2DGS {spec}: A {med['A']:.1f} ms, B {med['B']:.1f} ms fwd+bwd (medians of "
+              f"{reps}), B/A {med['B'] / med['A']:.3f}; bitwise "
+              f"{'the same' if same else 'different'}", flush=True)  # fmt: skip
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--against", required=True, type=Path, help="the other checkout (B)")
@@ -234,6 +290,8 @@ def main() -> int:
     ap.add_argument("--kernels", action="store_true",
                     help="with --ply: the rasterizer's forward and backward calls alone, in the "
                     "model's training views, instead of whole training steps")  # fmt: skip
+    ap.add_argument("--surfels", action="store_true",
+                    help="the random scenes as 2DGS surfels (the surfel extension) instead")  # fmt: skip
     ap.add_argument("--sh", type=int, default=0, metavar="N",
                     help="time the SH colours' backward alone on N random Gaussians instead")  # fmt: skip
     ap.add_argument(
@@ -258,7 +316,9 @@ def main() -> int:
     heap.keep_large_blocks()  # as CPU training does (--heap keep): no fresh pages per call
     exts = {"A": cpu.load_extension(), "B": load_against(args.against.resolve())}
     print(f"A = {REPO}, B = {args.against.resolve()}; {torch.get_num_threads()} threads")
-    if args.sh:
+    if args.surfels:
+        rows = surfel_scenes(args.against.resolve(), args.scenes.split(","), args.reps)
+    elif args.sh:
         rows = sh_backward(exts, args)
     elif args.ply:
         rows = (grown_kernels if args.kernels else grown_model)(exts, args)

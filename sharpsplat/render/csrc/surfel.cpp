@@ -165,6 +165,16 @@ inline void pack_row(float* row, int32_t i, const float* gp, const float* op, co
   std::copy(bx + (size_t)i * 4, bx + (size_t)i * 4 + 4, row + GD + 2);
 }
 
+// Surfel i's inputs, ahead of pack_row and the feature reads: a tile's list visits them in
+// random order (a cache miss each), so the loops fetch the entry eight places ahead.
+inline void prefetch_inputs(int32_t i, const float* gp, const float* op, const float* bx, const float* fp, int F) {
+  __builtin_prefetch(gp + (size_t)i * GD);
+  __builtin_prefetch(gp + (size_t)i * GD + GD - 1);  // 60 bytes: can span two lines
+  __builtin_prefetch(op + i);
+  __builtin_prefetch(bx + (size_t)i * 4);
+  __builtin_prefetch(fp + (size_t)i * F);
+}
+
 // The tile pixels [c0, c1) x [r0, r1) whose centres lie in the surfel's box (outside it its
 // alpha is below 1/255), clipped to the tile [x0, xe) x [y0, ye).
 inline void box_span(const float* row, int x0, int xe, int y0, int ye, int& c0, int& c1, int& r0, int& r1) {
@@ -217,7 +227,10 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
       const int start = b.offsets[tile], n = b.offsets[tile + 1] - start;
       // The tile's surfels, contiguous: geometry, opacity, threshold, pixel box (rows of ROW).
       tg.resize((size_t)n * ROW);
-      for (int k = 0; k < n; ++k) pack_row(tg.data() + (size_t)k * ROW, b.order[b.ids[start + k]], gp, op, bx);
+      for (int k = 0; k < n; ++k) {
+        if (k + 8 < n) prefetch_inputs(b.order[b.ids[start + k + 8]], gp, op, bx, fp, F);
+        pack_row(tg.data() + (size_t)k * ROW, b.order[b.ids[start + k]], gp, op, bx);
+      }
       const int xe = std::min(x0 + TILE, W), ye = std::min(y0 + TILE, H), rows = ye - y0;
       const Columns col(x0, W, fcx, ifx);
       // Per segment (row (s / SEGS), columns of segment s % SEGS): the compositing state.
@@ -381,8 +394,13 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
       }
       if (n_max == 0) continue;
       tg.resize((size_t)n_max * ROW);
-      for (int k = 0; k < n_max; ++k) pack_row(tg.data() + (size_t)k * ROW, pord[pid[start + k]], gp, op, bx);
+      for (int k = 0; k < n_max; ++k) {
+        if (k + 8 < n_max) prefetch_inputs(pord[pid[start + k + 8]], gp, op, bx, fp, F);
+        pack_row(tg.data() + (size_t)k * ROW, pord[pid[start + k]], gp, op, bx);
+      }
       for (int k = n_max - 1; k >= 0; --k) {  // back to front, surfel-major
+        // the sums land at scattered slots of the buffer: fetch a few entries ahead
+        if (k >= 8) __builtin_prefetch(mine + (size_t)pid[start + k - 8] * NG, 1);
         const float* tk = tg.data() + (size_t)k * ROW;
         int c0, c1, r0, r1;
         box_span(tk, x0, xe, y0, ye, c0, c1, r0, r1);

@@ -38,15 +38,16 @@ sys.path.insert(0, str(REPO))
 DEFAULT_SCENES = "100000@320x240:1-4,100000@320x240:1-20"
 
 
-def load_against(checkout: Path):
-    """The other checkout's rasterizer extension, built from its sources with our flags."""
+def load_against(checkout: Path, source: str = "rasterizer"):
+    """The other checkout's rasterizer (or ``source="surfel"``: 2DGS surfel) extension, built
+    from its sources with our flags under a name of its own."""
     from sharpsplat import extensions
 
     csrc = checkout / "sharpsplat" / "render" / "csrc"
-    if not (csrc / "rasterizer.cpp").is_file():
-        raise SystemExit(f"bench_ab: {checkout} has no sharpsplat/render/csrc/rasterizer.cpp")
+    if not (csrc / f"{source}.cpp").is_file():
+        raise SystemExit(f"bench_ab: {checkout} has no sharpsplat/render/csrc/{source}.cpp")
     return extensions.build_extension(
-        "sharpsplat_rasterizer_against", csrc, ("rasterizer.cpp",), f"{checkout}'s rasterizer"
+        f"sharpsplat_{source}_against", csrc, (f"{source}.cpp",), f"{checkout}'s {source} kernel"
     )
 
 
@@ -223,18 +224,6 @@ def sh_backward(exts: dict, args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def load_surfel_against(checkout: Path):
-    """The other checkout's surfel (2DGS) extension, built from its sources with our flags."""
-    from sharpsplat import extensions
-
-    csrc = checkout / "sharpsplat" / "render" / "csrc"
-    if not (csrc / "surfel.cpp").is_file():
-        raise SystemExit(f"bench_ab: {checkout} has no sharpsplat/render/csrc/surfel.cpp")
-    return extensions.build_extension(
-        "sharpsplat_surfel_against", csrc, ("surfel.cpp",), f"{checkout}'s surfel rasterizer"
-    )
-
-
 def surfel_scenes(against: Path, specs: list[str], reps: int) -> list[dict]:
     """2DGS surfels (``--surfels``): the random scenes rendered as disks through this
     checkout's surfel extension and the other's, forward + backward, with a bitwise check."""
@@ -244,7 +233,7 @@ def surfel_scenes(against: Path, specs: list[str], reps: int) -> list[dict]:
     from sharpsplat.render.surfel import rasterize_surfels
     from sharpsplat.render.synthetic import random_scene
 
-    exts = {"A": scpu.load_extension(), "B": load_surfel_against(against)}
+    exts = {"A": scpu.load_extension(), "B": load_against(against, "surfel")}
     rows = []
     for spec in specs:
         n, w, h, lo, hi = parse_scene(spec)

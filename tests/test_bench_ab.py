@@ -28,3 +28,8 @@ def test_scene_specs(ab):
 def test_a_folder_without_the_rasterizer_is_refused(ab, tmp_path):
     with pytest.raises(SystemExit, match="has no sharpsplat/render/csrc/rasterizer.cpp"):
         ab.load_against(tmp_path)
+
+
+def test_a_folder_without_the_surfel_kernel_is_refused(ab, tmp_path):
+    with pytest.raises(SystemExit, match="has no sharpsplat/render/csrc/surfel.cpp"):
+        ab.load_against(tmp_path, "surfel")

@@ -598,7 +598,6 @@ struct Bins {
   std::vector<int32_t> ids;      // [n_isect] depth-sorted positions (not ids), per tile
 };
 
-
 // Everything the tile loops read about one Gaussian, packed into 64 bytes (one cache line per
 // Gaussian in a tile's gather). dymax bounds the rows it can reach: along a row at offset dy
 // the largest power is -dy^2 (c - b^2/a) / 2, so rows with |dy| > dymax have no pixel with

@@ -70,6 +70,31 @@ def parse_scene(spec: str) -> tuple[int, int, int, float, float]:
         raise SystemExit(f"bench_ab: scene {spec!r} is not N@WxH:RMIN-RMAX") from None
 
 
+def interleaved(call, reps: int) -> tuple[dict, bool]:
+    """``call(k)`` runs version k ("A" or "B") once and returns its outputs (a list of
+    tensors). One warm-up call each (also compared: bitwise the same?), then ``reps`` timed
+    calls per version in A B B A order -> ({k: median ms}, same)."""
+    import torch
+
+    first = {k: call(k) for k in ("A", "B")}
+    same = all(torch.equal(a, b) for a, b in zip(first["A"], first["B"], strict=True))
+    times: dict[str, list[float]] = {"A": [], "B": []}
+    for i in range(2 * reps):
+        k = order(i)
+        t0 = CLOCK()
+        call(k)
+        times[k].append(CLOCK() - t0)
+    return {k: 1e3 * statistics.median(v) for k, v in times.items()}, same
+
+
+def _row(what: str, med: dict, same: bool, reps: int, **key) -> dict:
+    """Print one A/B line and return its JSON row."""
+    print(f"{what}: A {med['A']:.1f} ms, B {med['B']:.1f} ms (medians of {reps}), B/A "
+          f"{med['B'] / med['A']:.3f}; bitwise {'the same' if same else 'different'}",
+          flush=True)  # fmt: skip
+    return {**key, "median_ms": med, "bitwise_same": same, "ratio_b_over_a": med["B"] / med["A"]}
+
+
 def _fwd_bwd(sc, params: list, weight) -> list:
     """One forward + backward of a random scene -> [image, gradients of params]."""
     from sharpsplat.render import rasterize
@@ -94,23 +119,12 @@ def random_scenes(exts: dict, specs: list[str], reps: int) -> list[dict]:
         params = [p.requires_grad_(True) for p in sc.params()]
         weight = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(0))
 
-        results, times = {}, {"A": [], "B": []}
-        for k, ext in exts.items():
-            cpu.load_extension = lambda ext=ext: ext
-            results[k] = _fwd_bwd(sc, params, weight)  # also the warm-up
-        same = all(torch.equal(a, b) for a, b in zip(results["A"], results["B"], strict=True))
-        for i in range(2 * reps):
-            k = order(i)
-            cpu.load_extension = lambda ext=exts[k]: ext
-            t0 = CLOCK()
-            _fwd_bwd(sc, params, weight)
-            times[k].append(CLOCK() - t0)
-        med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
-        rows.append({"scene": spec, "median_ms": med, "bitwise_same": same,
-                     "ratio_b_over_a": med["B"] / med["A"]})  # fmt: skip
-        print(f"{spec}: A {med['A']:.1f} ms, B {med['B']:.1f} ms fwd+bwd (medians of {reps}), "
-              f"B/A {med['B'] / med['A']:.3f}; bitwise {'the same' if same else 'different'}",
-              flush=True)  # fmt: skip
+        def call(k: str, sc=sc, params=params, weight=weight) -> list:
+            cpu.load_extension = lambda: exts[k]
+            return _fwd_bwd(sc, params, weight)
+
+        med, same = interleaved(call, reps)
+        rows.append(_row(f"{spec} fwd+bwd", med, same, reps, scene=spec))
     return rows
 
 
@@ -208,62 +222,42 @@ def sh_backward(exts: dict, args: argparse.Namespace) -> list[dict]:
     rows = []
     for share in (0.65, 0.3):
         radii = (torch.rand(n, generator=g) < share).to(torch.int32) * 5
-        times, outs = {"A": [], "B": []}, {}
-        for i in range(2 * args.reps):
-            k = order(i)
-            t0 = CLOCK()
-            outs[k] = exts[k].sh_backward(3, dc, rest, True, means, campos, v_col, radii)
-            times[k].append(CLOCK() - t0)
-        same = all(torch.equal(a, b) for a, b in zip(outs["A"], outs["B"], strict=True))
-        med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
-        rows.append({"sh_gaussians": n, "in_view": share, "median_ms": med, "bitwise_same": same,
-                     "ratio_b_over_a": med["B"] / med["A"]})  # fmt: skip
-        print(f"SH backward, {n} Gaussians, {share:.0%} in view: A {med['A']:.1f} ms, B "
-              f"{med['B']:.1f} ms, B/A {med['B'] / med['A']:.3f}; bitwise "
-              f"{'the same' if same else 'different'}")  # fmt: skip
+
+        def call(k: str, radii=radii) -> list:
+            return exts[k].sh_backward(3, dc, rest, True, means, campos, v_col, radii)
+
+        med, same = interleaved(call, args.reps)
+        what = f"SH backward, {n} Gaussians, {share:.0%} in view"
+        rows.append(_row(what, med, same, args.reps, sh_gaussians=n, in_view=share))
     return rows
 
 
-def surfel_scenes(against: Path, specs: list[str], reps: int) -> list[dict]:
+def surfel_scenes(exts: dict, specs: list[str], reps: int) -> list[dict]:
     """2DGS surfels (``--surfels``): the random scenes rendered as disks through this
-    checkout's surfel extension and the other's, forward + backward, with a bitwise check."""
+    checkout's surfel extension and the other's (``exts``), forward + backward, with a bitwise
+    check."""
     import torch
 
     import sharpsplat.render.surfel_cpu as scpu
     from sharpsplat.render.surfel import rasterize_surfels
     from sharpsplat.render.synthetic import random_scene
 
-    exts = {"A": scpu.load_extension(), "B": load_against(against, "surfel")}
     rows = []
     for spec in specs:
         n, w, h, lo, hi = parse_scene(spec)
         sc = random_scene(n, w, h, sh_degree=None, radius_px=(lo, hi), seed=0)
         weight = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(0))
 
-        def run(sc=sc, weight=weight) -> list:
+        def call(k: str, sc=sc, weight=weight) -> list:
+            scpu.load_extension = lambda: exts[k]
             ps = [p.detach().requires_grad_() for p in sc.params()]
             ps[2] = sc.scales[:, :2].detach().requires_grad_()  # the disk's two axes
             out = rasterize_surfels(*ps, sc.viewmat, sc.K, sc.width, sc.height, backend="cpu")
             (out["feats"] * weight).sum().backward()
             return [out["feats"].detach()] + [p.grad for p in ps]
 
-        results, times = {}, {"A": [], "B": []}
-        for k, ext in exts.items():
-            scpu.load_extension = lambda ext=ext: ext
-            results[k] = run()  # also the warm-up
-        same = all(torch.equal(a, b) for a, b in zip(results["A"], results["B"], strict=True))
-        for i in range(2 * reps):
-            k = order(i)
-            scpu.load_extension = lambda ext=exts[k]: ext
-            t0 = CLOCK()
-            run()
-            times[k].append(CLOCK() - t0)
-        med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
-        rows.append({"surfels": spec, "median_ms": med, "bitwise_same": same,
-                     "ratio_b_over_a": med["B"] / med["A"]})  # fmt: skip
-        print(f"2DGS {spec}: A {med['A']:.1f} ms, B {med['B']:.1f} ms fwd+bwd (medians of "
-              f"{reps}), B/A {med['B'] / med['A']:.3f}; bitwise "
-              f"{'the same' if same else 'different'}", flush=True)  # fmt: skip
+        med, same = interleaved(call, reps)
+        rows.append(_row(f"2DGS {spec} fwd+bwd", med, same, reps, surfels=spec))
     return rows
 
 
@@ -303,16 +297,27 @@ def main() -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     heap.keep_large_blocks()  # as CPU training does (--heap keep): no fresh pages per call
-    exts = {"A": cpu.load_extension(), "B": load_against(args.against.resolve())}
     print(f"A = {REPO}, B = {args.against.resolve()}; {torch.get_num_threads()} threads")
-    if args.surfels:
-        rows = surfel_scenes(args.against.resolve(), args.scenes.split(","), args.reps)
-    elif args.sh:
+    if args.surfels:  # only the extensions the mode runs are built
+        import sharpsplat.render.surfel_cpu as scpu
+
+        exts = {"A": scpu.load_extension(), "B": load_against(args.against.resolve(), "surfel")}
+        rows = surfel_scenes(exts, args.scenes.split(","), args.reps)
+        return _write(args, rows)
+    exts = {"A": cpu.load_extension(), "B": load_against(args.against.resolve())}
+    if args.sh:
         rows = sh_backward(exts, args)
     elif args.ply:
         rows = (grown_kernels if args.kernels else grown_model)(exts, args)
     else:
         rows = random_scenes(exts, args.scenes.split(","), args.reps)
+    return _write(args, rows)
+
+
+def _write(args: argparse.Namespace, rows: list[dict]) -> int:
+    """``--json``: the run's rows with its set-up."""
+    import torch
+
     if args.json:
         res = {"a": str(REPO), "b": str(args.against.resolve()), "threads": torch.get_num_threads(),
                "clock": args.clock, "rows": rows}  # fmt: skip

@@ -33,3 +33,19 @@ def test_a_folder_without_the_rasterizer_is_refused(ab, tmp_path):
 def test_a_folder_without_the_surfel_kernel_is_refused(ab, tmp_path):
     with pytest.raises(SystemExit, match="has no sharpsplat/render/csrc/surfel.cpp"):
         ab.load_against(tmp_path, "surfel")
+
+
+def test_interleaving_calls_each_version_alike_and_compares_the_warm_up(ab):
+    import torch
+
+    calls = []
+
+    def call(k):
+        calls.append(k)
+        return [torch.tensor([1.0 if k == "A" else 2.0])]
+
+    med, same = ab.interleaved(call, reps=4)
+    assert calls[:2] == ["A", "B"] and calls.count("A") == calls.count("B") == 5
+    assert set(med) == {"A", "B"} and not same
+    _, same = ab.interleaved(lambda k: [torch.ones(3)], reps=1)
+    assert same

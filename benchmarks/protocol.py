@@ -772,19 +772,41 @@ SWEEP_KEYS = (("edge_psnr", "edge PSNR (dB)"), ("psnr", "PSNR (dB)"),
               ("edge_loss", "held-out L_edge"))  # fmt: skip
 
 
+def sweep_runs(
+    scene: str, config: str, iteration: int
+) -> tuple[str | None, dict[str, dict[int, dict]]]:
+    """The results the sweep figure compares, by method and seed, and the scene fingerprint
+    they were limited to. The sweep's own runs (the lambdas other than the default) fix the
+    reconstruction when they share one: the other methods then count only runs on it, so no
+    difference mixes two sets of SfM points (fountain-P11's lambda-0.01 seeds 1-5 trained on
+    another preparation than its sweep)."""
+    recs = [
+        r for r in load_results(scene) if r["config"] == config and _iter_label(r) == str(iteration)
+    ]
+    shas = {
+        r.get("scene_sha")
+        for r in recs
+        if r["method"] in SWEEP_METHODS and r["method"] != "sharpsplat"
+    }
+    sha = next(iter(shas)) if len(shas) == 1 else None
+    by_method: dict[str, dict[int, dict]] = {}
+    for r in recs:
+        if sha is None or r.get("scene_sha") == sha:
+            by_method.setdefault(r["method"], {})[r["seed"]] = r
+    return sha, by_method
+
+
 def sweep_figure(scene: str, config: str, iteration: int, out: Path) -> Path:
     """Edge-band error, PSNR and held-out L_edge against lambda_edge: each lambda's mean minus
     3DGS's, with the report's 95 % interval (Welch, seeds as independent samples), log-scale
-    lambda. A point with fewer than 2 seeds a side is drawn without an interval."""
+    lambda. A point with fewer than 2 seeds a side is drawn without an interval. Where the
+    sweep's runs share one scene fingerprint, only runs with it are used."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    by_method: dict[str, dict[int, dict]] = {}
-    for r in load_results(scene):
-        if r["config"] == config and _iter_label(r) == str(iteration):
-            by_method.setdefault(r["method"], {})[r["seed"]] = r
+    sha, by_method = sweep_runs(scene, config, iteration)
     base = by_method.get("3dgs", {})
     fig, axes = plt.subplots(1, len(SWEEP_KEYS), figsize=(3.3 * len(SWEEP_KEYS), 3.2))
     drawn = 0
@@ -810,8 +832,9 @@ def sweep_figure(scene: str, config: str, iteration: int, out: Path) -> Path:
         ax.grid(alpha=0.3)
     if not drawn:
         raise SystemExit(f"no sweep method of {scene}/{config} with 3DGS beside it at {iteration}")
+    on = f"; scene {sha}" if sha else ""
     fig.suptitle(f"{scene}, {config}, {iteration} its: mean − 3DGS's (95 % CI, Welch; seeds "
-                 "method/3DGS beside)", fontsize=9)  # fmt: skip
+                 f"method/3DGS beside{on})", fontsize=9)  # fmt: skip
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)
@@ -947,8 +970,12 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     *((sc, cf, m, 7000, 5, "paper protocol") for sc, cf in _SCENE_CONFIGS
       for m in ("3dgs", "sharpsplat")),
     *(("town96", "nearcam-far", m, 15000, 3, "paper protocol") for m in ("3dgs", "sharpsplat")),
-    *((sc, cf, m, 7000, 3, "λ_edge sweep") for sc, cf in _SCENE_CONFIGS[:3:2]
+    # the sweep on one recorded reconstruction beside 3DGS's same seeds: the town's seeds 2-4
+    # (its seed 1 has no fingerprint), fountain-P11's 6-8 (the one-thread preparation, so
+    # lambda 0.01 runs there again: its seeds 1-5 trained on another)
+    *(("town96", "nearcam-far", m, 7000, (2, 3, 4), "λ_edge sweep")
       for m in ("sharpsplat-l0.001", "sharpsplat-l0.1")),
+    *(("fountain-P11", "nearcam", m, 7000, (6, 7, 8), "λ_edge sweep") for m in SWEEP_METHODS),
     *(("town96", "2dgs-far", m, 7000, 5, "2DGS") for m in ("3dgs", "sharpsplat")),
     # Gaussian dropout against the same seeds without it, on the reconstructions recorded
     # since 2026-12-16 (fountain-P11's seeds 1-5 and the town's seed 1 trained on others)

@@ -250,3 +250,22 @@ def test_report_pairs_seeds_on_one_reconstruction(protocol, tmp_path, monkeypatc
     assert len(welch) == 1 and welch[0].endswith("| not distinguishable |")
     assert len(pair) == 1 and pair[0].endswith("| better |") and "| +0.1 |" in pair[0]
     assert not [ln for ln in lines if ln.startswith(name + " 3 | SSIM |") and "better" in ln]
+
+
+def test_sweep_uses_only_the_sweeps_reconstruction(protocol, tmp_path, monkeypatch):
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+    runs = [("3dgs", 1, "aaaa"), ("3dgs", 6, "bbbb"), ("3dgs", 7, "bbbb"), ("sharpsplat", 1, "aaaa"),
+            ("sharpsplat", 6, "bbbb"), ("sharpsplat-l0.1", 6, "bbbb"), ("sharpsplat-l0.1", 7, "bbbb")]  # fmt: skip
+    for method, seed, sha in runs:
+        rec = {"scene": "tiny", "config": "nearcam", "method": method, "seed": seed, "iterations": 30,
+               "iteration": 30, "scene_sha": sha, "mean": {"psnr": 20.0}}  # fmt: skip
+        protocol._write_json(protocol.result_path("tiny", "nearcam", method, 30, seed), rec)
+    sha, by_method = protocol.sweep_runs("tiny", "nearcam", 30)
+    assert sha == "bbbb"
+    assert {m: sorted(s) for m, s in by_method.items()} == {
+        "3dgs": [6, 7], "sharpsplat": [6], "sharpsplat-l0.1": [6, 7]}  # fmt: skip
+    # a sweep over two reconstructions limits nothing (the figure's title then names none)
+    rec = {**rec, "seed": 1, "scene_sha": "aaaa"}
+    protocol._write_json(protocol.result_path("tiny", "nearcam", "sharpsplat-l0.1", 30, 1), rec)
+    sha, by_method = protocol.sweep_runs("tiny", "nearcam", 30)
+    assert sha is None and sorted(by_method["3dgs"]) == [1, 6, 7]

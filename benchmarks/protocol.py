@@ -278,12 +278,18 @@ def run_one(
     data = scene_dir(scene)
     spec = SCENES[scene]
     scene_sha = scene_fingerprint(data)
-    others = sorted(set(fingerprints_of(load_results(scene))[0]) - {scene_sha})
+    # The runs this one is compared with: its configuration's other seeds of the method (the
+    # mean and sd) and other methods at its seed (the pairs). A scene's other studies may sit
+    # on other preparations without concerning this run.
+    peers = [r for r in load_results(scene)
+             if r["config"] == config and (r["method"] == method or r["seed"] == seed)]  # fmt: skip
+    others = sorted(set(fingerprints_of(peers)[0]) - {scene_sha})
     if others:  # said before hours of training, not only in the report
         print(f"protocol: warning: {scene} was prepared again here (scene {scene_sha}); stored "
-              f"results come from scene {', '.join(others)}: seeds added now train on different "
-              f"SfM points (copy the prepared build/protocol/scenes/{scene} of those runs to keep "
-              "one reconstruction)", file=sys.stderr)  # fmt: skip
+              f"results this run is compared with ({config}: {method}'s seeds, or seed {seed}) "
+              f"come from scene {', '.join(others)}: it trains on different SfM points (copy the "
+              f"prepared build/protocol/scenes/{scene} of those runs to keep one reconstruction)",
+              file=sys.stderr)  # fmt: skip
     eval_at = tuple(s for s in PART_WAY if s < iterations) + (iterations,)
     cfg = with_values(
         TrainConfig(

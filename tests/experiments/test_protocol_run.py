@@ -214,6 +214,20 @@ def test_a_scene_prepared_again_is_named_before_training(protocol, monkeypatch, 
         protocol.run_one("tiny", "nearcam", "3dgs", 2, 30)
     err = capsys.readouterr().err
     assert f"tiny was prepared again here (scene {sha})" in err and "0123456789abcdef" in err
+    # another configuration's runs, or another method's other seeds, are not this run's peers
+    for cfg_, method_, seed_ in (("inria", "3dgs", 2), ("nearcam", "sharpsplat", 1)):
+        protocol._write_json(
+            protocol.result_path("tiny", "nearcam", "3dgs", 30, 1), {**old, "scene_sha": sha}
+        )
+        rec = {**old, "config": cfg_, "method": method_, "seed": seed_}
+        protocol._write_json(protocol.result_path("tiny", cfg_, method_, 30, seed_), rec)
+        with pytest.raises(KeyboardInterrupt):
+            protocol.run_one("tiny", "nearcam", "3dgs", 2, 30)
+        assert "prepared again" not in capsys.readouterr().err
+    # its own method's other seeds are (sharpsplat seed 1 on the other scene)
+    with pytest.raises(KeyboardInterrupt):
+        protocol.run_one("tiny", "nearcam", "sharpsplat", 2, 30)
+    assert "prepared again" in capsys.readouterr().err
     # a changed point file is a different reconstruction
     points = town / "sparse" / "0" / "points3D.bin"
     points.write_bytes(points.read_bytes() + b"\0")

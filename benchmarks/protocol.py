@@ -10,6 +10,7 @@ retraining. Runs that already have a result are skipped; the run folders themsel
     python benchmarks/protocol.py run --scene town96 --config nearcam --method 3dgs \\
         --seeds 1,2,3,4,5 --iterations 2000
     python benchmarks/protocol.py report [--scene town96]
+    python benchmarks/protocol.py work --jobs 2 --hours 2.5   # the plan's missing runs, to a deadline
 
 ``report`` prints, per scene / configuration / method / iteration: seeds, mean test PSNR ± its
 standard deviation over seeds, the worst run's gap between its mean and its worst test view
@@ -1006,12 +1007,36 @@ def _wall_estimate(recs: list[dict], scene: str, config: str, iterations: int) -
     return None
 
 
+def _target_status(
+    recs: list[dict],
+    roots: list[Path],
+    sc: str,
+    config: str,
+    method: str,
+    iters: int,
+    n: int | tuple[int, ...],
+) -> tuple[list[int], list[int], dict[int, int], float | None]:
+    """One target's seeds, the missing ones, the newest checkpoint step of each missing seed's
+    run folder under ``roots`` (left part-way) and the recorded seconds a run takes (or None)."""
+    from sharpsplat.train.checkpoint import list_checkpoints
+
+    done = {r["seed"] for r in recs if (r["scene"], r["config"], r["method"]) == (sc, config, method)
+            and _iter_label(r) == str(iters)}  # fmt: skip
+    seeds = list(range(1, n + 1)) if isinstance(n, int) else list(n)
+    missing = [s for s in seeds if s not in done]
+    part = {}
+    for s in missing:
+        run = find_run(roots, sc, config, method, iters, s)
+        steps = [st for st, _ in list_checkpoints(run)] if run else []
+        if steps:
+            part[s] = max(steps)
+    return seeds, missing, part, _wall_estimate(recs, sc, config, iters)
+
+
 def plan(roots: list[Path], scene: str | None = None) -> str:
     """The TARGETS' finished and missing seeds, the runs left part-way under ``roots`` (their
     newest checkpoint: `run` goes on from it), the recorded time a run takes, the core-hours
     still needed and the command for each group."""
-    from sharpsplat.train.checkpoint import list_checkpoints
-
     recs = load_results(scene)
     lines = [
         "| scene | config | method | iter | for | done | missing seeds | part-way (step) | h per run | core-h left |",
@@ -1021,17 +1046,7 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
     for sc, config, method, iters, n, why in TARGETS:
         if scene and sc != scene:
             continue
-        done = {r["seed"] for r in recs if (r["scene"], r["config"], r["method"]) == (sc, config, method)
-                and _iter_label(r) == str(iters)}  # fmt: skip
-        seeds = range(1, n + 1) if isinstance(n, int) else n
-        missing = [s for s in seeds if s not in done]
-        part = {}  # seed -> newest checkpoint step of its run folder
-        for s in missing:
-            run = find_run(roots, sc, config, method, iters, s)
-            steps = [st for st, _ in list_checkpoints(run)] if run else []
-            if steps:
-                part[s] = max(steps)
-        wall = _wall_estimate(recs, sc, config, iters)
+        seeds, missing, part, wall = _target_status(recs, roots, sc, config, method, iters, n)
         left = sum(1 - part.get(s, 0) / iters for s in missing)
         runs_left += len(missing)
         if wall is None:
@@ -1066,6 +1081,126 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
             *(f"    {c}" for c in commands),
         ]
     return "\n".join(lines)
+
+
+def work_queue(
+    roots: list[Path], scene: str | None = None, purpose: str | None = None
+) -> list[dict]:
+    """The plan's missing runs, one per seed, in the order `work` starts them: runs left
+    part-way first (their checkpoints live on this machine only), then the TARGETS' blocks
+    (same scene, budget and purpose) as listed, each seed by seed with all of the block's
+    methods and configurations at that seed, so that pairs finish together. ``hours`` is what
+    a run still needs at its kind's recorded time (None: no finished run to time it by)."""
+    recs = load_results(scene)
+    items = []
+    blocks: dict[tuple, int] = {}
+    for t, (sc, config, method, iters, n, why) in enumerate(TARGETS):
+        if (scene and sc != scene) or (purpose and purpose not in why):
+            continue
+        block = blocks.setdefault((sc, iters, why), len(blocks))
+        _, missing, part, wall = _target_status(recs, roots, sc, config, method, iters, n)
+        for seed in missing:
+            step = part.get(seed, 0)
+            items.append({"scene": sc, "config": config, "method": method, "iterations": iters,
+                          "seed": seed, "why": why, "step": step,
+                          "hours": None if wall is None else wall * (1 - step / iters) / 3600,
+                          "_key": (0 if step else 1, block, seed, t)})  # fmt: skip
+    items.sort(key=lambda it: it["_key"])
+    for it in items:
+        del it["_key"]
+    return items
+
+
+def _launch(item: dict) -> subprocess.Popen:
+    """One `run` of one seed as a 1-thread child in its own session, logging to
+    build/protocol/logs/."""
+    import os
+
+    name = "{scene}_{config}_{method}_it{iterations}_seed{seed}".format(**item)
+    log_dir = BUILD / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, str(Path(__file__).resolve()), "run", "--scene", item["scene"],
+           "--config", item["config"], "--method", item["method"], "--seeds", str(item["seed"]),
+           "--iterations", str(item["iterations"])]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with open(log_dir / f"{name}.log", "ab") as log:
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=env, start_new_session=True)  # fmt: skip
+
+
+def work(
+    queue: list[dict],
+    jobs: int,
+    deadline: float | None,
+    launch=_launch,
+    poll: float = 10.0,
+    grace: float = 180.0,
+    say=None,
+) -> dict[str, list[dict]]:
+    """Run ``queue``'s runs ``jobs`` at a time (1-thread children) until it is done or
+    ``deadline`` (a time.time()). A run whose recorded time does not fit before the deadline
+    is left for later (a shorter one further on may fit); one never timed is started. At the
+    deadline, or on Ctrl-C, the running children get SIGTERM: each saves a checkpoint and
+    stops, and the next `work` or `run` goes on from it (``grace`` s to do so, then SIGKILL).
+    Returns the runs "finished", "stopped", "failed" and "left" (never started)."""
+    import signal
+
+    say = say or (
+        lambda msg: print(f"[{time.strftime('%H:%M')}] {msg}", file=sys.stderr, flush=True)
+    )
+
+    def label(it: dict) -> str:
+        return "{scene} {config} {method} seed {seed} at {iterations}".format(**it)
+
+    todo, running = list(queue), []  # running: (item, process)
+    out: dict[str, list[dict]] = {"finished": [], "stopped": [], "failed": [], "left": []}
+
+    def stop_all(why: str) -> None:
+        for it, p in running:
+            say(f"stopping {label(it)} ({why}): it saves a checkpoint")
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGTERM)
+        end = time.time() + grace
+        for it, p in running:
+            try:
+                p.wait(timeout=max(0.0, end - time.time()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            out["stopped"].append(it)
+        running.clear()
+
+    try:
+        while todo or running:
+            for it, p in list(running):
+                if p.poll() is not None:
+                    running.remove((it, p))
+                    ok = p.returncode == 0
+                    out["finished" if ok else "failed"].append(it)
+                    say(f"{'finished' if ok else f'failed (exit {p.returncode})'}: {label(it)}")
+            left = None if deadline is None else (deadline - time.time()) / 3600
+            if left is not None and left <= 0:
+                stop_all("deadline")
+                break
+            while todo and len(running) < jobs:
+                fits = [
+                    it for it in todo if it["hours"] is None or left is None or it["hours"] <= left
+                ]
+                if not fits:
+                    break
+                it = fits[0]
+                todo.remove(it)
+                est = "never timed" if it["hours"] is None else f"about {it['hours']:.2f} h"
+                where = f" from step {it['step']}" if it["step"] else ""
+                say(f"start {label(it)}{where} ({est})")
+                running.append((it, launch(it)))
+            if not running:
+                break  # nothing left that fits
+            time.sleep(poll)
+    except KeyboardInterrupt:
+        stop_all("interrupted")
+    out["left"] = todo
+    return out
 
 
 def report(scene: str | None) -> str:
@@ -1196,6 +1331,16 @@ def main() -> int:
         "--runs", type=Path, action="append",
         help="run folders' root, for runs left part-way (repeatable; default build/protocol/runs)",
     )  # fmt: skip
+    wk = sub.add_parser("work", help="run the plan's missing runs, N at a time, until a deadline")
+    wk.add_argument("--jobs", type=int, default=2, help="1-thread runs side by side (one per core)")
+    wk.add_argument("--hours", type=float, help="stop after this long (default: when all are done)")
+    wk.add_argument("--scene", choices=sorted(SCENES))
+    wk.add_argument("--purpose", help="only targets whose purpose contains this (e.g. 'sweep')")
+    wk.add_argument("--dry-run", action="store_true", help="print the queue and start nothing")
+    wk.add_argument(
+        "--runs", type=Path, action="append",
+        help="run folders' root, for runs left part-way (repeatable; default build/protocol/runs)",
+    )  # fmt: skip
     w = sub.add_parser("sweep", help="plot each lambda_edge's difference from 3DGS")
     w.add_argument("--scene", choices=sorted(SCENES), required=True)
     w.add_argument("--config", choices=sorted(CONFIGS), default="nearcam")
@@ -1233,6 +1378,29 @@ def main() -> int:
     if args.cmd == "report":
         print(report(args.scene))
         return 0
+    if args.cmd == "work":
+        if args.jobs < 1 or (args.hours is not None and args.hours <= 0):
+            ap.error("--jobs must be at least 1 and --hours positive")
+        queue = work_queue(args.runs or [BUILD / "runs"], args.scene, args.purpose)
+        for it in queue:
+            est = "never timed" if it["hours"] is None else f"{it['hours']:.2f} h"
+            print("{scene} {config} {method} seed {seed} at {iterations} ({why}; ".format(**it)
+                  + (f"from step {it['step']}; " if it["step"] else "") + f"{est})")  # fmt: skip
+        if args.dry_run or not queue:
+            print(f"{len(queue)} runs queued" + ("" if queue else ": nothing to do"))
+            return 0
+        deadline = None if args.hours is None else time.time() + 3600 * args.hours
+
+        def on_term(signum, frame):  # as Ctrl-C: the children checkpoint and stop
+            raise KeyboardInterrupt
+
+        import signal
+
+        signal.signal(signal.SIGTERM, on_term)
+        done = work(queue, args.jobs, deadline)
+        print(", ".join(f"{len(v)} {k}" for k, v in done.items())
+              + " (logs in build/protocol/logs; results in benchmarks/results/protocol: commit them)")  # fmt: skip
+        return 1 if done["failed"] else 0
     if args.cmd == "rescore":
         configs = args.configs.split(",") if args.configs else None
         n = rescore(args.runs, args.scene, geometry=args.geometry, configs=configs)

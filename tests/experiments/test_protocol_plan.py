@@ -77,3 +77,58 @@ def test_every_report_metric_has_a_direction(protocol):
     assert protocol.verdict("psnr_covisible", 0.03, 1.9) == "better"
     assert protocol.verdict("edge_loss", 0.03, 1.9) == "worse"
     assert protocol.verdict("psnr_covisible", -0.1, 1.9) == "not distinguishable"
+
+
+def test_work_queue_puts_part_way_runs_first_then_pairs_seed_by_seed(protocol, tmp_path):
+    _result(protocol, "3dgs", 1, 7000, 7000, 3600.0)
+    runs = tmp_path / "runs"
+    run = runs / "town96" / "nearcam-far" / "sharpsplat" / "it7000_seed3"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "checkpoints" / "step_003500.pt").write_bytes(b"")
+    queue = protocol.work_queue([runs])
+    order = [(it["config"], it["method"], it["seed"]) for it in queue]
+    assert order == [("nearcam-far", "sharpsplat", 3),  # part-way: first
+                     ("nearcam-far", "sharpsplat", 1),
+                     ("nearcam-far", "3dgs", 2), ("nearcam-far", "sharpsplat", 2),
+                     ("nearcam-far", "3dgs", 3),
+                     ("2dgs-far", "3dgs", 2), ("2dgs-far", "3dgs", 5)]  # fmt: skip
+    assert queue[0]["step"] == 3500 and queue[0]["hours"] == pytest.approx(0.5)  # half of 1 h left
+    assert queue[-1]["hours"] is None  # no 2DGS run finished: never timed
+    assert [it["why"] for it in protocol.work_queue([runs], purpose="2DGS")] == ["2DGS", "2DGS"]
+
+
+def test_work_runs_jobs_at_a_time_skips_what_cannot_fit_and_stops_at_the_deadline(protocol):
+    import subprocess
+    import sys
+    import time
+
+    started, peak = [], [0]
+    live: list[subprocess.Popen] = []
+
+    def launch(it):  # a child that sleeps its item's "secs"
+        live[:] = [p for p in live if p.poll() is None]
+        peak[0] = max(peak[0], len(live) + 1)
+        started.append(it["name"])
+        p = subprocess.Popen([sys.executable, "-c", f"import time, sys; time.sleep({it['secs']}); "
+                              f"sys.exit({it.get('rc', 0)})"])  # fmt: skip
+        live.append(p)
+        return p
+
+    def item(name, secs, hours, rc=0):
+        return {"scene": "town96", "config": "c", "method": name, "iterations": 7000, "seed": 1,
+                "step": 0, "hours": hours, "name": name, "secs": secs, "rc": rc}  # fmt: skip
+
+    queue = [item("a", 0.1, 0.0001), item("too-long", 0.1, 5.0), item("b", 0.1, None),
+             item("bad", 0.1, 0.0001, rc=3), item("long", 60, 0.0001)]  # fmt: skip
+    said = []
+    t0 = time.time()
+    out = protocol.work(queue, 2, time.time() + 3.0, launch=launch, poll=0.05, grace=5.0,
+                        say=said.append)  # fmt: skip
+    assert time.time() - t0 < 20  # the 60 s child was stopped at the deadline
+    assert started == ["a", "b", "bad", "long"] and peak[0] <= 2
+    assert sorted(it["name"] for it in out["finished"]) == ["a", "b"]
+    assert [it["name"] for it in out["failed"]] == ["bad"]
+    assert [it["name"] for it in out["stopped"]] == ["long"]
+    assert [it["name"] for it in out["left"]] == ["too-long"]  # 5 h never fit in 3 s
+    assert any("failed (exit 3)" in m for m in said) and any("stopping" in m for m in said)

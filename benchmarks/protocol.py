@@ -161,6 +161,35 @@ def _prepare_lock(what: str) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+@contextlib.contextmanager
+def _run_lock(scene: str, config: str, method: str, iterations: int, seed: int) -> Iterator[bool]:
+    """Held while one process trains a run (its folder, checkpoints and result): yields True
+    when this process got it, False when another holds it (then train nothing: two would
+    resume the same checkpoint and overwrite each other's)."""
+    import fcntl
+
+    path = BUILD / "locks" / f"run-{scene}-{config}-{method}-it{iterations}-seed{seed}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def run_busy(item: dict) -> bool:
+    """Whether another process trains this queue item now (holds its run lock)."""
+    with _run_lock(
+        item["scene"], item["config"], item["method"], item["iterations"], item["seed"]
+    ) as mine:
+        return not mine
+
+
 # One thread: COLMAP's threads finish in varying order and the model's points differ from
 # one process to the next (fountain-P11: other points3D.bin and images.bin on a second run);
 # with one thread a new machine prepares the same scene again, so seeds added there train on
@@ -992,18 +1021,27 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
 )  # fmt: skip
 
 
-def _wall_estimate(recs: list[dict], scene: str, config: str, iterations: int) -> float | None:
+def _wall_estimate(
+    recs: list[dict], scene: str, config: str, iterations: int, machine: str | None = None
+) -> float | None:
     """Median recorded training time of a finished run like this one: the same configuration
-    first (any method: the edge term costs a few per cent), else the same scene and primitive.
-    Recorded on a shared machine, mostly as 1-thread jobs two at a time: a rough guide."""
+    first (any method: the edge term costs a few per cent), else the same scene and primitive;
+    of those, the runs recorded on this CPU model (``machine``, default this one's) where there
+    are any (other CPUs, and older code, ran at other speeds). Recorded on a shared machine,
+    mostly as 1-thread jobs two at a time: a rough guide."""
+    if machine is None:
+        from sharpsplat.extensions import cpu_model
+
+        machine = cpu_model()
     prim = CONFIGS[config].get("primitive", "3dgs")
     for same in (lambda r: r["config"] == config,
                  lambda r: CONFIGS.get(r["config"], {}).get("primitive", "3dgs") == prim):  # fmt: skip
-        walls = [r["train_wall_s"] for r in recs
-                 if r["scene"] == scene and _iter_label(r) == str(iterations)
-                 and r.get("train_wall_s") and same(r)]  # fmt: skip
-        if walls:
-            return statistics.median(walls)
+        runs = [r for r in recs
+                if r["scene"] == scene and _iter_label(r) == str(iterations)
+                and r.get("train_wall_s") and same(r)]  # fmt: skip
+        here = [r for r in runs if r.get("machine") == machine]
+        if runs:
+            return statistics.median(r["train_wall_s"] for r in here or runs)
     return None
 
 
@@ -1136,13 +1174,15 @@ def work(
     poll: float = 10.0,
     grace: float = 180.0,
     say=None,
+    busy=run_busy,
 ) -> dict[str, list[dict]]:
     """Run ``queue``'s runs ``jobs`` at a time (1-thread children) until it is done or
     ``deadline`` (a time.time()). A run whose recorded time does not fit before the deadline
     is left for later (a shorter one further on may fit); one never timed is started. At the
     deadline, or on Ctrl-C, the running children get SIGTERM: each saves a checkpoint and
     stops, and the next `work` or `run` goes on from it (``grace`` s to do so, then SIGKILL).
-    Returns the runs "finished", "stopped", "failed" and "left" (never started)."""
+    A run another process trains now (``busy``: it holds the run's lock) is passed over.
+    Returns the runs "finished", "stopped", "failed", "busy" and "left" (never started)."""
     import signal
 
     say = say or (
@@ -1153,7 +1193,13 @@ def work(
         return "{scene} {config} {method} seed {seed} at {iterations}".format(**it)
 
     todo, running = list(queue), []  # running: (item, process)
-    out: dict[str, list[dict]] = {"finished": [], "stopped": [], "failed": [], "left": []}
+    out: dict[str, list[dict]] = {
+        "finished": [],
+        "stopped": [],
+        "failed": [],
+        "busy": [],
+        "left": [],
+    }
 
     def stop_all(why: str) -> None:
         for it, p in running:
@@ -1190,6 +1236,10 @@ def work(
                     break
                 it = fits[0]
                 todo.remove(it)
+                if busy(it):
+                    say(f"passed over {label(it)}: another process trains it now")
+                    out["busy"].append(it)
+                    continue
                 est = "never timed" if it["hours"] is None else f"about {it['hours']:.2f} h"
                 where = f" from step {it['step']}" if it["step"] else ""
                 say(f"start {label(it)}{where} ({est})")
@@ -1385,7 +1435,8 @@ def main() -> int:
         for it in queue:
             est = "never timed" if it["hours"] is None else f"{it['hours']:.2f} h"
             print("{scene} {config} {method} seed {seed} at {iterations} ({why}; ".format(**it)
-                  + (f"from step {it['step']}; " if it["step"] else "") + f"{est})")  # fmt: skip
+                  + (f"from step {it['step']}; " if it["step"] else "") + f"{est})"
+                  + (" -- another process trains it now" if run_busy(it) else ""))  # fmt: skip
         if args.dry_run or not queue:
             print(f"{len(queue)} runs queued" + ("" if queue else ": nothing to do"))
             return 0
@@ -1418,28 +1469,37 @@ def main() -> int:
 def _run_seeds(args: argparse.Namespace) -> int:
     """`run`: train and score each seed of ``args`` that has no result yet (or all: --rerun)."""
     for seed in (int(s) for s in args.seeds.split(",")):
-        path = result_path(args.scene, args.config, args.method, args.iterations, seed)
-        previous = json.loads(path.read_text()) if path.is_file() else None
-        if previous is not None and not args.rerun:
-            print(f"seed {seed}: done already", file=sys.stderr)
-            continue
-        t0 = time.perf_counter()
-        files = run_one(args.scene, args.config, args.method, seed, args.iterations,
-                        fresh=args.rerun)  # fmt: skip
-        rec = json.loads(files[-1].read_text())
-        if previous is not None:  # the same run again: say whether it reproduced
-            rec["previous_psnr"] = previous["mean"]["psnr"]
-            rec["previous_git"] = previous.get("git")
-            _write_json(files[-1], rec)
-            print(f"seed {seed}: test PSNR {rec['mean']['psnr']:.4f} now, "
-                  f"{previous['mean']['psnr']:.4f} before ({previous.get('git')})", file=sys.stderr)  # fmt: skip
-        print(
-            f"{args.scene} {args.config} {args.method} seed {seed}: test PSNR "
-            f"{rec['mean']['psnr']:.2f} dB at {rec['iteration']} "
-            f"({time.perf_counter() - t0:.0f} s)",
-            file=sys.stderr,
-        )
+        with _run_lock(args.scene, args.config, args.method, args.iterations, seed) as mine:
+            if not mine:
+                print(f"seed {seed}: another process is training it now; skipped", file=sys.stderr)
+                continue
+            _run_seed(args, seed)
     return 0
+
+
+def _run_seed(args: argparse.Namespace, seed: int) -> None:
+    """`run` of one seed, under its run lock."""
+    path = result_path(args.scene, args.config, args.method, args.iterations, seed)
+    previous = json.loads(path.read_text()) if path.is_file() else None
+    if previous is not None and not args.rerun:
+        print(f"seed {seed}: done already", file=sys.stderr)
+        return
+    t0 = time.perf_counter()
+    files = run_one(args.scene, args.config, args.method, seed, args.iterations,
+                    fresh=args.rerun)  # fmt: skip
+    rec = json.loads(files[-1].read_text())
+    if previous is not None:  # the same run again: say whether it reproduced
+        rec["previous_psnr"] = previous["mean"]["psnr"]
+        rec["previous_git"] = previous.get("git")
+        _write_json(files[-1], rec)
+        print(f"seed {seed}: test PSNR {rec['mean']['psnr']:.4f} now, "
+              f"{previous['mean']['psnr']:.4f} before ({previous.get('git')})", file=sys.stderr)  # fmt: skip
+    print(
+        f"{args.scene} {args.config} {args.method} seed {seed}: test PSNR "
+        f"{rec['mean']['psnr']:.2f} dB at {rec['iteration']} "
+        f"({time.perf_counter() - t0:.0f} s)",
+        file=sys.stderr,
+    )
 
 
 if __name__ == "__main__":

@@ -120,15 +120,59 @@ def test_work_runs_jobs_at_a_time_skips_what_cannot_fit_and_stops_at_the_deadlin
                 "step": 0, "hours": hours, "name": name, "secs": secs, "rc": rc}  # fmt: skip
 
     queue = [item("a", 0.1, 0.0001), item("too-long", 0.1, 5.0), item("b", 0.1, None),
-             item("bad", 0.1, 0.0001, rc=3), item("long", 60, 0.0001)]  # fmt: skip
+             item("taken", 0.1, 0.0001), item("bad", 0.1, 0.0001, rc=3), item("long", 60, 0.0001)]  # fmt: skip
     said = []
     t0 = time.time()
     out = protocol.work(queue, 2, time.time() + 3.0, launch=launch, poll=0.05, grace=5.0,
-                        say=said.append)  # fmt: skip
+                        say=said.append, busy=lambda it: it["name"] == "taken")  # fmt: skip
     assert time.time() - t0 < 20  # the 60 s child was stopped at the deadline
     assert started == ["a", "b", "bad", "long"] and peak[0] <= 2
     assert sorted(it["name"] for it in out["finished"]) == ["a", "b"]
     assert [it["name"] for it in out["failed"]] == ["bad"]
     assert [it["name"] for it in out["stopped"]] == ["long"]
     assert [it["name"] for it in out["left"]] == ["too-long"]  # 5 h never fit in 3 s
+    assert [it["name"] for it in out["busy"]] == ["taken"]  # another process trains it
     assert any("failed (exit 3)" in m for m in said) and any("stopping" in m for m in said)
+
+
+def test_wall_estimate_prefers_runs_timed_on_this_cpu(protocol):
+    def rec(wall, machine, config="nearcam-far"):
+        return {"scene": "town96", "config": config, "method": "3dgs", "seed": 1, "iteration": 7000,
+                "iterations": 7000, "train_wall_s": wall, "machine": machine}  # fmt: skip
+
+    recs = [rec(1000.0, "AMD EPYC"), rec(3000.0, "AMD EPYC"), rec(9000.0, "Intel Xeon")]
+    est = protocol._wall_estimate
+    assert est(recs, "town96", "nearcam-far", 7000, machine="AMD EPYC") == 2000.0
+    assert est(recs, "town96", "nearcam-far", 7000, machine="Intel Xeon") == 9000.0
+    assert est(recs, "town96", "nearcam-far", 7000, machine="elsewhere") == 3000.0  # all three
+    # the configuration first, then any of the primitive's (this CPU first in each)
+    assert (
+        est([rec(500.0, "x", "nearcam")] + recs[2:], "town96", "nearcam-far", 7000, machine="x")
+        == 9000.0
+    )
+    assert est([rec(500.0, "x", "nearcam")], "town96", "nearcam-far", 7000, machine="x") == 500.0
+    assert est(recs, "town96", "2dgs-far", 7000, machine="AMD EPYC") is None
+
+
+def test_a_run_trained_by_another_process_is_not_trained_twice(protocol, tmp_path, capsys):
+    """`run` holds a lock per run while it trains: a second `run` (or `work`) of the same seed
+    passes it over instead of resuming the same checkpoint beside the first."""
+    import argparse
+
+    protocol.BUILD = tmp_path / "build"
+    it = {
+        "scene": "town96",
+        "config": "nearcam-far",
+        "method": "3dgs",
+        "iterations": 7000,
+        "seed": 2,
+    }
+    assert not protocol.run_busy(it)
+    with protocol._run_lock("town96", "nearcam-far", "3dgs", 7000, 2) as mine:
+        assert mine and protocol.run_busy(it)
+        # the second process is simulated by a second open file description: flock is per open
+        args = argparse.Namespace(scene="town96", config="nearcam-far", method="3dgs",
+                                  iterations=7000, seeds="2", rerun=False)  # fmt: skip
+        assert protocol._run_seeds(args) == 0  # trains nothing (run_one would need the scene)
+        assert "seed 2: another process is training it now; skipped" in capsys.readouterr().err
+    assert not protocol.run_busy(it)  # released

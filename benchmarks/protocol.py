@@ -1183,6 +1183,7 @@ def work(
     stops, and the next `work` or `run` goes on from it (``grace`` s to do so, then SIGKILL).
     A run another process trains now (``busy``: it holds the run's lock) is passed over.
     Returns the runs "finished", "stopped", "failed", "busy" and "left" (never started)."""
+    import os
     import signal
 
     say = say or (
@@ -1204,14 +1205,17 @@ def work(
     def stop_all(why: str) -> None:
         for it, p in running:
             say(f"stopping {label(it)} ({why}): it saves a checkpoint")
-            with contextlib.suppress(ProcessLookupError):
-                p.send_signal(signal.SIGTERM)
+            # the child's whole process group (its own session): a worker pool it forked
+            # (the town's generator has one) would otherwise outlive it
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p.pid, signal.SIGTERM)
         end = time.time() + grace
         for it, p in running:
             try:
                 p.wait(timeout=max(0.0, end - time.time()))
             except subprocess.TimeoutExpired:
-                p.kill()
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
             out["stopped"].append(it)
         running.clear()

@@ -98,20 +98,27 @@ def test_work_queue_puts_part_way_runs_first_then_pairs_seed_by_seed(protocol, t
     assert [it["why"] for it in protocol.work_queue([runs], purpose="2DGS")] == ["2DGS", "2DGS"]
 
 
-def test_work_runs_jobs_at_a_time_skips_what_cannot_fit_and_stops_at_the_deadline(protocol):
+def test_work_runs_jobs_at_a_time_skips_what_cannot_fit_and_stops_at_the_deadline(
+    protocol, tmp_path
+):
     import subprocess
     import sys
     import time
 
     started, peak = [], [0]
     live: list[subprocess.Popen] = []
+    pid_file = tmp_path / "grandchild.pid"
 
     def launch(it):  # a child that sleeps its item's "secs"
         live[:] = [p for p in live if p.poll() is None]
         peak[0] = max(peak[0], len(live) + 1)
         started.append(it["name"])
-        p = subprocess.Popen([sys.executable, "-c", f"import time, sys; time.sleep({it['secs']}); "
-                              f"sys.exit({it.get('rc', 0)})"])  # fmt: skip
+        code = f"import time, sys; time.sleep({it['secs']}); sys.exit({it.get('rc', 0)})"
+        if it["name"] == "long":  # forks a grandchild first, as the town's worker pool does
+            code = (f"import subprocess, sys, time; g = subprocess.Popen([sys.executable, '-c', "
+                    f"'import time; time.sleep(60)']); open({str(pid_file)!r}, 'w').write(str(g.pid)); "
+                    "time.sleep(60)")  # fmt: skip
+        p = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)  # as _launch
         live.append(p)
         return p
 
@@ -133,6 +140,19 @@ def test_work_runs_jobs_at_a_time_skips_what_cannot_fit_and_stops_at_the_deadlin
     assert [it["name"] for it in out["left"]] == ["too-long"]  # 5 h never fit in 3 s
     assert [it["name"] for it in out["busy"]] == ["taken"]  # another process trains it
     assert any("failed (exit 3)" in m for m in said) and any("stopping" in m for m in said)
+    # the stopped child's whole process group went: its grandchild too
+    import os
+
+    grandchild = int(pid_file.read_text())
+    for _ in range(100):
+        try:
+            os.kill(grandchild, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(grandchild, 9)
+        raise AssertionError("the stopped run's grandchild outlived it")
 
 
 def test_wall_estimate_prefers_runs_timed_on_this_cpu(protocol):

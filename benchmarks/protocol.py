@@ -144,35 +144,16 @@ CURVE_PHASES = (0, 250, 500, 1000, 2000, 3500, 7000, 15000)
 
 
 @contextlib.contextmanager
-def _prepare_lock(what: str) -> Iterator[None]:
-    """Held while one process prepares a scene or its edge cache: two `run`s started side by
-    side (one per method) would otherwise both prepare it, and SfM is not deterministic across
-    processes (entry-P10 gave 3662 and 3678 points), so the two methods could train on
-    different point sets, or one read the folder while the other replaced it."""
+def _file_lock(what: str, wait: bool = True) -> Iterator[bool]:
+    """An exclusive flock on build/protocol/locks/<what>.lock for the block: yields True once
+    held; with ``wait`` False yields False at once where another process holds it."""
     import fcntl
 
     path = BUILD / "locks" / f"{what}.lock"
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-@contextlib.contextmanager
-def _run_lock(scene: str, config: str, method: str, iterations: int, seed: int) -> Iterator[bool]:
-    """Held while one process trains a run (its folder, checkpoints and result): yields True
-    when this process got it, False when another holds it (then train nothing: two would
-    resume the same checkpoint and overwrite each other's)."""
-    import fcntl
-
-    path = BUILD / "locks" / f"run-{scene}-{config}-{method}-it{iterations}-seed{seed}.lock"
-    path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as fh:
         try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fh, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError:
             yield False
             return
@@ -180,6 +161,23 @@ def _run_lock(scene: str, config: str, method: str, iterations: int, seed: int) 
             yield True
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _prepare_lock(what: str) -> contextlib.AbstractContextManager[bool]:
+    """Held while one process prepares a scene or its edge cache: two `run`s started side by
+    side (one per method) would otherwise both prepare it, and SfM is not deterministic across
+    processes (entry-P10 gave 3662 and 3678 points), so the two methods could train on
+    different point sets, or one read the folder while the other replaced it."""
+    return _file_lock(what)
+
+
+def _run_lock(
+    scene: str, config: str, method: str, iterations: int, seed: int
+) -> contextlib.AbstractContextManager[bool]:
+    """Held while one process trains a run (its folder, checkpoints and result): yields True
+    when this process got it, False when another holds it (then train nothing: two would
+    resume the same checkpoint and overwrite each other's)."""
+    return _file_lock(f"run-{scene}-{config}-{method}-it{iterations}-seed{seed}", wait=False)
 
 
 def run_busy(item: dict) -> bool:
@@ -1053,9 +1051,11 @@ def _target_status(
     method: str,
     iters: int,
     n: int | tuple[int, ...],
+    machine: str,
 ) -> tuple[list[int], list[int], dict[int, int], float | None]:
     """One target's seeds, the missing ones, the newest checkpoint step of each missing seed's
-    run folder under ``roots`` (left part-way) and the recorded seconds a run takes (or None)."""
+    run folder under ``roots`` (left part-way) and the recorded seconds a run takes on CPU
+    model ``machine`` (or None)."""
     from sharpsplat.train.checkpoint import list_checkpoints
 
     done = {r["seed"] for r in recs if (r["scene"], r["config"], r["method"]) == (sc, config, method)
@@ -1068,14 +1068,16 @@ def _target_status(
         steps = [st for st, _ in list_checkpoints(run)] if run else []
         if steps:
             part[s] = max(steps)
-    return seeds, missing, part, _wall_estimate(recs, sc, config, iters)
+    return seeds, missing, part, _wall_estimate(recs, sc, config, iters, machine)
 
 
 def plan(roots: list[Path], scene: str | None = None) -> str:
     """The TARGETS' finished and missing seeds, the runs left part-way under ``roots`` (their
     newest checkpoint: `run` goes on from it), the recorded time a run takes, the core-hours
     still needed and the command for each group."""
-    recs = load_results(scene)
+    from sharpsplat.extensions import cpu_model
+
+    recs, cpu = load_results(scene), cpu_model()
     lines = [
         "| scene | config | method | iter | for | done | missing seeds | part-way (step) | h per run | core-h left |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -1084,7 +1086,7 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
     for sc, config, method, iters, n, why in TARGETS:
         if scene and sc != scene:
             continue
-        seeds, missing, part, wall = _target_status(recs, roots, sc, config, method, iters, n)
+        seeds, missing, part, wall = _target_status(recs, roots, sc, config, method, iters, n, cpu)
         left = sum(1 - part.get(s, 0) / iters for s in missing)
         runs_left += len(missing)
         if wall is None:
@@ -1129,14 +1131,16 @@ def work_queue(
     (same scene, budget and purpose) as listed, each seed by seed with all of the block's
     methods and configurations at that seed, so that pairs finish together. ``hours`` is what
     a run still needs at its kind's recorded time (None: no finished run to time it by)."""
-    recs = load_results(scene)
+    from sharpsplat.extensions import cpu_model
+
+    recs, cpu = load_results(scene), cpu_model()
     items = []
     blocks: dict[tuple, int] = {}
     for t, (sc, config, method, iters, n, why) in enumerate(TARGETS):
         if (scene and sc != scene) or (purpose and purpose not in why):
             continue
         block = blocks.setdefault((sc, iters, why), len(blocks))
-        _, missing, part, wall = _target_status(recs, roots, sc, config, method, iters, n)
+        _, missing, part, wall = _target_status(recs, roots, sc, config, method, iters, n, cpu)
         for seed in missing:
             step = part.get(seed, 0)
             items.append({"scene": sc, "config": config, "method": method, "iterations": iters,

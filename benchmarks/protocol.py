@@ -100,6 +100,14 @@ CONFIGS: dict[str, dict[str, object]] = {
         "init.far_points": 10000,
         "drop_rate": 0.1,
     },
+    # A 7000-step run that densifies only as long as a 2000-step one (steps 500-1000): on
+    # the Strecha facades the longer window grows ~6x the Gaussians (24k -> 140k on nine
+    # photos) and the held-out PSNR falls below the 2000-step runs'
+    "nearcam-ds1000": {
+        "densify.prune_near_camera": 5.0,
+        "init.far_points": 0,
+        "densify.stop_iter": 1000,
+    },
 }
 REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
 # ... and a primitive with its engine's Gaussians
@@ -112,6 +120,7 @@ CONFIG_BASE = {
     "nearcam-far-wspd": "nearcam-far-wsp",
     "nearcam-drop": "nearcam",
     "nearcam-far-drop": "nearcam-far",
+    "nearcam-ds1000": "nearcam",
 }
 # ... and a method with its controls: edge-aware densification against the same loss without
 # it, and against plain 3DGS densifying to about as many Gaussians
@@ -1016,6 +1025,8 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     *(("fountain-P11", cf, "3dgs", 7000, (6, 7, 8, 9, 10), "dropout, paired")
       for cf in ("nearcam", "nearcam-drop")),
     ("town96", "nearcam-far-drop", "3dgs", 7000, (2, 3, 4), "dropout, paired"),
+    # the densification window of a 2000-step run in a 7000-step one, against the same seeds
+    ("fountain-P11", "nearcam-ds1000", "3dgs", 7000, (6, 7, 8, 9, 10), "densify stop, paired"),
 )  # fmt: skip
 
 

@@ -108,6 +108,12 @@ CONFIGS: dict[str, dict[str, object]] = {
         "init.far_points": 0,
         "densify.stop_iter": 1000,
     },
+    # ... and on the town's engine, where 7000 steps (331k Gaussians) do not overfit
+    "nearcam-far-ds1000": {
+        "densify.prune_near_camera": 5.0,
+        "init.far_points": 10000,
+        "densify.stop_iter": 1000,
+    },
 }
 REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
 # ... and a primitive with its engine's Gaussians
@@ -121,6 +127,7 @@ CONFIG_BASE = {
     "nearcam-drop": "nearcam",
     "nearcam-far-drop": "nearcam-far",
     "nearcam-ds1000": "nearcam",
+    "nearcam-far-ds1000": "nearcam-far",
 }
 # ... and a method with its controls: edge-aware densification against the same loss without
 # it, and against plain 3DGS densifying to about as many Gaussians
@@ -1026,7 +1033,11 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
       for cf in ("nearcam", "nearcam-drop")),
     ("town96", "nearcam-far-drop", "3dgs", 7000, (2, 3, 4), "dropout, paired"),
     # the densification window of a 2000-step run in a 7000-step one, against the same seeds
+    # (the town against its seeds 2-4 on reconstruction f4bd41a66c172988; entry-P10 against
+    # its 2000-step runs, having one 7000-step seed)
     ("fountain-P11", "nearcam-ds1000", "3dgs", 7000, (6, 7, 8, 9, 10), "densify stop, paired"),
+    ("town96", "nearcam-far-ds1000", "3dgs", 7000, (2, 3, 4), "densify stop, paired"),
+    ("entry-P10", "nearcam-ds1000", "3dgs", 7000, 5, "densify stop"),
 )  # fmt: skip
 
 

@@ -731,6 +731,16 @@ def _values(records: list[dict], key: str) -> list[float]:
     return [v for r in records if (v := _finite(r, key)) is not None]
 
 
+def _num(x: float, fmt: str) -> str:
+    """x formatted, or "–" where it is undefined (a spread or interval of one seed)."""
+    return "–" if math.isnan(x) else format(x, fmt)
+
+
+def _ci_cell(lo: float, hi: float) -> str:
+    """A 95 % interval for the tables; "–" where it is undefined (one run a side, no spread)."""
+    return "–" if math.isnan(lo) else f"[{lo:+.4g}, {hi:+.4g}]"
+
+
 def verdict(key: str, lo: float, hi: float) -> str:
     """ "better" / "worse" / "not distinguishable" from the 95 % interval of A − B."""
     from sharpsplat.evaluate.metrics import HIGHER_IS_BETTER
@@ -1299,7 +1309,7 @@ def report(scene: str | None) -> str:
         s = _stats(groups[key])
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {s['n']} | {s['psnr']:.2f} | "
-            f"{s['psnr_sd']:.2f} | {s['worst_gap']:.1f} | {s['ssim']:.4f} | {s['lpips']:.4f} | "
+            f"{_num(s['psnr_sd'], '.2f')} | {s['worst_gap']:.1f} | {s['ssim']:.4f} | {s['lpips']:.4f} | "
             f"{s['edge_psnr']:.2f} | {s['gaussians']:.0f} | {s['wall_s']:.0f} |"
         )
     shown = sorted({k[0] for k in order})
@@ -1342,7 +1352,7 @@ def report(scene: str | None) -> str:
                 v = verdict(k, lo, hi)
                 by_verdict.setdefault(v, []).append(label)
                 lines.append(f"| {sc} | {it} | {name} | {len(a)}/{len(b)} | {label} | {d:+.4g} | "
-                             f"[{lo:+.4g}, {hi:+.4g}] | {v} |")  # fmt: skip
+                             f"{_ci_cell(lo, hi)} | {v} |")  # fmt: skip
             parts = [f"{v}: {', '.join(m)}" for v, m in sorted(by_verdict.items())]
             verdicts.append(f"- {sc} @ {it}, {name}: " + "; ".join(parts))
             if ref[3] == it:

@@ -202,6 +202,26 @@ def test_report_compares_methods_budgets_and_names_the_mask_source(protocol, tmp
     assert len(budget) == 1 and budget[0].endswith("| worse |")
 
 
+def test_report_marks_undefined_spreads_and_intervals(protocol, tmp_path, monkeypatch):
+    """One run of a kind: its sd and its intervals are undefined, shown as "–" (not "nan")."""
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+    for method, seeds in (("3dgs", (1, 2, 3)), ("sharpsplat", (1,))):
+        for seed in seeds:
+            m = {"psnr": 20.0 + 0.1 * seed, "ssim": 0.8, "lpips": 0.2, "edge_psnr": 18.0}
+            rec = {"scene": "town96", "config": "nearcam", "method": method, "seed": seed,
+                   "iterations": 2000, "iteration": 2000, "mean": m, "num_gaussians": 10,
+                   "train_wall_s": 1.0, "per_view": {"a": {"psnr": 20.0}}}  # fmt: skip
+            protocol._write_json(protocol.result_path("town96", "nearcam", method, 2000, seed), rec)
+    lines = protocol.report("town96").splitlines()
+    assert "nan" not in "\n".join(lines)
+    one = [ln for ln in lines if ln.startswith("| town96 | nearcam | sharpsplat | 2000 | 1 |")]
+    assert len(one) == 1 and one[0].split(" | ")[6] == "–"
+    three = [ln for ln in lines if ln.startswith("| town96 | nearcam | 3dgs | 2000 | 3 |")]
+    assert len(three) == 1 and three[0].split(" | ")[6] == "0.10"
+    diff = [ln for ln in lines if "nearcam/sharpsplat − nearcam/3dgs | 1/3 | PSNR" in ln]
+    assert len(diff) == 1 and diff[0].endswith("| -0.1 | – | not distinguishable |")
+
+
 def test_report_flags_results_from_different_preparations(protocol, tmp_path, monkeypatch):
     monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
 

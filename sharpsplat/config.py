@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import sys
 from dataclasses import asdict, dataclass, field, fields
@@ -94,6 +95,14 @@ class DensifyConfig(Validated):
         flag="densify-stop", parse=int, ge=0,
     )  # fmt: skip
     every: int = option(100, "densify every N iterations", flag="densify-every", ge=1)
+    # A window measured in passes over the training photos rather than in steps: half of a
+    # 7000-step run is 333 passes over fountain-P11's nine photos (24k -> 140k Gaussians, held-out
+    # PSNR below a 2000-step run's) but 36 over the town's 84. With stop_iter unset the window
+    # then ends at start_iter + this many passes, if that comes before half the run.
+    stop_epochs: float = option(
+        0.0, "end densification after this many passes over the training views (0 = off)",
+        flag="densify-stop-epochs", ge=0,
+    )  # fmt: skip
     # Threshold on the average view-space gradient norm of the 2D means, in NDC units
     # (pixel gradient times (W/2, H/2), as Inria and gsplat measure it).
     grad_threshold: float = option(2e-4, "clone/split above this NDC gradient", gt=0)
@@ -159,9 +168,13 @@ class DensifyConfig(Validated):
         None, "cap: no growth beyond this count", parse=_positive_int, ge=1
     )
 
-    def resolved_stop_iter(self, iterations: int) -> int:
-        """Last iteration at which densification may happen."""
-        return _stop_iter(self.stop_iter, iterations)
+    def resolved_stop_iter(self, iterations: int, views: int | None = None) -> int:
+        """Last iteration at which densification may happen; ``views``: the number of training
+        views (for stop_epochs)."""
+        stop = _stop_iter(self.stop_iter, iterations)
+        if self.stop_iter is None and self.stop_epochs > 0 and views:
+            stop = min(stop, self.start_iter + math.ceil(self.stop_epochs * views))
+        return stop
 
 
 @dataclass

@@ -150,7 +150,8 @@ class DefaultStrategy:
         self.cfg = cfg
         self.extent = float(extent)
         self.iterations = int(iterations)
-        self.stop_iter = cfg.resolved_stop_iter(iterations)
+        views = None if camera_centers is None else len(camera_centers)
+        self.stop_iter = cfg.resolved_stop_iter(iterations, views)
         self.generator = generator
         if camera_centers is None or len(camera_centers) == 0:
             for key in ("prune_near_camera", "prune_world_size_far"):

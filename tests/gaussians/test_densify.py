@@ -191,6 +191,24 @@ def test_strategy_prunes_and_resets_on_schedule():
     assert m.scales.max().item() < 0.1
 
 
+def test_window_in_passes_over_the_training_views():
+    """stop_epochs ends the window after that many passes over the views, where that comes
+    before half the run; an explicit stop_iter, or no views, leave it as it was."""
+    cams = lambda n: torch.zeros(n, 3)  # noqa: E731  (only their number matters here)
+    cfg = DensifyConfig(prune_near_camera=0.0, stop_epochs=55.0)
+    assert DefaultStrategy(cfg, 1.0, 7000, camera_centers=cams(9)).stop_iter == 500 + 495
+    assert DefaultStrategy(cfg, 1.0, 7000, camera_centers=cams(84)).stop_iter == 3500
+    assert DefaultStrategy(cfg, 1.0, 2000, camera_centers=cams(9)).stop_iter == 995
+    assert DefaultStrategy(cfg, 1.0, 2000, camera_centers=cams(84)).stop_iter == 1000
+    assert cfg.resolved_stop_iter(7000, views=10) == 1050  # ceil(550), not rounded down
+    assert DensifyConfig(stop_epochs=0.5).resolved_stop_iter(7000, views=3) == 502
+    assert cfg.resolved_stop_iter(7000) == 3500  # views unknown: half the run
+    explicit = DensifyConfig(prune_near_camera=0.0, stop_epochs=55.0, stop_iter=4000)
+    assert DefaultStrategy(explicit, 1.0, 7000, camera_centers=cams(9)).stop_iter == 4000
+    off = DensifyConfig(prune_near_camera=0.0)
+    assert DefaultStrategy(off, 1.0, 7000, camera_centers=cams(9)).stop_iter == 3500
+
+
 def test_strategy_stops_at_half_the_run_and_respects_the_cap():
     cfg = DensifyConfig(prune_near_camera=0.0, start_iter=0, every=2, max_gaussians=5)
     s = DefaultStrategy(cfg, extent=1.0, iterations=40)

@@ -112,6 +112,30 @@ def mahalanobis_to_points(model: Any, points: torch.Tensor, chunk: int = 16) -> 
     return best
 
 
+# A densification window longer than this many passes over the training views gets a note at
+# the start of training: on the Strecha facades (8-9 photos) a 7000-step run's 333-375 passes
+# overfit the held-out views (docs/training.md, "Sparse captures"); the town's 7000-step run
+# makes 36, a 15000-step run on the 150-photo flight 47.
+LONG_WINDOW_PASSES = 150
+
+
+def long_window_note(cfg: Any, iterations: int, views: int) -> str | None:
+    """One line for a run whose default densification window is many passes over few views
+    (None otherwise, or where the user set the window: stop_iter or stop_epochs)."""
+    if views <= 0 or cfg.stop_iter is not None or cfg.stop_epochs > 0:
+        return None
+    stop = cfg.resolved_stop_iter(iterations, views)
+    passes = (stop - cfg.start_iter) / views
+    if passes <= LONG_WINDOW_PASSES:
+        return None
+    return (
+        f"sharpsplat: note: densification runs from step {cfg.start_iter} to {stop}, "
+        f"{passes:.0f} passes over the {views} training views; so long a window overfits few "
+        "photos, and --densify-stop-epochs 55 (a 2000-step run's window there) scored higher "
+        'on the held-out views of a 9-photo facade (docs/training.md, "Sparse captures")'
+    )
+
+
 class DefaultStrategy:
     """Adaptive density control of Inria 3DGS, with optional floater and veil control.
 

@@ -42,7 +42,7 @@ from sharpsplat.gaussians import dropout
 from sharpsplat.gaussians import filter3d as mip
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.gaussians.render import render_view
-from sharpsplat.gaussians.strategy import make_strategy
+from sharpsplat.gaussians.strategy import long_window_note, make_strategy
 from sharpsplat.render import available_backends
 from sharpsplat.render.api import require_cuda
 from sharpsplat.scene import load_scene
@@ -276,6 +276,10 @@ class Trainer:
             cfg.strategy, cfg, self.extent, cfg.iterations, generator=self.generator,
             camera_centers=centers.to(self.device),
         )  # fmt: skip
+        if cfg.strategy == "default" and resume is None:
+            note = long_window_note(cfg.densify, cfg.iterations, len(self.views))
+            if note:
+                print(note, file=sys.stderr)
         # densify.absgrad: the renderer also computes means2d.absgrad for the strategy
         self.absgrad = cfg.strategy == "default" and cfg.densify.absgrad
         self.background = torch.tensor(cfg.background, dtype=torch.float32, device=self.device)

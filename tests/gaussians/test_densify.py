@@ -209,6 +209,20 @@ def test_window_in_passes_over_the_training_views():
     assert DefaultStrategy(off, 1.0, 7000, camera_centers=cams(9)).stop_iter == 3500
 
 
+def test_long_window_note_names_sparse_captures_only():
+    from sharpsplat.gaussians.strategy import long_window_note
+
+    note = long_window_note(DensifyConfig(), 7000, 9)  # fountain-P11 at the paper's 7K
+    assert note is not None and "from step 500 to 3500, 333 passes over the 9 training" in note
+    assert "--densify-stop-epochs" in note
+    assert long_window_note(DensifyConfig(), 7000, 84) is None  # the town: 36 passes
+    assert long_window_note(DensifyConfig(), 15000, 150) is None  # the flight: 47
+    assert long_window_note(DensifyConfig(), 2000, 9) is None  # 56 passes
+    assert long_window_note(DensifyConfig(stop_epochs=55.0), 7000, 9) is None  # the user chose
+    assert long_window_note(DensifyConfig(stop_iter=3500), 7000, 9) is None
+    assert long_window_note(DensifyConfig(), 7000, 0) is None
+
+
 def test_strategy_stops_at_half_the_run_and_respects_the_cap():
     cfg = DensifyConfig(prune_near_camera=0.0, start_iter=0, every=2, max_gaussians=5)
     s = DefaultStrategy(cfg, extent=1.0, iterations=40)

@@ -208,6 +208,18 @@ def test_divergence_stops_with_the_last_good_checkpoint(tiny_scene, tmp_path):
         tr.run()
 
 
+def test_a_long_window_on_few_views_gets_one_note(tiny_scene, tmp_path, capsys):
+    cfg = small_config(tmp_path / "run", iterations=7000)
+    cfg.densify.stop_iter = None  # the default window: half the run
+    Trainer(cfg, tiny_scene)
+    err = capsys.readouterr().err
+    assert err.count("sharpsplat: note: densification runs from step 10 to 3500") == 1
+    chosen = small_config(tmp_path / "run2", iterations=7000)
+    chosen.densify.stop_iter, chosen.densify.stop_epochs = None, 55.0  # the user's window
+    Trainer(chosen, tiny_scene)
+    assert "densification runs" not in capsys.readouterr().err
+
+
 def test_refuses_to_overwrite_a_run(tiny_scene, tmp_path):
     cfg = small_config(tmp_path / "run", iterations=2)
     train(cfg, tiny_scene)

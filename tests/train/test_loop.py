@@ -220,6 +220,25 @@ def test_a_long_window_on_few_views_gets_one_note(tiny_scene, tmp_path, capsys):
     assert "densification runs" not in capsys.readouterr().err
 
 
+def test_a_window_in_passes_trains_as_the_same_window_in_steps(tiny_scene, tmp_path):
+    """stop_epochs only moves where the window ends: ending it at step 22 (3 passes over the
+    4 training views after step 10) or at 25 leaves the same refinements (step 20), so the
+    runs are bitwise equal -- what makes the protocol's stop_iter runs stand for it."""
+    steps = small_config(tmp_path / "steps", iterations=80)  # stop_iter 25
+    passes = small_config(tmp_path / "passes", iterations=80)
+    passes.densify.stop_iter, passes.densify.stop_epochs = None, 3.0  # before half the run
+    probe = small_config(tmp_path / "probe", iterations=80)
+    probe.densify = passes.densify
+    assert Trainer(probe, tiny_scene).strategy.stop_iter == 22  # 4 training views
+    a, b = final_params(train(steps, tiny_scene)), final_params(train(passes, tiny_scene))
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    longer = small_config(tmp_path / "longer", iterations=80)
+    longer.densify.stop_iter, longer.densify.stop_epochs = None, 6.0  # to 34: refines at 30 too
+    c = final_params(train(longer, tiny_scene))
+    assert any(not torch.equal(a[k], c[k]) for k in a)  # ... and a window that differs differs
+
+
 def test_refuses_to_overwrite_a_run(tiny_scene, tmp_path):
     cfg = small_config(tmp_path / "run", iterations=2)
     train(cfg, tiny_scene)

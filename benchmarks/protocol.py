@@ -62,7 +62,8 @@ CONFIGS: dict[str, dict[str, object]] = {
     # Inria's adaptive density control alone: the trainer's defaults until 2026-12-15 (the
     # results stored under "inria" were run as "default" then, with no overrides)
     # (every configuration pins the far-field shell's size, so a name keeps the meaning its
-    # stored results had whatever the trainer's default becomes; today's is 0, off)
+    # stored results had whatever the trainer's default becomes; today's is 0, off; should
+    # densify.stop_epochs get a default other than 0, each configuration must pin it at 0 too)
     "inria": {"densify.prune_near_camera": 0.0, "init.far_points": 0},
     "mcmc": {"strategy": "mcmc", "init.far_points": 0},
     # the veil's cure (docs/evaluation.md): prune Gaussians a training camera sits inside;

@@ -737,6 +737,12 @@ def _num(x: float, fmt: str) -> str:
     return "–" if math.isnan(x) else format(x, fmt)
 
 
+def _mean_sd(v: list[float]) -> str:
+    """ "mean ± sd (runs)" for the L_edge and mesh tables; the sd "–" for one run."""
+    sd = statistics.stdev(v) if len(v) > 1 else math.nan
+    return f"{statistics.fmean(v):.4f} ± {_num(sd, '.4f')} ({len(v)})"
+
+
 def _ci_cell(lo: float, hi: float) -> str:
     """A 95 % interval for the tables; "–" where it is undefined (one run a side, no spread)."""
     return "–" if math.isnan(lo) else f"[{lo:+.4g}, {hi:+.4g}]"
@@ -764,8 +770,7 @@ def mechanism(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
         te = _values(groups[key], "edge_loss")
         if not tr and not te:
             continue
-        cells = [f"{statistics.fmean(v):.4f} ± {statistics.stdev(v) if len(v) > 1 else math.nan:.4f} ({len(v)})"
-                 if v else "–" for v in (tr, te)]  # fmt: skip
+        cells = [_mean_sd(v) if v else "–" for v in (tr, te)]
         rows.append(f"| {' | '.join(key)} | {cells[0]} | {cells[1]} |")
     if not rows:
         return []
@@ -911,8 +916,7 @@ def geometry_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[
         cols = [_values(groups[key], k) for k in keys]
         if not any(cols):
             continue
-        cells = [f"{statistics.fmean(v):.4f} ± {statistics.stdev(v) if len(v) > 1 else math.nan:.4f} ({len(v)})"
-                 if v else "–" for v in cols]  # fmt: skip
+        cells = [_mean_sd(v) if v else "–" for v in cols]
         rows.append(f"| {' | '.join(key)} | " + " | ".join(cells) + " |")
     if not rows:
         return []

@@ -207,13 +207,17 @@ def test_report_marks_undefined_spreads_and_intervals(protocol, tmp_path, monkey
     monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
     for method, seeds in (("3dgs", (1, 2, 3)), ("sharpsplat", (1,))):
         for seed in seeds:
-            m = {"psnr": 20.0 + 0.1 * seed, "ssim": 0.8, "lpips": 0.2, "edge_psnr": 18.0}
+            m = {"psnr": 20.0 + 0.1 * seed, "ssim": 0.8, "lpips": 0.2, "edge_psnr": 18.0,
+                 "edge_loss": 0.05}  # fmt: skip
             rec = {"scene": "town96", "config": "nearcam", "method": method, "seed": seed,
                    "iterations": 2000, "iteration": 2000, "mean": m, "num_gaussians": 10,
-                   "train_wall_s": 1.0, "per_view": {"a": {"psnr": 20.0}}}  # fmt: skip
+                   "train_wall_s": 1.0, "per_view": {"a": {"psnr": 20.0}},
+                   "train_edge_loss": 0.04}  # fmt: skip
             protocol._write_json(protocol.result_path("town96", "nearcam", method, 2000, seed), rec)
     lines = protocol.report("town96").splitlines()
     assert "nan" not in "\n".join(lines)
+    mech = [ln for ln in lines if ln.startswith("| town96 | nearcam | sharpsplat | 2000 | 0.0400")]
+    assert mech == ["| town96 | nearcam | sharpsplat | 2000 | 0.0400 ± – (1) | 0.0500 ± – (1) |"]
     one = [ln for ln in lines if ln.startswith("| town96 | nearcam | sharpsplat | 2000 | 1 |")]
     assert len(one) == 1 and one[0].split(" | ")[6] == "–"
     three = [ln for ln in lines if ln.startswith("| town96 | nearcam | 3dgs | 2000 | 3 |")]

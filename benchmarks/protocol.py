@@ -743,9 +743,9 @@ def _mean_sd(v: list[float]) -> str:
     return f"{statistics.fmean(v):.4f} ± {_num(sd, '.4f')} ({len(v)})"
 
 
-def _ci_cell(lo: float, hi: float) -> str:
+def _ci_cell(lo: float, hi: float, fmt: str = ".4g") -> str:
     """A 95 % interval for the tables; "–" where it is undefined (one run a side, no spread)."""
-    return "–" if math.isnan(lo) else f"[{lo:+.4g}, {hi:+.4g}]"
+    return "–" if math.isnan(lo) else f"[{lo:+{fmt}}, {hi:+{fmt}}]"
 
 
 def verdict(key: str, lo: float, hi: float) -> str:
@@ -993,7 +993,7 @@ def curve_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str
                 if va is not None and vb:
                     diffs.append(100 * (va - vb) / vb)
             m, clo, chi = paired_ci(diffs)
-            cells.append(f"{m:+.2f} [{clo:+.2f}, {chi:+.2f}]")
+            cells.append(f"{m:+.2f} {_ci_cell(clo, chi, '.2f')}")
         row = f"| {sc} | {it} | {config}/{method} − {config}/3dgs | {len(pairs)} | "
         blocks.setdefault(bounds, []).append(row + " | ".join(cells) + " |")
     if not blocks:

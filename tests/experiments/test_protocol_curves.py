@@ -81,6 +81,14 @@ def test_curve_table_pairs_seeds(protocol):
     assert cells[3] == "2"  # seeds paired
     assert cells[4].startswith("+20.00 [") and cells[5] == "-50.00 [-50.00, -50.00]"
     assert any("0–50 | 50–100" in ln for ln in lines)
+    # one pair: no interval, shown as "–"
+    one = {k: v[:1] for k, v in groups.items()}
+    protocol.CURVE_PHASES = (0, 50, 100)
+    try:
+        row = [ln for ln in protocol.curve_table(one, order) if ln.startswith("| s | 100 |")]
+    finally:
+        protocol.CURVE_PHASES = old
+    assert row == ["| s | 100 | c/sharpsplat − c/3dgs | 1 | +10.00 – | -50.00 – |"]
     # nothing to pair: no table
     assert (
         protocol.curve_table({k: v for k, v in groups.items() if k[2] == "3dgs"}, order[:1]) == []

@@ -24,6 +24,21 @@ def load_benchmark(name: str, module_name: str | None = None) -> ModuleType:
     return mod
 
 
+def train_tiny_town(root: Path, iterations: int, *train_args: str) -> Path:
+    """A 12-view 64x48 town under ``root / "town"`` and a 3DGS run trained on it for
+    ``iterations`` steps (``--lambda-edge 0``, evaluated at the end, cpu backend) under
+    ``root / "run"``, with ``train_args`` added; returns the run folder."""
+    from sharpsplat.cli import main
+
+    data, run = root / "town", root / "run"
+    town = ["town", str(data), "--views", "12", "--width", "64", "--height", "48", "--quiet"]
+    assert main([*town, "--workers", "1", "--samples", "1"]) == 0
+    train = ["train", str(data), "--out", str(run), "--lambda-edge", "0"]
+    train += ["--iterations", str(iterations), "--eval-at", str(iterations)]
+    assert main([*train, "--no-progress", "--backend", "cpu", *train_args]) == 0
+    return run
+
+
 @pytest.fixture(scope="session")
 def strecha_root() -> Path:
     if not STRECHA.is_dir():

@@ -9,23 +9,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from sharpsplat.cli import main
 from sharpsplat.config import load_config
 from sharpsplat.gaussians.model import GaussianModel
 from sharpsplat.scene.loader import load_image, load_scene
-from tests.conftest import load_benchmark
+from tests.conftest import load_benchmark, train_tiny_town
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("shdeg")
-    data, run = root / "town", root / "run"
-    town = ["town", str(data), "--views", "12", "--width", "64", "--height", "48", "--quiet"]
-    assert main([*town, "--workers", "1", "--samples", "1"]) == 0
-    train = ["train", str(data), "--out", str(run), "--lambda-edge", "0", "--iterations", "90"]
-    train += ["--sh-degree-every", "20", "--eval-at", "90", "--no-progress", "--backend", "cpu"]
-    assert main(train) == 0
-    return run
+    return train_tiny_town(tmp_path_factory.mktemp("shdeg"), 90, "--sh-degree-every", "20")
 
 
 def test_the_models_own_degree_scores_as_training_evaluated_it(tiny_run):

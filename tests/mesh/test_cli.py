@@ -12,17 +12,13 @@ import pytest
 
 from sharpsplat.cli import main
 from sharpsplat.mesh.io import read_mesh
+from tests.conftest import train_tiny_town
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("meshcli")
-    data, run = root / "town", root / "run"
-    town = ["town", str(data), "--views", "12", "--width", "64", "--height", "48", "--quiet"]
-    assert main([*town, "--workers", "1", "--samples", "1"]) == 0
-    assert (data / "gt_mesh.ply").is_file()
-    train = ["train", str(data), "--out", str(run), "--lambda-edge", "0", "--iterations", "100"]
-    assert main([*train, "--eval-at", "100", "--no-progress", "--backend", "cpu"]) == 0
+    run = train_tiny_town(tmp_path_factory.mktemp("meshcli"), 100)
+    assert (run.parent / "town" / "gt_mesh.ply").is_file()
     return run
 
 

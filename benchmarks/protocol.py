@@ -1053,8 +1053,8 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     ("fountain-P11", "nearcam-ds1000", "3dgs", 7000, (6, 7, 8, 9, 10), "densify stop, paired"),
     ("town96", "nearcam-far-ds1000", "3dgs", 7000, (2, 3, 4), "densify stop, paired"),
     ("entry-P10", "nearcam-ds1000", "3dgs", 7000, 5, "densify stop"),
-    # the method on the short-window engine (the facades' seed sd fell to 0.16-0.74 dB there),
-    # paired with the 3DGS seeds above on the same reconstructions
+    # the method on the short-window engine (the window that lifted fountain-P11's 3DGS by
+    # 1.9 dB at 7000), paired with the 3DGS seeds above on the same reconstructions
     ("fountain-P11", "nearcam-ds1000", "sharpsplat", 7000, (6, 7, 8, 9, 10), "short window, method"),
     ("entry-P10", "nearcam-ds1000", "sharpsplat", 7000, 5, "short window, method"),
 )  # fmt: skip

@@ -69,9 +69,8 @@ def main() -> int:
         raise SystemExit("error: --layers and --prompts must be at least 1")
     from torch.profiler import ProfilerActivity, profile
     from transformers.modeling_outputs import BaseModelOutputWithPooling
-    from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
 
-    from sharpsplat.edges.sam3 import quantize_vision_int8
+    from sharpsplat.edges.sam3 import prompt_batch, quantize_vision_int8
 
     model = build(args.layers if args.part == "encoder" else 1)
     pixels = torch.randn(1, 3, 1008, 1008)
@@ -88,16 +87,7 @@ def main() -> int:
             ids = torch.randint(0, 1000, (p, 32))
             att = torch.ones(p, 32, dtype=torch.long)
             text = model.get_text_features(input_ids=ids, attention_mask=att).pooler_output
-            vis = model.get_vision_features(pixel_values=pixels)
-
-            def pick(t: torch.Tensor) -> torch.Tensor:
-                return t[0:1].expand(p, *t.shape[1:])
-
-            shared = Sam3VisionEncoderOutput(
-                last_hidden_state=pick(vis.last_hidden_state),
-                fpn_hidden_states=tuple(pick(t) for t in vis.fpn_hidden_states),
-                fpn_position_encoding=tuple(pick(t) for t in vis.fpn_position_encoding),
-            )
+            shared = prompt_batch(model.get_vision_features(pixel_values=pixels), 0, p)
             text_out = BaseModelOutputWithPooling(pooler_output=text)
 
             def call():

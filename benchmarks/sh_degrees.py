@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -28,6 +27,7 @@ sys.path.insert(0, str(REPO))
 import torch  # noqa: E402
 
 from sharpsplat.config import load_config  # noqa: E402
+from sharpsplat.evaluate.metrics import psnr  # noqa: E402
 from sharpsplat.gaussians.model import GaussianModel  # noqa: E402
 from sharpsplat.gaussians.render import render_view  # noqa: E402
 from sharpsplat.scene.loader import load_image, load_scene  # noqa: E402
@@ -41,8 +41,8 @@ def mean_psnr(
     for view in views:
         with torch.no_grad():
             img = render_view(model, view, backend="cpu", sh_degree=degree, alpha_max=alpha_max)
-        mse = float(((img.image.clamp(0, 1) - photos[view.name]) ** 2).mean())
-        out.append(-10.0 * math.log10(max(mse, 1e-12)))
+        pair = (img.image.permute(2, 0, 1)[None], photos[view.name].permute(2, 0, 1)[None])
+        out.append(float(psnr(*pair)))  # as training's evaluation scores it (clamped render)
     return sum(out) / len(out)
 
 

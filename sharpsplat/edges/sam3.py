@@ -51,6 +51,21 @@ def cpu_has_native_bf16() -> bool:
     return any(f in flags.split() for f in ("amx_bf16", "avx512_bf16"))
 
 
+def prompt_batch(vision: Any, b: int, n_prompts: int) -> Any:
+    """Image ``b``'s vision features (a ``Sam3VisionEncoderOutput`` of a batch) broadcast to
+    ``n_prompts`` rows (expand: no copy), so one model call runs every prompt on the image."""
+    from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
+
+    def pick(t: torch.Tensor) -> torch.Tensor:
+        return t[b : b + 1].expand(n_prompts, *t.shape[1:])
+
+    return Sam3VisionEncoderOutput(
+        last_hidden_state=pick(vision.last_hidden_state),
+        fpn_hidden_states=tuple(pick(t) for t in vision.fpn_hidden_states),
+        fpn_position_encoding=tuple(pick(t) for t in vision.fpn_position_encoding),
+    )
+
+
 def quantize_vision_int8(encoder: torch.nn.Module) -> torch.nn.Module:
     """The image encoder with its linear layers as dynamic int8 (weights int8, activations
     quantized per call; float32 in and out). Only the encoder, which runs once per photo and
@@ -322,7 +337,6 @@ class Sam3Masks(MaskSource):
         """Per image, the max over prompts and kept queries of the mask logits, upsampled to
         the photo ([H, W] float32, CPU; NO_QUERY where no query was kept)."""
         from transformers.modeling_outputs import BaseModelOutputWithPooling
-        from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
 
         m = self.load()
         model, device = m["model"], m["device"]
@@ -333,15 +347,7 @@ class Sam3Masks(MaskSource):
             pixels = m["pre"](images, device, m["dtype"])
             vision = model.get_vision_features(pixel_values=pixels)
             for b, (img, view) in enumerate(zip(images, views, strict=True)):
-                # Image b's features, broadcast to the P prompts (expand: no copy).
-                def pick(t: torch.Tensor, b: int = b) -> torch.Tensor:
-                    return t[b : b + 1].expand(n_prompts, *t.shape[1:])
-
-                shared = Sam3VisionEncoderOutput(
-                    last_hidden_state=pick(vision.last_hidden_state),
-                    fpn_hidden_states=tuple(pick(t) for t in vision.fpn_hidden_states),
-                    fpn_position_encoding=tuple(pick(t) for t in vision.fpn_position_encoding),
-                )
+                shared = prompt_batch(vision, b, n_prompts)
                 res = model(
                     vision_embeds=shared,
                     text_embeds=BaseModelOutputWithPooling(pooler_output=text),

@@ -936,21 +936,22 @@ def _phase_l1(curve: dict, lo: int, hi: int) -> float | None:
 
 
 def paired_ci(diffs: list[float]) -> tuple[float, float, float]:
-    """(mean, 95 % CI low, high) of paired differences (Student t over seeds); nans below 2."""
-    from scipy.stats import t
+    """(mean, 95 % CI low, high) of paired differences: `seed_stats.paired`."""
+    from sharpsplat.experiments.seed_stats import paired
 
-    if len(diffs) < 2:
-        return (diffs[0] if diffs else math.nan), math.nan, math.nan
-    m, sd = statistics.fmean(diffs), statistics.stdev(diffs)
-    half = t.ppf(0.975, len(diffs) - 1) * sd / math.sqrt(len(diffs))
-    return m, m - half, m + half
+    return paired(diffs)
 
 
-def paired_rows(a: list[dict], b: list[dict], head: str) -> list[str]:
+def paired_rows(a: list[dict], b: list[dict], head: str, check: list | None = None) -> list[str]:
     """Table rows (``head`` = its first cells) for A − B over the seeds that both ran on the
-    same reconstruction: a pair shares the seed's initial points and view order, so what of
-    the seed-to-seed spread comes from them cancels in its difference. Nothing below two
-    pairs."""
+    same reconstruction: a pair shares the seed's initial points and view order. Beside the
+    paired interval, Welch's on the same runs (the two sides as independent samples, as
+    `compare` reads seeds), with its verdict where the two disagree: a pair's shared start
+    narrows the paired interval only as far as the two runs stay correlated. ``check`` (if
+    given) collects per metric (Pearson r of the pairs, paired verdict, Welch verdict).
+    Nothing below two pairs."""
+    from sharpsplat.experiments.seed_stats import correlation
+
     by_seed = {(r["seed"], r.get("scene_sha")): r for r in b}
     pairs = [(r, by_seed[(r["seed"], r.get("scene_sha"))]) for r in a
              if (r["seed"], r.get("scene_sha")) in by_seed]  # fmt: skip
@@ -958,14 +959,41 @@ def paired_rows(a: list[dict], b: list[dict], head: str) -> list[str]:
         return []
     rows = []
     for k, label in REPORT_METRICS:
-        diffs = [va - vb for ra, rb in pairs
-                 if (va := _finite(ra, k)) is not None and (vb := _finite(rb, k)) is not None]  # fmt: skip
-        if len(diffs) < 2:
+        va, vb = [], []
+        for ra, rb in pairs:
+            x, y = _finite(ra, k), _finite(rb, k)
+            if x is not None and y is not None:
+                va.append(x)
+                vb.append(y)
+        if len(va) < 2:
             continue
-        m, lo, hi = paired_ci(diffs)
-        rows.append(f"{head} {len(diffs)} | {label} | {m:+.4g} | [{lo:+.4g}, {hi:+.4g}] | "
-                    f"{verdict(k, lo, hi)} |")  # fmt: skip
+        m, lo, hi = paired_ci([x - y for x, y in zip(va, vb, strict=True)])
+        wlo, whi = _welch_ci(va, vb)
+        v, wv = verdict(k, lo, hi), verdict(k, wlo, whi)
+        if check is not None:
+            check.append((correlation(va, vb), v, wv))
+        welch_cell = _ci_cell(wlo, whi) + (f" {wv}" if wv != v else "")
+        rows.append(f"{head} {len(va)} | {label} | {m:+.4g} | [{lo:+.4g}, {hi:+.4g}] | {v} | "
+                    f"{welch_cell} |")  # fmt: skip
     return rows
+
+
+def pairing_check(check: list) -> list[str]:
+    """One paragraph on whether pairing by seed pays: the median correlation of the paired
+    runs over every (comparison, metric) with three pairs or more, and how many verdicts the
+    two tests disagree on."""
+    rs = sorted(r for r, _, _ in check if not math.isnan(r))
+    if not rs:
+        return []
+    q = statistics.quantiles(rs, n=4) if len(rs) > 1 else [rs[0]] * 3
+    differ = sum(v != wv for _, v, wv in check)
+    return [f"Pairing check: the paired runs' correlation (Pearson r of A's and B's values over "
+            f"the pairs, {len(rs)} comparison-metric cells with three pairs or more) has median "
+            f"{q[1]:+.2f} (quartiles {q[0]:+.2f}, {q[2]:+.2f}). Where it is near zero a seed's "
+            f"shared start does not carry to the scores, and Welch's interval (more degrees of "
+            f"freedom) reads the same runs as well. The two tests' verdicts differ on {differ} "
+            f"of {len(check)} rows (marked in the Welch column): a verdict that rests on one "
+            f"test alone is a weak one."]  # fmt: skip
 
 
 def curve_table(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
@@ -1331,6 +1359,7 @@ def report(scene: str | None) -> str:
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     verdicts = []
     paired: list[str] = []  # the same comparisons over the seeds both sides ran
+    check: list = []  # per paired row: (r, paired verdict, Welch verdict)
     for sc, config, method, it in order:
         group = groups[(sc, config, method, it)]
         refs = []
@@ -1365,16 +1394,18 @@ def report(scene: str | None) -> str:
             parts = [f"{v}: {', '.join(m)}" for v, m in sorted(by_verdict.items())]
             verdicts.append(f"- {sc} @ {it}, {name}: " + "; ".join(parts))
             if ref[3] == it:
-                paired += paired_rows(group, groups[ref], f"| {sc} | {it} | {name} |")
+                paired += paired_rows(group, groups[ref], f"| {sc} | {it} | {name} |", check)
     lines += ["", "Verdicts (from the 95 % intervals, never from one run; each metric's interval "
               "on its own: with a dozen metrics per comparison, one of them outside zero now and "
               "then is what chance alone gives):", *verdicts]  # fmt: skip
     if paired:
         lines += ["", "Paired over seeds: the runs of A and B with the same seed on the same "
                   "reconstruction (scene fingerprint, or neither recorded), mean of the per-seed "
-                  "differences with its 95 % interval (Student t, pairs − 1 degrees of freedom):",
-                  "", "| scene | iter | A − B | pairs | metric | Δ (A − B) | 95 % CI | verdict |",
-                  "|---|---|---|---|---|---|---|---|", *paired]  # fmt: skip
+                  "differences with its 95 % interval (Student t, pairs − 1 degrees of freedom), "
+                  "and Welch's interval on the same runs:",
+                  "", "| scene | iter | A − B | pairs | metric | Δ (A − B) | 95 % CI | verdict "
+                  "| Welch 95 % CI (same runs) |",
+                  "|---|---|---|---|---|---|---|---|---|", *paired, "", *pairing_check(check)]  # fmt: skip
     lines += ["", *mechanism(groups, order), "", *curve_table(groups, order)]
     lines += ["", *geometry_table(groups, order)]
     return "\n".join(lines)

@@ -142,6 +142,27 @@ def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
     return float(res.pvalue), float(ci.low), float(ci.high)
 
 
+def paired(diffs: list[float]) -> tuple[float, float, float]:
+    """(mean, 95 % CI low, high) of matched differences (Student t, n − 1 degrees of freedom);
+    the interval is nan below two differences. The protocol's reading of runs that share a
+    seed; `welch` treats the two sides as independent samples instead."""
+    from scipy.stats import t
+
+    if len(diffs) < 2:
+        return (diffs[0] if diffs else math.nan), math.nan, math.nan
+    m, sd = statistics.fmean(diffs), statistics.stdev(diffs)
+    half = float(t.ppf(0.975, len(diffs) - 1)) * sd / math.sqrt(len(diffs))
+    return m, m - half, m + half
+
+
+def correlation(a: list[float], b: list[float]) -> float:
+    """Pearson's r of matched values (how much of two runs' spread their shared seed
+    explains); nan below three pairs or where either side has no spread."""
+    if len(a) != len(b) or len(a) < 3 or statistics.pstdev(a) == 0 or statistics.pstdev(b) == 0:
+        return math.nan
+    return statistics.correlation(a, b)
+
+
 def seed_differences(rows: Sequence[ReportRow], metrics: Sequence[str]) -> list[SeedDifference]:
     """Every method against its baseline (`rows.reference_of`: the λ_edge = 0 run of its
     primitive, or 3DGS for another primitive's baseline) of the same dataset, iteration, seed.

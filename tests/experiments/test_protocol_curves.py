@@ -53,6 +53,50 @@ def test_paired_ci(protocol):
     assert m == 0.5 and math.isnan(lo) and math.isnan(hi)
 
 
+def _scored(method: str, seed: int, psnr: float) -> dict:
+    return {"scene": "s", "config": "c", "method": method, "seed": seed, "iteration": 100,
+            "mean": {"psnr": psnr}}  # fmt: skip
+
+
+def test_paired_rows_set_welch_beside_the_paired_interval(protocol):
+    from scipy.stats import ttest_ind, ttest_rel
+
+    # B's seeds spread widely and A follows them, +0.1 dB each: the pairs are tightly
+    # correlated, so the paired interval excludes zero and Welch's (independent sides) does not.
+    b = [20.0, 22.0, 24.0, 26.0]
+    a = [x + 0.1 + 0.01 * i for i, x in enumerate(b)]
+    ra = [_scored("sharpsplat", s + 1, v) for s, v in enumerate(a)]
+    rb = [_scored("3dgs", s + 1, v) for s, v in enumerate(b)]
+    check: list = []
+    rows = protocol.paired_rows(ra + [_scored("sharpsplat", 9, 99.0)], rb, "| s | 100 | x |", check)
+    assert len(rows) == 1  # only PSNR is scored; seed 9 has no partner
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert cells[3] == "4" and cells[4] == "PSNR" and cells[7] == "better"
+    ci = ttest_rel(a, b).confidence_interval()
+    assert cells[6] == f"[{ci.low:+.4g}, {ci.high:+.4g}]"
+    w = ttest_ind(a, b, equal_var=False).confidence_interval()
+    assert cells[8] == f"[{w.low:+.4g}, {w.high:+.4g}] not distinguishable"
+    assert (
+        len(check) == 1 and check[0][0] > 0.99 and check[0][1:] == ("better", "not distinguishable")
+    )
+    # Uncorrelated pairs with a clear shift: both tests agree, and the Welch cell has no verdict.
+    b2, a2 = [20.0, 20.2, 19.9, 20.1], [21.1, 20.9, 21.2, 21.0]
+    rows = protocol.paired_rows([_scored("sharpsplat", s + 1, v) for s, v in enumerate(a2)],
+                                [_scored("3dgs", s + 1, v) for s, v in enumerate(b2)], "|")  # fmt: skip
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert cells[-2] == "better" and not cells[-1].endswith(("better", "worse", "distinguishable"))
+    assert protocol.paired_rows(ra[:1], rb, "|") == []  # one pair: no row
+
+
+def test_pairing_check_summarises_correlations_and_disagreements(protocol):
+    check = [(0.9, "better", "not distinguishable"), (-0.5, "worse", "worse"),
+             (0.1, "not distinguishable", "not distinguishable"), (math.nan, "better", "better")]  # fmt: skip
+    (line,) = protocol.pairing_check(check)
+    assert "3 comparison-metric cells" in line and "median +0.10" in line
+    assert "differ on 1 of 4 rows" in line
+    assert protocol.pairing_check([(math.nan, "better", "better")]) == []
+
+
 def _rec(method: str, seed: int, l1: list[float]) -> dict:
     return {"scene": "s", "config": "c", "method": method, "seed": seed, "iteration": 100,
             "train_curve": {"window": 50, "l1": l1}}  # fmt: skip
@@ -280,7 +324,9 @@ def test_report_pairs_seeds_on_one_reconstruction(protocol, tmp_path, monkeypatc
     welch = [ln for ln in lines if ln.startswith(name + " 4/4 | PSNR |")]
     pair = [ln for ln in lines if ln.startswith(name + " 3 | PSNR |")]  # seed 4 left out
     assert len(welch) == 1 and welch[0].endswith("| not distinguishable |")
-    assert len(pair) == 1 and pair[0].endswith("| better |") and "| +0.1 |" in pair[0]
+    assert len(pair) == 1 and "| +0.1 |" in pair[0]
+    # the paired verdict, then Welch's interval on the same three pairs, which disagrees
+    assert pair[0].endswith("| better | [-2.168, +2.368] not distinguishable |")
     assert not [ln for ln in lines if ln.startswith(name + " 3 | SSIM |") and "better" in ln]
 
 

@@ -141,3 +141,23 @@ def test_write_report_with_seeds(tmp_path):
     assert np.asarray(Image.open(fig)).shape[1] < 4 * 40
     text = html_path.read_text()
     assert "paired by seed" in text and "(1/3)" in text and "seed 3" in text
+
+
+def test_paired_interval_is_students_on_the_differences():
+    from scipy.stats import ttest_rel
+
+    a, b = [1.0, 2.5, 2.0, 4.0], [0.5, 1.0, 1.8, 2.0]
+    m, lo, hi = S.paired([x - y for x, y in zip(a, b, strict=True)])
+    ci = ttest_rel(a, b).confidence_interval(0.95)
+    assert m == pytest.approx(statistics.fmean(a) - statistics.fmean(b))
+    assert (lo, hi) == (pytest.approx(ci.low), pytest.approx(ci.high))
+    m, lo, hi = S.paired([0.5])
+    assert m == 0.5 and math.isnan(lo) and math.isnan(hi)
+    assert math.isnan(S.paired([])[0])
+
+
+def test_correlation_needs_three_pairs_and_spread():
+    assert S.correlation([1.0, 2.0, 3.0], [2.0, 4.0, 6.1]) == pytest.approx(1.0, abs=1e-3)
+    assert S.correlation([1.0, 2.0, 3.0], [3.0, 2.0, 1.0]) == pytest.approx(-1.0)
+    assert math.isnan(S.correlation([1.0, 2.0], [1.0, 2.0]))  # two pairs
+    assert math.isnan(S.correlation([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]))  # no spread

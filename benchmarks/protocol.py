@@ -1112,6 +1112,32 @@ def _wall_estimate(
     return None
 
 
+def _scaled_estimate(
+    recs: list[dict], scene: str, config: str, iterations: int, machine: str | None = None
+) -> float | None:
+    """For a budget no run of this kind has finished: the configuration's own time at the
+    longest shorter budget it has finished, times the median ratio of the two budgets' times
+    over the scene's configurations that finished both (later steps cost more than early ones:
+    the model grows, so the ratio is not the steps'). None where either is missing."""
+    shorter = sorted({r["iteration"] for r in recs if r["scene"] == scene and r["config"] == config
+                      and _iter_label(r) == str(r["iteration"]) and r["iteration"] < iterations
+                      and r.get("train_wall_s")})  # fmt: skip
+    if not shorter:
+        return None
+    b = shorter[-1]
+    base = _wall_estimate(recs, scene, config, b, machine)
+    ratios = []
+    for c in sorted({r["config"] for r in recs if r["scene"] == scene and r["config"] != config}):
+        mine = [r for r in recs if r["scene"] == scene and r["config"] == c]
+        long_, short = (
+            _wall_estimate(mine, scene, c, iterations, machine),
+            _wall_estimate(mine, scene, c, b, machine),
+        )
+        if long_ and short:
+            ratios.append(long_ / short)
+    return base * statistics.median(ratios) if base and ratios else None
+
+
 def _target_status(
     recs: list[dict],
     roots: list[Path],
@@ -1121,10 +1147,11 @@ def _target_status(
     iters: int,
     n: int | tuple[int, ...],
     machine: str,
-) -> tuple[list[int], list[int], dict[int, int], float | None]:
+) -> tuple[list[int], list[int], dict[int, int], float | None, bool]:
     """One target's seeds, the missing ones, the newest checkpoint step of each missing seed's
-    run folder under ``roots`` (left part-way) and the recorded seconds a run takes on CPU
-    model ``machine`` (or None)."""
+    run folder under ``roots`` (left part-way), the recorded seconds a run takes on CPU model
+    ``machine`` (or None), and whether those seconds are scaled from a shorter budget
+    (`_scaled_estimate`) rather than recorded."""
     from sharpsplat.train.checkpoint import list_checkpoints
 
     done = {r["seed"] for r in recs if (r["scene"], r["config"], r["method"]) == (sc, config, method)
@@ -1137,7 +1164,11 @@ def _target_status(
         steps = [st for st, _ in list_checkpoints(run)] if run else []
         if steps:
             part[s] = max(steps)
-    return seeds, missing, part, _wall_estimate(recs, sc, config, iters, machine)
+    wall = _wall_estimate(recs, sc, config, iters, machine)
+    scaled = (
+        wall is None and (wall := _scaled_estimate(recs, sc, config, iters, machine)) is not None
+    )
+    return seeds, missing, part, wall, scaled
 
 
 def plan(roots: list[Path], scene: str | None = None) -> str:
@@ -1151,11 +1182,14 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
         "| scene | config | method | iter | for | done | missing seeds | part-way (step) | h per run | core-h left |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
-    commands, total, runs_left, unknown = [], 0.0, 0, 0
+    commands, total, runs_left, unknown, any_scaled = [], 0.0, 0, 0, False
     for sc, config, method, iters, n, why in TARGETS:
         if scene and sc != scene:
             continue
-        seeds, missing, part, wall = _target_status(recs, roots, sc, config, method, iters, n, cpu)
+        seeds, missing, part, wall, scaled = _target_status(
+            recs, roots, sc, config, method, iters, n, cpu
+        )
+        any_scaled |= scaled and bool(missing)
         left = sum(1 - part.get(s, 0) / iters for s in missing)
         runs_left += len(missing)
         if wall is None:
@@ -1166,7 +1200,7 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
             f"| {sc} | {config} | {method} | {iters} | {why} | {len(seeds) - len(missing)}/{len(seeds)} | "
             f"{','.join(map(str, missing)) or '-'} | "
             f"{', '.join(f'{s} ({st})' for s, st in part.items()) or '-'} | "
-            f"{'?' if wall is None else f'{wall / 3600:.2f}'} | "
+            f"{'?' if wall is None else ('≈' if scaled else '') + f'{wall / 3600:.2f}'} | "
             f"{'-' if not missing else '?' if wall is None else f'{wall * left / 3600:.1f}'} |"
         )
         if missing:
@@ -1175,6 +1209,12 @@ def plan(roots: list[Path], scene: str | None = None) -> str:
     lines += [
         "",
         f"{runs_left} runs missing: about {total / 3600:.0f} core-hours at the recorded times"
+        + (
+            " (≈: scaled from the configuration's shorter budget by the ratio of the scene's "
+            "other configurations that ran both)"
+            if any_scaled
+            else ""
+        )
         + (
             f", plus {unknown} runs with no finished run of their kind to time them by"
             if unknown
@@ -1209,7 +1249,7 @@ def work_queue(
         if (scene and sc != scene) or (purpose and purpose not in why):
             continue
         block = blocks.setdefault((sc, iters, why), len(blocks))
-        _, missing, part, wall = _target_status(recs, roots, sc, config, method, iters, n, cpu)
+        _, missing, part, wall, _ = _target_status(recs, roots, sc, config, method, iters, n, cpu)
         for seed in missing:
             step = part.get(seed, 0)
             items.append({"scene": sc, "config": config, "method": method, "iterations": iters,

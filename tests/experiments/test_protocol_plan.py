@@ -174,6 +174,32 @@ def test_wall_estimate_prefers_runs_timed_on_this_cpu(protocol):
     assert est(recs, "town96", "2dgs-far", 7000, machine="AMD EPYC") is None
 
 
+def test_a_budget_never_run_is_scaled_from_a_shorter_one(protocol):
+    def rec(config, it, wall, machine="x"):
+        return {"scene": "town96", "config": config, "method": "3dgs", "seed": 1, "iteration": it,
+                "iterations": it, "train_wall_s": wall, "machine": machine}  # fmt: skip
+
+    # 2DGS ran only 2000 steps (600 s); two other configurations ran 2000 and 7000 and took
+    # 8x and 12x as long for the longer budget: the median ratio, 10, scales 2DGS's 600 s.
+    recs = [rec("2dgs-far", 2000, 600.0), rec("nearcam-far", 2000, 100.0),
+            rec("nearcam-far", 7000, 800.0), rec("nearcam", 2000, 100.0), rec("nearcam", 7000, 1200.0),
+            # part-way scores of a longer run are not a budget of their own
+            {**rec("2dgs-far", 2000, 9e9), "iterations": 7000}]  # fmt: skip
+    assert protocol._scaled_estimate(recs, "town96", "2dgs-far", 7000, machine="x") == 6000.0
+    assert protocol._wall_estimate(recs, "town96", "2dgs-far", 7000, machine="x") is None
+    # nothing shorter of its own, or no configuration with both budgets: no estimate
+    assert protocol._scaled_estimate(recs, "town96", "2dgs-far", 2000, machine="x") is None
+    assert protocol._scaled_estimate(recs[:1], "town96", "2dgs-far", 7000, machine="x") is None
+    _, _, _, wall, scaled = protocol._target_status(
+        recs, [], "town96", "2dgs-far", "3dgs", 7000, 2, "x"
+    )
+    assert (wall, scaled) == (6000.0, True)
+    _, _, _, wall, scaled = protocol._target_status(
+        recs, [], "town96", "nearcam", "3dgs", 7000, 2, "x"
+    )
+    assert (wall, scaled) == (1200.0, False)
+
+
 def test_a_run_trained_by_another_process_is_not_trained_twice(protocol, tmp_path, capsys):
     """`run` holds a lock per run while it trains: a second `run` (or `work`) of the same seed
     passes it over instead of resuming the same checkpoint beside the first."""

@@ -780,6 +780,62 @@ def mechanism(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
     return head + rows
 
 
+PAPER_GAIN_DB = 0.10  # the SharpSplat paper's smallest reported PSNR gain
+
+
+def seeds_for_half_width(sd_a: float, sd_b: float, h: float, most: int = 100_000) -> int:
+    """The fewest seeds n per side (n >= 2) for which Welch's 95 % interval of the difference
+    of two means, with these seed sds, has half-width <= h: t(0.975, df) sqrt((sd_a^2 +
+    sd_b^2) / n) with the Welch-Satterthwaite df of n runs a side. ``most`` if none below it
+    does (or h <= 0 with spread)."""
+    from scipy.stats import t
+
+    v = sd_a * sd_a + sd_b * sd_b
+    if v == 0:
+        return 2
+    if h <= 0:
+        return most
+    w4 = sd_a**4 + sd_b**4
+    # start from the normal approximation's n, which t can only raise
+    n = max(2, math.ceil((1.96 / h) ** 2 * v))
+    while n < most:
+        df = (n - 1) * v * v / w4
+        if t.ppf(0.975, df) * math.sqrt(v / n) <= h:
+            return n
+        n += 1
+    return most
+
+
+def resolution(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
+    """How small an effect each method − 3DGS comparison can resolve: per scene, engine and
+    budget, PSNR and edge PSNR's seed sd on each side, the half-width of the 95 % interval of
+    the difference of means now (Welch), and the seeds per method an interval of
+    +-PAPER_GAIN_DB would need at these spreads (`seeds_for_half_width`: a planning figure,
+    not a result)."""
+    rows = []
+    for sc, config, method, it in order:
+        ref = (sc, config, "3dgs", it)
+        if method == "3dgs" or ref not in groups:
+            continue
+        for k, label in (("psnr", "PSNR"), ("edge_psnr", "edge PSNR")):
+            a, b = _values(groups[(sc, config, method, it)], k), _values(groups[ref], k)
+            if len(a) < 2 or len(b) < 2:
+                continue
+            sa, sb = statistics.stdev(a), statistics.stdev(b)
+            lo, hi = _welch_ci(a, b)
+            need = seeds_for_half_width(sa, sb, PAPER_GAIN_DB)
+            rows.append(f"| {sc} | {config} | {method} | {it} | {label} | {len(a)}/{len(b)} | "
+                        f"{sa:.2f} / {sb:.2f} | {_num((hi - lo) / 2, '.2f')} | {need} |")  # fmt: skip
+    if not rows:
+        return []
+    head = [f"Resolution: what each method − 3DGS comparison can tell apart (seed sd of each side, "
+            f"the 95 % interval's half-width now, Welch, and the seeds per method for a "
+            f"±{PAPER_GAIN_DB:.2f} dB interval, the paper's smallest gain, at these spreads):", "",
+            "| scene | config | method | iter | metric | seeds | sd A / 3DGS | ± now (dB) | seeds for "
+            f"±{PAPER_GAIN_DB:.2f} dB |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    return head + rows
+
+
 def mechanism_figure(pairs: list[tuple[str, str, str]], iteration: int, out: Path) -> Path:
     """The mechanism as a picture: L_edge of 3DGS and of a method, each seed a line from its
     3DGS run to its run with the edge term (same scene, configuration, seed), on training views
@@ -1446,6 +1502,7 @@ def report(scene: str | None) -> str:
                   "", "| scene | iter | A − B | pairs | metric | Δ (A − B) | 95 % CI | verdict "
                   "| Welch 95 % CI (same runs) |",
                   "|---|---|---|---|---|---|---|---|---|", *paired, "", *pairing_check(check)]  # fmt: skip
+    lines += ["", *resolution(groups, order)]
     lines += ["", *mechanism(groups, order), "", *curve_table(groups, order)]
     lines += ["", *geometry_table(groups, order)]
     return "\n".join(lines)

@@ -347,3 +347,41 @@ def test_sweep_uses_only_the_sweeps_reconstruction(protocol, tmp_path, monkeypat
     protocol._write_json(protocol.result_path("tiny", "nearcam", "sharpsplat-l0.1", 30, 1), rec)
     sha, by_method = protocol.sweep_runs("tiny", "nearcam", 30)
     assert sha is None and sorted(by_method["3dgs"]) == [1, 6, 7]
+
+
+def test_seeds_for_half_width_is_the_fewest_that_reach_it(protocol):
+    from scipy.stats import t
+
+    def half(sa, sb, n):
+        v = sa * sa + sb * sb
+        df = (n - 1) * v * v / (sa**4 + sb**4)
+        return t.ppf(0.975, df) * math.sqrt(v / n)
+
+    for sa, sb, h in ((0.7, 0.5, 0.1), (0.05, 0.07, 0.1), (1.0, 0.0, 0.3), (0.3, 0.3, 0.46)):
+        n = protocol.seeds_for_half_width(sa, sb, h)
+        assert half(sa, sb, n) <= h and (n == 2 or half(sa, sb, n - 1) > h)
+    # the normal approximation would say 2 * (1.96 * 0.07 / 0.1)^2 = 3.8; t asks for more
+    assert protocol.seeds_for_half_width(0.07, 0.07, 0.1) == 6
+    assert protocol.seeds_for_half_width(0.0, 0.0, 0.1) == 2
+    assert protocol.seeds_for_half_width(1.0, 1.0, 0.0, most=50) == 50
+
+
+def test_resolution_rows_compare_each_method_with_its_3dgs(protocol):
+    def runs(method, psnrs):
+        return [
+            {"seed": i + 1, "mean": {"psnr": v, "edge_psnr": v - 1.0}} for i, v in enumerate(psnrs)
+        ]
+
+    groups = {
+        ("s", "c", "3dgs", "7000"): runs("3dgs", [20.0, 20.2, 20.4]),
+        ("s", "c", "sharpsplat", "7000"): runs("sharpsplat", [20.1, 20.5, 20.9]),
+        ("s", "c", "sharpsplat", "2000"): runs("sharpsplat", [20.0, 20.1]),  # no 3DGS at 2000
+    }
+    lines = protocol.resolution(groups, sorted(groups))
+    rows = [ln for ln in lines if ln.startswith("| s | c | sharpsplat |")]
+    assert len(rows) == 2  # PSNR and edge PSNR at 7000 only
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert cells[3:7] == ["7000", "PSNR", "3/3", "0.40 / 0.20"]
+    assert int(cells[8]) == protocol.seeds_for_half_width(0.4, 0.2, protocol.PAPER_GAIN_DB)
+    assert protocol.resolution({("s", "c", "3dgs", "7000"): groups[("s", "c", "3dgs", "7000")]},
+                               [("s", "c", "3dgs", "7000")]) == []  # fmt: skip

@@ -17,7 +17,10 @@ standard deviation over seeds, the worst run's gap between its mean and its wors
 (a veil shows as a gap of many dB), SSIM and LPIPS; then every method and configuration against
 its reference (3DGS of the same configuration; the `inria` configuration) with the 95 %
 confidence interval of the difference of means (Welch), and the same over the seeds both
-sides ran on one reconstruction (paired).
+sides ran on one reconstruction (paired, with Welch's interval on those runs beside it and a
+check of how correlated the pairs are); then what each method − 3DGS comparison can resolve
+(the seeds a ±0.1 dB interval would need), L_edge where the term trains and on new views, the
+training curves and the mesh metrics.
 """
 
 from __future__ import annotations

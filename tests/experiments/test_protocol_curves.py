@@ -367,15 +367,15 @@ def test_seeds_for_half_width_is_the_fewest_that_reach_it(protocol):
 
 
 def test_resolution_rows_compare_each_method_with_its_3dgs(protocol):
-    def runs(method, psnrs):
+    def runs(psnrs):
         return [
             {"seed": i + 1, "mean": {"psnr": v, "edge_psnr": v - 1.0}} for i, v in enumerate(psnrs)
         ]
 
     groups = {
-        ("s", "c", "3dgs", "7000"): runs("3dgs", [20.0, 20.2, 20.4]),
-        ("s", "c", "sharpsplat", "7000"): runs("sharpsplat", [20.1, 20.5, 20.9]),
-        ("s", "c", "sharpsplat", "2000"): runs("sharpsplat", [20.0, 20.1]),  # no 3DGS at 2000
+        ("s", "c", "3dgs", "7000"): runs([20.0, 20.2, 20.4]),
+        ("s", "c", "sharpsplat", "7000"): runs([20.1, 20.5, 20.9]),
+        ("s", "c", "sharpsplat", "2000"): runs([20.0, 20.1]),  # no 3DGS at 2000
     }
     lines = protocol.resolution(groups, sorted(groups))
     rows = [ln for ln in lines if ln.startswith("| s | c | sharpsplat |")]

@@ -1183,6 +1183,10 @@ def _scaled_estimate(
                       and r.get("train_wall_s")})  # fmt: skip
     if not shorter:
         return None
+    if machine is None:  # once, not in every _wall_estimate below
+        from sharpsplat.extensions import cpu_model
+
+        machine = cpu_model()
     b = shorter[-1]
     base = _wall_estimate(recs, scene, config, b, machine)
     ratios = []
@@ -1224,9 +1228,10 @@ def _target_status(
         if steps:
             part[s] = max(steps)
     wall = _wall_estimate(recs, sc, config, iters, machine)
-    scaled = (
-        wall is None and (wall := _scaled_estimate(recs, sc, config, iters, machine)) is not None
-    )
+    scaled = False
+    if wall is None:
+        wall = _scaled_estimate(recs, sc, config, iters, machine)
+        scaled = wall is not None
     return seeds, missing, part, wall, scaled
 
 

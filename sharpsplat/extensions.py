@@ -117,17 +117,34 @@ def build_extension(
     name = f"{prefix}_{source_hash(csrc, sources)}"
     out = build_dir() / name
     out.mkdir(parents=True, exist_ok=True)
+    # Our sources register torch.ops operators (TORCH_LIBRARY under the extension's name, which
+    # compiles in a fraction of a pybind11 module's time); an older checkout's pybind11 sources
+    # (benchmarks/bench_ab.py --against) still load as a module.
+    ops = registers_operators(csrc, sources)
     try:
-        return cpp_ext.load(
+        loaded = cpp_ext.load(
             name=name,
             sources=[str(csrc / s) for s in sources],
             extra_cflags=list(cflags()),
             extra_ldflags=list(LDFLAGS),
             build_directory=str(out),
             verbose=verbose,
+            is_python_module=not ops,
         )
     except Exception as exc:  # compiler errors are long; keep the first line useful
         raise RuntimeError(
             f"building the C++ extension of {what} in {out} failed ({type(exc).__name__}); "
             "rerun with SHARPSPLAT_BUILD_VERBOSE=1 for the compiler output"
         ) from exc
+    if not ops:
+        return loaded
+    import torch
+
+    return getattr(torch.ops, name)  # the operators' namespace: ext.fn(...) as for a module
+
+
+def registers_operators(csrc: Path, sources: tuple[str, ...]) -> bool:
+    """Whether the extension's sources (or a header of `csrc`) register torch.ops operators
+    (TORCH_LIBRARY) rather than define a pybind11 module."""
+    files = [csrc / s for s in sources] + sorted(csrc.glob("*.h"))
+    return any("TORCH_LIBRARY(" in f.read_text(errors="replace") for f in files)

@@ -1,7 +1,7 @@
 """Compile the package's C++ extensions ahead of first use, all at once.
 
-Each extension otherwise compiles the first time a command needs it (~30-70 s each on a small
-machine), one after the other inside a user's first `demo` or `train`. ``scripts/setup``
+Each extension otherwise compiles the first time a command needs it (~10-12 s of CPU each on
+a small machine), one after the other inside a user's first `demo` or `train`. ``scripts/setup``
 runs this once after installing, the extensions side by side in their own processes, so a
 broken compiler shows during set-up and the first command starts at once. On a loaded 2-core
 machine a fresh clone's set-up + quick demo took 203 s with it (then also building the 2DGS

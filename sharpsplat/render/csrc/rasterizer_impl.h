@@ -24,13 +24,19 @@
 // contributes nothing, and keep every formula's expression as it is (GCC contracts a * b + c
 // into fused multiply-adds by expression shape under the default -ffp-contract=fast).
 
-// ATen, its thread count and the pybind11 bindings: <torch/extension.h> also pulls in the
-// whole C++ frontend (torch/all.h: nn, optim, data), which none of this uses and which cost
-// about a third of the extensions' compile time (docs/rendering.md).
-#include <ATen/ATen.h>
+// The tensor type, the few factories used, the thread count and operator registration, each
+// from its own header: registered as torch.ops operators (TORCH_LIBRARY) instead of a pybind11
+// module, nothing of pybind11, Python's headers or ATen's full operator set is parsed, which
+// took most of each extension's compile time (docs/rendering.md).
 #include <ATen/Parallel.h>
-#include <torch/csrc/utils/pybind.h>
-#include <torch/types.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/from_blob.h>
+#include <ATen/ops/full.h>
+#include <ATen/ops/ones.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
 
 #include <omp.h>
 
@@ -84,7 +90,7 @@ struct Camera {
   float lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg;
 };
 
-static Camera make_camera(const torch::Tensor& viewmat, const torch::Tensor& K, int width, int height) {
+static Camera make_camera(const at::Tensor& viewmat, const at::Tensor& K, int width, int height) {
   auto v = viewmat.accessor<float, 2>();
   auto k = K.accessor<float, 2>();
   Camera c;
@@ -122,21 +128,21 @@ static inline Mat3 cam_cov(const Camera& cam, const float* q, const float* s, Ma
 // Projection
 // ---------------------------------------------------------------------------------------------
 
-std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
-                                           torch::Tensor viewmat, torch::Tensor K, int64_t width,
+std::vector<at::Tensor> project_forward(at::Tensor means, at::Tensor quats, at::Tensor scales,
+                                           at::Tensor viewmat, at::Tensor K, int64_t width,
                                            int64_t height, double eps2d, double near_plane, double far_plane,
                                            bool antialiased) {
   const int64_t N = means.size(0);
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
   // sqrt(det(cov2d) / det(cov2d + eps2d I)) per Gaussian, 0 where culled; empty if not asked.
-  auto comp = torch::zeros({antialiased ? N : 0}, f32);
+  auto comp = at::zeros({antialiased ? N : 0}, f32);
   float* ocomp = comp.data_ptr<float>();
-  auto means2d = torch::zeros({N, 2}, f32);
-  auto conics = torch::zeros({N, 3}, f32);
-  auto depths = torch::zeros({N}, f32);
-  auto radii = torch::zeros({N}, torch::TensorOptions().dtype(torch::kInt32));
-  auto rects = torch::zeros({N, 4}, torch::TensorOptions().dtype(torch::kInt32));
-  auto visible = torch::zeros({N}, torch::TensorOptions().dtype(torch::kBool));
+  auto means2d = at::zeros({N, 2}, f32);
+  auto conics = at::zeros({N, 3}, f32);
+  auto depths = at::zeros({N}, f32);
+  auto radii = at::zeros({N}, at::TensorOptions().dtype(at::kInt));
+  auto rects = at::zeros({N, 4}, at::TensorOptions().dtype(at::kInt));
+  auto visible = at::zeros({N}, at::TensorOptions().dtype(at::kBool));
   bool* ovis = visible.data_ptr<bool>();
   const Camera cam = make_camera(viewmat, K, (int)width, (int)height);
   const float* pm = means.data_ptr<float>();
@@ -209,15 +215,15 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
 
 // Gradients of means, quats, scales from those of means2d [N,2], conics [N,3], depths [N] and,
 // when antialiased, of the compensations [N].
-std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
-                                            torch::Tensor viewmat, torch::Tensor K, int64_t width,
+std::vector<at::Tensor> project_backward(at::Tensor means, at::Tensor quats, at::Tensor scales,
+                                            at::Tensor viewmat, at::Tensor K, int64_t width,
                                             int64_t height, double eps2d, double near_plane, double far_plane,
-                                            bool antialiased, torch::Tensor v_means2d, torch::Tensor v_conics,
-                                            torch::Tensor v_depths, torch::Tensor v_comp) {
+                                            bool antialiased, at::Tensor v_means2d, at::Tensor v_conics,
+                                            at::Tensor v_depths, at::Tensor v_comp) {
   const int64_t N = means.size(0);
-  auto v_means = torch::zeros({N, 3}, means.options());
-  auto v_quats = torch::zeros({N, 4}, means.options());
-  auto v_scales = torch::zeros({N, 3}, means.options());
+  auto v_means = at::zeros({N, 3}, means.options());
+  auto v_quats = at::zeros({N, 4}, means.options());
+  auto v_scales = at::zeros({N, 3}, means.options());
   const Camera cam = make_camera(viewmat, K, (int)width, (int)height);
   const float* pm = means.data_ptr<float>();
   const float* pq = quats.data_ptr<float>();
@@ -433,7 +439,7 @@ struct SHCoeffs {
   const float* dc;
   const float* rest;  // coefficient 1 of Gaussian 0
   int64_t sdc, srest;  // floats per Gaussian in each
-  SHCoeffs(const torch::Tensor& d, const torch::Tensor& r, bool split) {
+  SHCoeffs(const at::Tensor& d, const at::Tensor& r, bool split) {
     dc = d.data_ptr<float>();
     sdc = d.size(1) * 3;
     rest = split ? r.data_ptr<float>() : dc + 3;
@@ -458,11 +464,11 @@ struct SHCoeffs {
 // max(SH(dir) + 0.5, 0). Where radii is 0 (culled by the projection: never rasterized) the
 // colour is left 0 and its backward writes zeros: in a view of part of a scene most of the SH
 // work was for Gaussians out of sight. Empty radii: every Gaussian.
-torch::Tensor sh_forward(int64_t degree, torch::Tensor dc, torch::Tensor rest, bool split, torch::Tensor means,
-                         torch::Tensor campos, torch::Tensor radii) {
+at::Tensor sh_forward(int64_t degree, at::Tensor dc, at::Tensor rest, bool split, at::Tensor means,
+                         at::Tensor campos, at::Tensor radii) {
   const int64_t N = dc.size(0);
   const int nb = (int)((degree + 1) * (degree + 1));
-  auto out = torch::empty({N, 3}, means.options());
+  auto out = at::empty({N, 3}, means.options());
   const SHCoeffs C(dc, rest, split);
   const float* pm = means.data_ptr<float>();
   const float* cp = campos.data_ptr<float>();
@@ -490,14 +496,14 @@ torch::Tensor sh_forward(int64_t degree, torch::Tensor dc, torch::Tensor rest, b
 
 // -> v_dc (as dc), v_rest (as rest; empty unless split), v_means [N, 3] (through the
 // direction). Coefficients beyond the degree's bases get zeros.
-std::vector<torch::Tensor> sh_backward(int64_t degree, torch::Tensor dc, torch::Tensor rest, bool split,
-                                       torch::Tensor means, torch::Tensor campos, torch::Tensor v_colors,
-                                       torch::Tensor radii) {
+std::vector<at::Tensor> sh_backward(int64_t degree, at::Tensor dc, at::Tensor rest, bool split,
+                                       at::Tensor means, at::Tensor campos, at::Tensor v_colors,
+                                       at::Tensor radii) {
   const int64_t N = dc.size(0);
   const int nb = (int)((degree + 1) * (degree + 1));
-  auto v_dc = torch::empty_like(dc);  // every entry is written below
-  auto v_rest = split ? torch::empty_like(rest) : torch::empty({0}, dc.options());
-  auto v_means = torch::empty_like(means);
+  auto v_dc = at::empty_like(dc);  // every entry is written below
+  auto v_rest = split ? at::empty_like(rest) : at::empty({0}, dc.options());
+  auto v_means = at::empty_like(means);
   const int64_t KC = split ? 1 + rest.size(1) : dc.size(1);  // coefficients per channel
   const SHCoeffs C(dc, rest, split);
   // the gradient of coefficient k of Gaussian i, laid out as C's inputs
@@ -825,20 +831,20 @@ __attribute__((always_inline)) static inline void lanewise_part(int part, K&& k,
 // -> image [H,W,3], alpha [H,W,1], depth [H,W,1], tile offsets, tile ids, last [H*W] (number of
 // list entries up to and including each pixel's last contributor), T_final [H*W], the depth
 // order [V] and the packed records [V, 16] (for the backward, which reads the same ones)
-std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
-                                             torch::Tensor opacities, torch::Tensor depths, torch::Tensor radii,
-                                             torch::Tensor rects, int64_t width, int64_t height,
-                                             torch::Tensor background, double alpha_max) {
+std::vector<at::Tensor> rasterize_forward(at::Tensor means2d, at::Tensor conics, at::Tensor colors,
+                                             at::Tensor opacities, at::Tensor depths, at::Tensor radii,
+                                             at::Tensor rects, int64_t width, int64_t height,
+                                             at::Tensor background, double alpha_max) {
   const int64_t N = means2d.size(0);
   const int W = (int)width, H = (int)height;
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto i32 = torch::TensorOptions().dtype(torch::kInt32);
-  auto image = torch::empty({H, W, 3}, f32);
-  auto alpha = torch::empty({H, W, 1}, f32);
-  auto depth = torch::empty({H, W, 1}, f32);
-  auto last = torch::empty({(int64_t)H * W}, i32);
-  auto tfinal = torch::empty({(int64_t)H * W}, f32);
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
+  auto i32 = at::TensorOptions().dtype(at::kInt);
+  auto image = at::empty({H, W, 3}, f32);
+  auto alpha = at::empty({H, W, 1}, f32);
+  auto depth = at::empty({H, W, 1}, f32);
+  auto last = at::empty({(int64_t)H * W}, i32);
+  auto tfinal = at::empty({(int64_t)H * W}, f32);
   std::vector<int32_t> sorted = depth_order(depths.data_ptr<float>(), radii.data_ptr<int32_t>(), N);
   const int64_t V = (int64_t)sorted.size();
   const float* m2 = means2d.data_ptr<float>();
@@ -860,7 +866,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   // thread: the parallel regions below must use these pointers, never the names.
   // Returned to the caller for the backward, which reads the same records (no second pack).
   static_assert(sizeof(Packed) == 64, "Packed is one cache line");
-  auto packed = torch::empty({V, PACKED_FLOATS}, f32);
+  auto packed = at::empty({V, PACKED_FLOATS}, f32);
   std::vector<int32_t> ranges((size_t)4 * V);
   pack(reinterpret_cast<Packed*>(packed.data_ptr<float>()), ranges.data(), sorted.data(), V, m2, con, col, op, dep,
        rects.data_ptr<int32_t>());
@@ -952,22 +958,22 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       }
     }
   }
-  auto offsets = torch::from_blob(bins.offsets.data(), {(int64_t)bins.offsets.size()}, i32).clone();
-  auto ids = torch::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, i32).clone();
-  auto order = torch::from_blob(bins.order.data(), {(int64_t)bins.order.size()}, i32).clone();
+  auto offsets = at::from_blob(bins.offsets.data(), {(int64_t)bins.offsets.size()}, i32).clone();
+  auto ids = at::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, i32).clone();
+  auto order = at::from_blob(bins.order.data(), {(int64_t)bins.order.size()}, i32).clone();
   return {image, alpha, depth, offsets, ids, last, tfinal, order, packed};
 }
 
 // -> v_means2d [N,2], v_conics [N,3], v_colors [N,3], v_opacities [N], v_depths [N], and
 // v_means2d_abs [N,2] (absgrad: the sum over pixels of |each pixel's dL/dmeans2d|; empty if not)
-std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
-                                              torch::Tensor opacities, torch::Tensor depths, int64_t width,
-                                              int64_t height, torch::Tensor background, double alpha_max,
-                                              torch::Tensor offsets, torch::Tensor ids, torch::Tensor order,
-                                              torch::Tensor packed, torch::Tensor last, torch::Tensor tfinal,
-                                              torch::Tensor depth_out,
-                                              torch::Tensor v_image,
-                                              torch::Tensor v_alpha, torch::Tensor v_depth, bool absgrad) {
+std::vector<at::Tensor> rasterize_backward(at::Tensor means2d, at::Tensor conics, at::Tensor colors,
+                                              at::Tensor opacities, at::Tensor depths, int64_t width,
+                                              int64_t height, at::Tensor background, double alpha_max,
+                                              at::Tensor offsets, at::Tensor ids, at::Tensor order,
+                                              at::Tensor packed, at::Tensor last, at::Tensor tfinal,
+                                              at::Tensor depth_out,
+                                              at::Tensor v_image,
+                                              at::Tensor v_alpha, at::Tensor v_depth, bool absgrad) {
   const int64_t N = means2d.size(0);
   const int W = (int)width, H = (int)height;
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
@@ -1003,13 +1009,13 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   TORCH_CHECK(packed.numel() == V * PACKED_FLOATS, "rasterize_backward: packed records do not match the order");
   const Packed* P = reinterpret_cast<const Packed*>(packed.data_ptr<float>());
 
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto v_means2d = torch::zeros({N, 2}, f32);  // culled Gaussians keep zeros
-  auto v_conics = torch::zeros({N, 3}, f32);
-  auto v_colors = torch::zeros({N, 3}, f32);
-  auto v_opac = torch::zeros({N}, f32);
-  auto v_depths = torch::zeros({N}, f32);
-  auto v_abs = torch::zeros({absgrad ? N : 0, 2}, f32);
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
+  auto v_means2d = at::zeros({N, 2}, f32);  // culled Gaussians keep zeros
+  auto v_conics = at::zeros({N, 3}, f32);
+  auto v_colors = at::zeros({N, 3}, f32);
+  auto v_opac = at::zeros({N}, f32);
+  auto v_depths = at::zeros({N}, f32);
+  auto v_abs = at::zeros({absgrad ? N : 0, 2}, f32);
 
   // ABS (absgrad) is a compile-time switch, so the plain instantiation is the code it was
   // before absgrad existed (same float operations, bitwise the same gradients).
@@ -1205,7 +1211,7 @@ static inline bool all_finite(const float* x, int64_t lo, int64_t hi) {
 }
 }  // namespace
 
-int64_t check_values(std::vector<torch::Tensor> ts) {
+int64_t check_values(std::vector<at::Tensor> ts) {
   // An optional 9th tensor: the higher SH coefficients [N, R, 3] of split colours (a NaN
   // there is reported as one in the colours, bit 4).
   TORCH_CHECK(ts.size() == 8 || ts.size() == 9, "check_values expects 8 or 9 tensors");
@@ -1237,7 +1243,7 @@ int64_t check_values(std::vector<torch::Tensor> ts) {
   return flags;
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+TORCH_LIBRARY(TORCH_EXTENSION_NAME, m) {
   m.def("check_values", &check_values);
   m.def("project_forward", &project_forward);
   m.def("project_backward", &project_backward);

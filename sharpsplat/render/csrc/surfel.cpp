@@ -20,13 +20,19 @@
 // per-thread buffers (static round-robin tiles) summed in thread order, so gradients are
 // bitwise reproducible for a thread count.
 
-// ATen, its thread count and the pybind11 bindings: <torch/extension.h> also pulls in the
-// whole C++ frontend (torch/all.h: nn, optim, data), which none of this uses and which cost
-// about a third of the extensions' compile time (docs/rendering.md).
-#include <ATen/ATen.h>
+// The tensor type, the few factories used, the thread count and operator registration, each
+// from its own header: registered as torch.ops operators (TORCH_LIBRARY) instead of a pybind11
+// module, nothing of pybind11, Python's headers or ATen's full operator set is parsed, which
+// took most of each extension's compile time (docs/rendering.md).
 #include <ATen/Parallel.h>
-#include <torch/csrc/utils/pybind.h>
-#include <torch/types.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/from_blob.h>
+#include <ATen/ops/full.h>
+#include <ATen/ops/ones.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
 #include <omp.h>
 
 #include <algorithm>
@@ -191,8 +197,8 @@ inline void box_span(const float* row, int x0, int xe, int y0, int ye, int& c0, 
 // -> feats [H, W, F], alpha [H, W], depth [H, W] expected, median [H, W], zz [H, W] = sum(w z^2),
 // last [H, W] int32
 // (list entries processed per pixel), tfinal [H, W], offsets, ids, order (for the backward).
-std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feats, torch::Tensor opac,
-                                          torch::Tensor rect, torch::Tensor box, double fx, double fy, double cx, double cy,
+std::vector<at::Tensor> surfel_forward(at::Tensor geom, at::Tensor feats, at::Tensor opac,
+                                          at::Tensor rect, at::Tensor box, double fx, double fy, double cx, double cy,
                                           int64_t width, int64_t height, double alpha_max) {
   const int64_t N = geom.size(0);
   const int F = (int)feats.size(1);
@@ -203,15 +209,15 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
   const float* op = opac.data_ptr<float>();
   const float* bx = box.data_ptr<float>();
   Bins b = bin(gp, rect.data_ptr<int32_t>(), N, tiles_x, tiles_y);
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto i32 = torch::TensorOptions().dtype(torch::kInt32);
-  auto out = torch::zeros({H, W, F}, f32);
-  auto alpha = torch::zeros({H, W}, f32);
-  auto depth = torch::zeros({H, W}, f32);
-  auto median = torch::zeros({H, W}, f32);
-  auto zz = torch::zeros({H, W}, f32);
-  auto last = torch::zeros({H, W}, i32);
-  auto tfinal = torch::ones({H, W}, f32);
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
+  auto i32 = at::TensorOptions().dtype(at::kInt);
+  auto out = at::zeros({H, W, F}, f32);
+  auto alpha = at::zeros({H, W}, f32);
+  auto depth = at::zeros({H, W}, f32);
+  auto median = at::zeros({H, W}, f32);
+  auto zz = at::zeros({H, W}, f32);
+  auto last = at::zeros({H, W}, i32);
+  auto tfinal = at::ones({H, W}, f32);
   float *oo = out.data_ptr<float>(), *oa = alpha.data_ptr<float>(), *od = depth.data_ptr<float>();
   float *om = median.data_ptr<float>(), *ot = tfinal.data_ptr<float>(), *oq = zz.data_ptr<float>();
   int32_t* ol = last.data_ptr<int32_t>();
@@ -304,20 +310,20 @@ std::vector<torch::Tensor> surfel_forward(torch::Tensor geom, torch::Tensor feat
     }
   }
   auto vec = [&](const std::vector<int32_t>& v) {
-    return torch::from_blob((void*)v.data(), {(int64_t)v.size()}, i32).clone();
+    return at::from_blob((void*)v.data(), {(int64_t)v.size()}, i32).clone();
   };
   return {out, alpha, depth, median, zz, last, tfinal, vec(b.offsets), vec(b.ids), vec(b.order)};
 }
 
 // -> v_geom [N, GD], v_feats [N, F], v_opac [N], given the output gradients v_feats_img
 // [H, W, F], v_alpha [H, W], v_depth [H, W] (each may be empty: zeros).
-std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor feats, torch::Tensor opac,
-                                           torch::Tensor box, double fx, double fy, double cx, double cy, int64_t width,
-                                           int64_t height, double alpha_max, torch::Tensor offsets,
-                                           torch::Tensor ids, torch::Tensor order, torch::Tensor last,
-                                           torch::Tensor tfinal, torch::Tensor depth_out,
-                                           torch::Tensor v_img, torch::Tensor v_alpha, torch::Tensor v_depth,
-                                           torch::Tensor v_zz) {
+std::vector<at::Tensor> surfel_backward(at::Tensor geom, at::Tensor feats, at::Tensor opac,
+                                           at::Tensor box, double fx, double fy, double cx, double cy, int64_t width,
+                                           int64_t height, double alpha_max, at::Tensor offsets,
+                                           at::Tensor ids, at::Tensor order, at::Tensor last,
+                                           at::Tensor tfinal, at::Tensor depth_out,
+                                           at::Tensor v_img, at::Tensor v_alpha, at::Tensor v_depth,
+                                           at::Tensor v_zz) {
   const int64_t N = geom.size(0);
   const int F = (int)feats.size(1);
   const int W = (int)width, H = (int)height;
@@ -477,10 +483,10 @@ std::vector<torch::Tensor> surfel_backward(torch::Tensor geom, torch::Tensor fea
       }
     }
   }
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto v_geom = torch::zeros({N, GD}, f32);
-  auto v_feats = torch::zeros({N, F}, f32);
-  auto v_opac = torch::zeros({N}, f32);
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
+  auto v_geom = at::zeros({N, GD}, f32);
+  auto v_feats = at::zeros({N, F}, f32);
+  auto v_opac = at::zeros({N}, f32);
   float *og = v_geom.data_ptr<float>(), *of = v_feats.data_ptr<float>(), *oo = v_opac.data_ptr<float>();
 #pragma omp parallel for schedule(static) if (V > 20000)
   for (int64_t s = 0; s < V; ++s) {
@@ -558,15 +564,15 @@ inline Setup setup(const float* vm, const float* p, const float* q, const float*
 // means [N,3], quats [N,4], scales [N,2], opacities [N], viewmat [4,4], K [3,3] (float32) ->
 // geom [N,15], normals [N,3] (facing the camera), radius [N] (float), rect [N,4] (int32
 // tiles), box [N,4] (pixels, with the 0.01 px margins of surfel_footprint)
-std::vector<torch::Tensor> surfel_setup_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
-                                                torch::Tensor opacities, torch::Tensor viewmat, torch::Tensor K,
+std::vector<at::Tensor> surfel_setup_forward(at::Tensor means, at::Tensor quats, at::Tensor scales,
+                                                at::Tensor opacities, at::Tensor viewmat, at::Tensor K,
                                                 int64_t width, int64_t height, double near_plane,
                                                 double far_plane) {
   const int64_t N = means.size(0);
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto geom = torch::empty({N, GD}, f32), normals = torch::empty({N, 3}, f32);
-  auto radius = torch::empty({N}, f32), box = torch::empty({N, 4}, f32);
-  auto rect = torch::empty({N, 4}, torch::TensorOptions().dtype(torch::kInt32));
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
+  auto geom = at::empty({N, GD}, f32), normals = at::empty({N, 3}, f32);
+  auto radius = at::empty({N}, f32), box = at::empty({N, 4}, f32);
+  auto rect = at::empty({N, 4}, at::TensorOptions().dtype(at::kInt));
   const float* vm = viewmat.data_ptr<float>();
   const float* pk = K.data_ptr<float>();
   const float fx = pk[0], fy = pk[4], cx = pk[2], cy = pk[5];
@@ -652,13 +658,13 @@ std::vector<torch::Tensor> surfel_setup_forward(torch::Tensor means, torch::Tens
 // quats [N,4], scales [N,2], and means2d [N,2]: the screen-space shift of each surfel that
 // surfel.py's rasterize_surfels applies (zero in value; its gradient is what densification
 // thresholds).
-std::vector<torch::Tensor> surfel_setup_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
-                                                 torch::Tensor viewmat, torch::Tensor K, torch::Tensor v_geom,
-                                                 torch::Tensor v_normals) {
+std::vector<at::Tensor> surfel_setup_backward(at::Tensor means, at::Tensor quats, at::Tensor scales,
+                                                 at::Tensor viewmat, at::Tensor K, at::Tensor v_geom,
+                                                 at::Tensor v_normals) {
   const int64_t N = means.size(0);
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto v_means = torch::zeros({N, 3}, f32), v_quats = torch::zeros({N, 4}, f32);
-  auto v_scales = torch::zeros({N, 2}, f32), v_m2 = torch::zeros({N, 2}, f32);
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
+  auto v_means = at::zeros({N, 3}, f32), v_quats = at::zeros({N, 4}, f32);
+  auto v_scales = at::zeros({N, 2}, f32), v_m2 = at::zeros({N, 2}, f32);
   const float* vm = viewmat.data_ptr<float>();
   const float* pk = K.data_ptr<float>();
   const float fx = pk[0], fy = pk[4];
@@ -730,9 +736,9 @@ std::vector<torch::Tensor> surfel_setup_backward(torch::Tensor means, torch::Ten
   return {v_means, v_quats, v_scales, v_m2};
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("surfel_forward", &surfel_forward, "2DGS surfel compositing, forward");
-  m.def("surfel_backward", &surfel_backward, "2DGS surfel compositing, backward");
-  m.def("surfel_setup_forward", &surfel_setup_forward, "2DGS surfel geometry and footprints");
-  m.def("surfel_setup_backward", &surfel_setup_backward, "2DGS surfel geometry, backward");
+TORCH_LIBRARY(TORCH_EXTENSION_NAME, m) {
+  m.def("surfel_forward", &surfel_forward);
+  m.def("surfel_backward", &surfel_backward);
+  m.def("surfel_setup_forward", &surfel_setup_forward);
+  m.def("surfel_setup_backward", &surfel_setup_backward);
 }

@@ -7,13 +7,19 @@
 // it per-op overhead rather than arithmetic. tests/train checks it against the tensor version.
 // Rows are shared among OpenMP threads; sums are taken per row and then added in row order, so
 // the result does not depend on the thread count.
-// ATen, its thread count and the pybind11 bindings: <torch/extension.h> also pulls in the
-// whole C++ frontend (torch/all.h: nn, optim, data), which none of this uses and which cost
-// about a third of the extensions' compile time (docs/rendering.md).
-#include <ATen/ATen.h>
+// The tensor type, the few factories used, the thread count and operator registration, each
+// from its own header: registered as torch.ops operators (TORCH_LIBRARY) instead of a pybind11
+// module, nothing of pybind11, Python's headers or ATen's full operator set is parsed, which
+// took most of each extension's compile time (docs/rendering.md).
 #include <ATen/Parallel.h>
-#include <torch/csrc/utils/pybind.h>
-#include <torch/types.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/from_blob.h>
+#include <ATen/ops/full.h>
+#include <ATen/ops/ones.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
 
 #include <algorithm>
 #include <cmath>
@@ -46,14 +52,14 @@ inline void gray_row(const float* rb, int64_t HW, int W, int y, float* out) {
   for (int x = 0; x < W; ++x) out[x] = kW[0] * r0[x] + kW[1] * r0[HW + x] + kW[2] * r0[2 * HW + x];
 }
 
-void check(const torch::Tensor& render, const torch::Tensor& target, const torch::Tensor& weight) {
+void check(const at::Tensor& render, const at::Tensor& target, const at::Tensor& weight) {
   TORCH_CHECK(render.dim() == 4 && render.size(1) == 3, "render must be [B, 3, H, W]");
-  TORCH_CHECK(render.scalar_type() == torch::kFloat32 && render.is_contiguous(),
+  TORCH_CHECK(render.scalar_type() == at::kFloat && render.is_contiguous(),
               "render must be contiguous float32");
-  TORCH_CHECK(target.scalar_type() == torch::kFloat32 && target.is_contiguous() &&
+  TORCH_CHECK(target.scalar_type() == at::kFloat && target.is_contiguous() &&
                   target.numel() == render.numel() / 3,
               "target must be contiguous float32 [B, 1, H, W]");
-  TORCH_CHECK(weight.numel() == 0 || (weight.scalar_type() == torch::kFloat32 &&
+  TORCH_CHECK(weight.numel() == 0 || (weight.scalar_type() == at::kFloat &&
                                       weight.is_contiguous() && weight.numel() == target.numel()),
               "weight must be empty or contiguous float32 [B, 1, H, W]");
 }
@@ -63,16 +69,16 @@ void check(const torch::Tensor& render, const torch::Tensor& target, const torch
 // Returns (loss [], gray [B, H, W], magnitude [B, H, W], scale [B], peak [B]), scale =
 // max(peak, min_scale). The backward pass takes the magnitudes as they were, so it finds the
 // pixels at the maximum by equality with the very values the maximum was taken over.
-std::vector<torch::Tensor> edge_loss_forward(torch::Tensor render, torch::Tensor target,
-                                             torch::Tensor weight, double min_scale) {
+std::vector<at::Tensor> edge_loss_forward(at::Tensor render, at::Tensor target,
+                                             at::Tensor weight, double min_scale) {
   check(render, target, weight);
   const int B = (int)render.size(0), H = (int)render.size(2), W = (int)render.size(3);
   const int64_t HW = (int64_t)H * W;
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto gray = torch::empty({B, H, W}, f32);
-  auto scale = torch::empty({B}, f32);
-  auto peak = torch::empty({B}, f32);
-  auto mags = torch::empty({B, H, W}, f32);
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
+  auto gray = at::empty({B, H, W}, f32);
+  auto scale = at::empty({B}, f32);
+  auto peak = at::empty({B}, f32);
+  auto mags = at::empty({B, H, W}, f32);
   const float* r = render.data_ptr<float>();
   const float* t = target.data_ptr<float>();
   const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
@@ -135,13 +141,13 @@ std::vector<torch::Tensor> edge_loss_forward(torch::Tensor render, torch::Tensor
     }
   }
   const double denom = w ? std::max(wsum, 1.0) : (double)B * HW;
-  return {torch::full({}, (float)(total / denom), f32), gray, mags, scale, peak};
+  return {at::full({}, (float)(total / denom), f32), gray, mags, scale, peak};
 }
 
 // d loss / d render [B, 3, H, W] for the upstream gradient `grad` (a 0-dim tensor).
-torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::Tensor mags,
-                                 torch::Tensor target, torch::Tensor weight, torch::Tensor scale,
-                                 torch::Tensor peak, double min_scale) {
+at::Tensor edge_loss_backward(at::Tensor grad, at::Tensor gray, at::Tensor mags,
+                                 at::Tensor target, at::Tensor weight, at::Tensor scale,
+                                 at::Tensor peak, double min_scale) {
   const int B = (int)gray.size(0), H = (int)gray.size(1), W = (int)gray.size(2);
   const int64_t HW = (int64_t)H * W;
   const float G = grad.item<float>();
@@ -158,7 +164,7 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
   const bool par = HW >= kParallelPixels;
   std::vector<double> row_dscale((size_t)H);
   std::vector<int64_t> row_ties((size_t)H);
-  auto out = torch::empty({B, 3, H, W}, torch::TensorOptions().dtype(torch::kFloat32));
+  auto out = at::empty({B, 3, H, W}, at::TensorOptions().dtype(at::kFloat));
   // U, V: d loss / d gx, d gy, zero-padded by 2 so the adjoint stencil below needs no bounds
   // checks (the padding is never written, so it stays zero); P: d loss / d (gray padded by 1,
   // replicate), folded back onto gray afterwards.
@@ -258,7 +264,7 @@ torch::Tensor edge_loss_backward(torch::Tensor grad, torch::Tensor gray, torch::
   return out;
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+TORCH_LIBRARY(TORCH_EXTENSION_NAME, m) {
   m.def("edge_loss_forward", &edge_loss_forward);
   m.def("edge_loss_backward", &edge_loss_backward);
 }

@@ -9,13 +9,19 @@
 // blur is a 1D pass along rows and one along columns. Rows are shared among OpenMP threads;
 // sums are taken per row and added in row order, so results do not depend on the thread count.
 // tests/train/test_fused_ssim.py checks values and gradients against the tensor version.
-// ATen, its thread count and the pybind11 bindings: <torch/extension.h> also pulls in the
-// whole C++ frontend (torch/all.h: nn, optim, data), which none of this uses and which cost
-// about a third of the extensions' compile time (docs/rendering.md).
-#include <ATen/ATen.h>
+// The tensor type, the few factories used, the thread count and operator registration, each
+// from its own header: registered as torch.ops operators (TORCH_LIBRARY) instead of a pybind11
+// module, nothing of pybind11, Python's headers or ATen's full operator set is parsed, which
+// took most of each extension's compile time (docs/rendering.md).
 #include <ATen/Parallel.h>
-#include <torch/csrc/utils/pybind.h>
-#include <torch/types.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/from_blob.h>
+#include <ATen/ops/full.h>
+#include <ATen/ops/ones.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
 
 #include <omp.h>
 
@@ -103,19 +109,19 @@ inline void blur_column_row(const float* src, float* dst, int m, int H, int W, i
   }
 }
 
-void check(const torch::Tensor& pred, const torch::Tensor& target, const torch::Tensor& weight,
-           const torch::Tensor& kernel) {
-  TORCH_CHECK(pred.dim() == 4 && pred.scalar_type() == torch::kFloat32 && pred.is_contiguous(),
+void check(const at::Tensor& pred, const at::Tensor& target, const at::Tensor& weight,
+           const at::Tensor& kernel) {
+  TORCH_CHECK(pred.dim() == 4 && pred.scalar_type() == at::kFloat && pred.is_contiguous(),
               "pred must be contiguous float32 [B, C, H, W]");
-  TORCH_CHECK(target.sizes() == pred.sizes() && target.scalar_type() == torch::kFloat32 &&
+  TORCH_CHECK(target.sizes() == pred.sizes() && target.scalar_type() == at::kFloat &&
                   target.is_contiguous(),
               "target must be contiguous float32 like pred");
   TORCH_CHECK(weight.numel() == 0 ||
-                  (weight.scalar_type() == torch::kFloat32 && weight.is_contiguous() &&
+                  (weight.scalar_type() == at::kFloat && weight.is_contiguous() &&
                    weight.numel() == pred.size(0) * pred.size(2) * pred.size(3)),
               "weight must be empty or contiguous float32 [B, 1, H, W]");
   TORCH_CHECK(kernel.dim() == 1 && kernel.size(0) % 2 == 1 && kernel.size(0) < kMaxTaps &&
-                  kernel.scalar_type() == torch::kFloat32,
+                  kernel.scalar_type() == at::kFloat,
               "kernel must be an odd-length float32 vector (at most 63 taps)");
   const int R = (int)kernel.size(0) / 2;
   TORCH_CHECK(pred.size(2) > R && pred.size(3) > R, "image smaller than the window's radius");
@@ -175,8 +181,8 @@ double weight_sum(const float* w, int64_t B, int64_t C, int64_t HW) {
 }  // namespace
 
 // Returns (loss [], maps [B, C, 5, H, W]): the five blurred moments, kept for the backward pass.
-std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor target,
-                                         torch::Tensor weight, torch::Tensor kernel) {
+std::vector<at::Tensor> dssim_forward(at::Tensor pred, at::Tensor target,
+                                         at::Tensor weight, at::Tensor kernel) {
   check(pred, target, weight, kernel);
   const int B = (int)pred.size(0), C = (int)pred.size(1), H = (int)pred.size(2),
             W = (int)pred.size(3);
@@ -184,8 +190,8 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
   const int R = (int)kernel.size(0) / 2;
   const float* g = kernel.data_ptr<float>();
   const bool par = HW >= kParallelPixels;
-  auto f32 = torch::TensorOptions().dtype(torch::kFloat32);
-  auto maps = torch::empty({B, C, kMaps, H, W}, f32);
+  auto f32 = at::TensorOptions().dtype(at::kFloat);
+  auto maps = at::empty({B, C, kMaps, H, W}, f32);
   // Row-blurred moments of every channel of one image, [C][5][H][W]. Each parallel loop runs
   // over all C x H rows at once: few barriers, which matters when other work shares the cores.
   // Reused across calls (every element is written before it is read; fresh pages cost more).
@@ -258,12 +264,12 @@ std::vector<torch::Tensor> dssim_forward(torch::Tensor pred, torch::Tensor targe
     for (int cy = 0; cy < C * H; ++cy) total += row_sum[cy];  // in order: thread-count independent
   }
   const double mean = total / weight_sum(w, B, C, HW);
-  return {torch::full({}, (float)(1.0 - mean), f32), maps};
+  return {at::full({}, (float)(1.0 - mean), f32), maps};
 }
 
 // d loss / d pred [B, C, H, W] for the upstream gradient `grad` (0-dim).
-torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tensor target,
-                             torch::Tensor weight, torch::Tensor kernel, torch::Tensor maps) {
+at::Tensor dssim_backward(at::Tensor grad, at::Tensor pred, at::Tensor target,
+                             at::Tensor weight, at::Tensor kernel, at::Tensor maps) {
   const int B = (int)pred.size(0), C = (int)pred.size(1), H = (int)pred.size(2),
             W = (int)pred.size(3);
   const int64_t HW = (int64_t)H * W;
@@ -273,7 +279,7 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
   const float* w = weight.numel() ? weight.data_ptr<float>() : nullptr;
   const float G = grad.item<float>();
   const double wsum = weight_sum(w, B, C, HW);
-  auto out = torch::empty_like(pred);
+  auto out = at::empty_like(pred);
   // d loss / d (mu_x, e_xx, e_xy) of every channel of one image, [C][3][H][W]; then their
   // adjoint column blurs. Loops run over all C x H rows at once (few barriers).
   // Reused across calls and wholly written before read (see the forward's rows).
@@ -378,7 +384,7 @@ torch::Tensor dssim_backward(torch::Tensor grad, torch::Tensor pred, torch::Tens
   return out;
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+TORCH_LIBRARY(TORCH_EXTENSION_NAME, m) {
   m.def("dssim_forward", &dssim_forward);
   m.def("dssim_backward", &dssim_backward);
 }

@@ -1,0 +1,80 @@
+"""How long set-up's C++ extensions take to build, this checkout against another, interleaved.
+
+Each build is ``python -m sharpsplat.tools.build_extensions`` (what ``scripts/setup`` runs: the
+extensions side by side, one process each) in a fresh build folder, with the checkout's own
+``sharpsplat`` first on the path. Builds alternate A B B A ... so both see the same load; the
+wall time and the CPU time of the whole compile (user + sys of the build's process tree, which
+other jobs on the machine move less) are reported as medians and their ratio.
+
+    .venv/bin/python benchmarks/bench_build.py --against ../old --repeats 2 --out results/build.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def build_once(checkout: Path) -> tuple[float, float]:
+    """(wall s, CPU s) of one build of `checkout`'s set-up extensions in a fresh folder."""
+    with tempfile.TemporaryDirectory(prefix="bench_build_") as tmp:
+        env = dict(os.environ, SHARPSPLAT_BUILD_DIR=tmp, PYTHONPATH=str(checkout))
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        done = subprocess.run(
+            [sys.executable, "-m", "sharpsplat.tools.build_extensions"],
+            cwd=checkout, env=env, capture_output=True, text=True,
+        )  # fmt: skip
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode != 0:
+        raise SystemExit(f"bench_build: building {checkout} failed: {done.stderr.strip()[-400:]}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--against", required=True, type=Path, help="the other checkout (B)")
+    ap.add_argument("--repeats", type=int, default=2, help="builds per checkout")
+    ap.add_argument("--out", type=Path, help="write the result as JSON here")
+    ap.add_argument("--note", default="", help="the conditions, stored with the result")
+    args = ap.parse_args()
+    sides = {"A": REPO, "B": args.against.resolve()}
+    times: dict[str, list[tuple[float, float]]] = {"A": [], "B": []}
+    for i in range(2 * args.repeats):
+        k = "A" if i % 4 in (0, 3) else "B"
+        times[k].append(build_once(sides[k]))
+        print(f"[{i + 1}/{2 * args.repeats}] {k}: {times[k][-1][0]:.1f} s wall, "
+              f"{times[k][-1][1]:.1f} s CPU", file=sys.stderr)  # fmt: skip
+    med = {k: [statistics.median(t[j] for t in v) for j in (0, 1)] for k, v in times.items()}
+    for k in "AB":
+        print(f"{k} = {sides[k]}: median {med[k][0]:.1f} s wall, {med[k][1]:.1f} s CPU")
+    print(f"A / B: wall x{med['A'][0] / med['B'][0]:.2f}, CPU x{med['A'][1] / med['B'][1]:.2f}")
+    if args.out:
+        from sharpsplat.extensions import cpu_model
+
+        res = {
+            "a": str(sides["A"]), "b": str(sides["B"]), "cpu": cpu_model(),
+            "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "note": args.note,
+            "runs": {k: [{"wall_s": round(w, 2), "cpu_s": round(c, 2)} for w, c in v]
+                     for k, v in times.items()},
+            "median_wall_s": {k: round(m[0], 2) for k, m in med.items()},
+            "median_cpu_s": {k: round(m[1], 2) for k, m in med.items()},
+        }  # fmt: skip
+        args.out.write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

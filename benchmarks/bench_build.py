@@ -1,12 +1,15 @@
-"""How long set-up's C++ extensions take to build, this checkout against another, interleaved.
+"""How long set-up's C++ extensions take to build, or the whole set-up of a fresh clone: this
+checkout against another, interleaved.
 
 Each build is ``python -m sharpsplat.tools.build_extensions`` (what ``scripts/setup`` runs: the
 extensions side by side, one process each) in a fresh build folder, with the checkout's own
-``sharpsplat`` first on the path. Builds alternate A B B A ... so both see the same load; the
-wall time and the CPU time of the whole compile (user + sys of the build's process tree, which
-other jobs on the machine move less) are reported as medians and their ratio.
+``sharpsplat`` first on the path. With ``--setup``, each is ``scripts/setup`` in a fresh clone
+of the checkout's HEAD (its own virtual environment, packages and extensions). They alternate
+A B B A ... so both see the same load; the wall time and the CPU time (user + sys of the
+process tree, which other jobs on the machine move less) are reported as medians and ratios.
 
     .venv/bin/python benchmarks/bench_build.py --against ../old --repeats 2 --out results/build.json
+    .venv/bin/python benchmarks/bench_build.py --setup --against ../old
 """
 
 from __future__ import annotations
@@ -43,10 +46,30 @@ def build_once(checkout: Path) -> tuple[float, float]:
     return wall, cpu
 
 
+def setup_once(checkout: Path) -> tuple[float, float]:
+    """(wall s, CPU s) of ``scripts/setup`` in a fresh clone of `checkout`'s HEAD."""
+    with tempfile.TemporaryDirectory(prefix="bench_setup_") as tmp:
+        clone = Path(tmp) / "clone"
+        subprocess.run(["git", "clone", "-q", str(checkout), str(clone)], check=True)
+        env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        done = subprocess.run(
+            ["bash", "scripts/setup"], cwd=clone, env=env, capture_output=True, text=True
+        )
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode != 0:
+        raise SystemExit(f"bench_build: set-up of {checkout} failed: {done.stderr.strip()[-400:]}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--against", required=True, type=Path, help="the other checkout (B)")
     ap.add_argument("--repeats", type=int, default=2, help="builds per checkout")
+    ap.add_argument("--setup", action="store_true", help="time scripts/setup of a fresh clone")
     ap.add_argument("--out", type=Path, help="write the result as JSON here")
     ap.add_argument("--note", default="", help="the conditions, stored with the result")
     args = ap.parse_args()
@@ -54,7 +77,7 @@ def main() -> int:
     times: dict[str, list[tuple[float, float]]] = {"A": [], "B": []}
     for i in range(2 * args.repeats):
         k = "A" if i % 4 in (0, 3) else "B"
-        times[k].append(build_once(sides[k]))
+        times[k].append((setup_once if args.setup else build_once)(sides[k]))
         print(f"[{i + 1}/{2 * args.repeats}] {k}: {times[k][-1][0]:.1f} s wall, "
               f"{times[k][-1][1]:.1f} s CPU", file=sys.stderr)  # fmt: skip
     med = {k: [statistics.median(t[j] for t in v) for j in (0, 1)] for k, v in times.items()}
@@ -67,6 +90,7 @@ def main() -> int:
         res = {
             "a": str(sides["A"]), "b": str(sides["B"]), "cpu": cpu_model(),
             "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "note": args.note,
+            "what": "scripts/setup of a fresh clone" if args.setup else "build_extensions",
             "runs": {k: [{"wall_s": round(w, 2), "cpu_s": round(c, 2)} for w, c in v]
                      for k, v in times.items()},
             "median_wall_s": {k: round(m[0], 2) for k, m in med.items()},

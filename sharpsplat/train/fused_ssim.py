@@ -19,7 +19,6 @@ from types import ModuleType
 from typing import Any
 
 import torch
-from kornia.filters import get_gaussian_kernel1d
 from torch.autograd.function import once_differentiable
 
 from sharpsplat import extensions
@@ -42,6 +41,8 @@ def _ext() -> ModuleType | None:
 @functools.lru_cache(maxsize=8)
 def gaussian_window(window: int) -> torch.Tensor:
     """[window] float32 1D Gaussian (sigma 1.5), the taps `losses.ssim` blurs with."""
+    # imported here: scripts/setup builds this module's extension before kornia is installed
+    from kornia.filters import get_gaussian_kernel1d
 
     return get_gaussian_kernel1d(window, 1.5)[0].to(torch.float32).contiguous()
 

@@ -28,41 +28,34 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
+def timed(cmd: list[str], cwd: Path, env: dict[str, str], what: str) -> tuple[float, float]:
+    """(wall s, CPU s of its process tree) of one command; exits naming `what` if it fails."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode != 0:
+        raise SystemExit(f"bench_build: {what} failed: {done.stderr.strip()[-400:]}")
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
 def build_once(checkout: Path) -> tuple[float, float]:
     """(wall s, CPU s) of one build of `checkout`'s set-up extensions in a fresh folder."""
     with tempfile.TemporaryDirectory(prefix="bench_build_") as tmp:
         env = dict(os.environ, SHARPSPLAT_BUILD_DIR=tmp, PYTHONPATH=str(checkout))
-        before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        t0 = time.perf_counter()
-        done = subprocess.run(
-            [sys.executable, "-m", "sharpsplat.tools.build_extensions"],
-            cwd=checkout, env=env, capture_output=True, text=True,
-        )  # fmt: skip
-        wall = time.perf_counter() - t0
-        after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if done.returncode != 0:
-        raise SystemExit(f"bench_build: building {checkout} failed: {done.stderr.strip()[-400:]}")
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, cpu
+        cmd = [sys.executable, "-m", "sharpsplat.tools.build_extensions"]
+        return timed(cmd, checkout, env, f"building {checkout}")
 
 
 def setup_once(checkout: Path) -> tuple[float, float]:
     """(wall s, CPU s) of ``scripts/setup`` in a fresh clone of `checkout`'s HEAD."""
     with tempfile.TemporaryDirectory(prefix="bench_setup_") as tmp:
         clone = Path(tmp) / "clone"
-        subprocess.run(["git", "clone", "-q", str(checkout), str(clone)], check=True)
+        git = ["git", "-c", "advice.detachedHead=false", "clone", "-q", str(checkout), str(clone)]
+        subprocess.run(git, check=True)
         env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
-        before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        t0 = time.perf_counter()
-        done = subprocess.run(
-            ["bash", "scripts/setup"], cwd=clone, env=env, capture_output=True, text=True
-        )
-        wall = time.perf_counter() - t0
-        after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if done.returncode != 0:
-        raise SystemExit(f"bench_build: set-up of {checkout} failed: {done.stderr.strip()[-400:]}")
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, cpu
+        return timed(["bash", "scripts/setup"], clone, env, f"set-up of {checkout}")
 
 
 def main() -> int:

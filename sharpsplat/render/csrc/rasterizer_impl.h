@@ -129,9 +129,9 @@ static inline Mat3 cam_cov(const Camera& cam, const float* q, const float* s, Ma
 // ---------------------------------------------------------------------------------------------
 
 std::vector<at::Tensor> project_forward(at::Tensor means, at::Tensor quats, at::Tensor scales,
-                                           at::Tensor viewmat, at::Tensor K, int64_t width,
-                                           int64_t height, double eps2d, double near_plane, double far_plane,
-                                           bool antialiased) {
+                                        at::Tensor viewmat, at::Tensor K, int64_t width,
+                                        int64_t height, double eps2d, double near_plane, double far_plane,
+                                        bool antialiased) {
   const int64_t N = means.size(0);
   auto f32 = at::TensorOptions().dtype(at::kFloat);
   // sqrt(det(cov2d) / det(cov2d + eps2d I)) per Gaussian, 0 where culled; empty if not asked.
@@ -216,10 +216,10 @@ std::vector<at::Tensor> project_forward(at::Tensor means, at::Tensor quats, at::
 // Gradients of means, quats, scales from those of means2d [N,2], conics [N,3], depths [N] and,
 // when antialiased, of the compensations [N].
 std::vector<at::Tensor> project_backward(at::Tensor means, at::Tensor quats, at::Tensor scales,
-                                            at::Tensor viewmat, at::Tensor K, int64_t width,
-                                            int64_t height, double eps2d, double near_plane, double far_plane,
-                                            bool antialiased, at::Tensor v_means2d, at::Tensor v_conics,
-                                            at::Tensor v_depths, at::Tensor v_comp) {
+                                         at::Tensor viewmat, at::Tensor K, int64_t width,
+                                         int64_t height, double eps2d, double near_plane, double far_plane,
+                                         bool antialiased, at::Tensor v_means2d, at::Tensor v_conics,
+                                         at::Tensor v_depths, at::Tensor v_comp) {
   const int64_t N = means.size(0);
   auto v_means = at::zeros({N, 3}, means.options());
   auto v_quats = at::zeros({N, 4}, means.options());
@@ -465,7 +465,7 @@ struct SHCoeffs {
 // colour is left 0 and its backward writes zeros: in a view of part of a scene most of the SH
 // work was for Gaussians out of sight. Empty radii: every Gaussian.
 at::Tensor sh_forward(int64_t degree, at::Tensor dc, at::Tensor rest, bool split, at::Tensor means,
-                         at::Tensor campos, at::Tensor radii) {
+                      at::Tensor campos, at::Tensor radii) {
   const int64_t N = dc.size(0);
   const int nb = (int)((degree + 1) * (degree + 1));
   auto out = at::empty({N, 3}, means.options());
@@ -497,8 +497,8 @@ at::Tensor sh_forward(int64_t degree, at::Tensor dc, at::Tensor rest, bool split
 // -> v_dc (as dc), v_rest (as rest; empty unless split), v_means [N, 3] (through the
 // direction). Coefficients beyond the degree's bases get zeros.
 std::vector<at::Tensor> sh_backward(int64_t degree, at::Tensor dc, at::Tensor rest, bool split,
-                                       at::Tensor means, at::Tensor campos, at::Tensor v_colors,
-                                       at::Tensor radii) {
+                                    at::Tensor means, at::Tensor campos, at::Tensor v_colors,
+                                    at::Tensor radii) {
   const int64_t N = dc.size(0);
   const int nb = (int)((degree + 1) * (degree + 1));
   auto v_dc = at::empty_like(dc);  // every entry is written below
@@ -832,9 +832,9 @@ __attribute__((always_inline)) static inline void lanewise_part(int part, K&& k,
 // list entries up to and including each pixel's last contributor), T_final [H*W], the depth
 // order [V] and the packed records [V, 16] (for the backward, which reads the same ones)
 std::vector<at::Tensor> rasterize_forward(at::Tensor means2d, at::Tensor conics, at::Tensor colors,
-                                             at::Tensor opacities, at::Tensor depths, at::Tensor radii,
-                                             at::Tensor rects, int64_t width, int64_t height,
-                                             at::Tensor background, double alpha_max) {
+                                          at::Tensor opacities, at::Tensor depths, at::Tensor radii,
+                                          at::Tensor rects, int64_t width, int64_t height,
+                                          at::Tensor background, double alpha_max) {
   const int64_t N = means2d.size(0);
   const int W = (int)width, H = (int)height;
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
@@ -967,13 +967,13 @@ std::vector<at::Tensor> rasterize_forward(at::Tensor means2d, at::Tensor conics,
 // -> v_means2d [N,2], v_conics [N,3], v_colors [N,3], v_opacities [N], v_depths [N], and
 // v_means2d_abs [N,2] (absgrad: the sum over pixels of |each pixel's dL/dmeans2d|; empty if not)
 std::vector<at::Tensor> rasterize_backward(at::Tensor means2d, at::Tensor conics, at::Tensor colors,
-                                              at::Tensor opacities, at::Tensor depths, int64_t width,
-                                              int64_t height, at::Tensor background, double alpha_max,
-                                              at::Tensor offsets, at::Tensor ids, at::Tensor order,
-                                              at::Tensor packed, at::Tensor last, at::Tensor tfinal,
-                                              at::Tensor depth_out,
-                                              at::Tensor v_image,
-                                              at::Tensor v_alpha, at::Tensor v_depth, bool absgrad) {
+                                           at::Tensor opacities, at::Tensor depths, int64_t width,
+                                           int64_t height, at::Tensor background, double alpha_max,
+                                           at::Tensor offsets, at::Tensor ids, at::Tensor order,
+                                           at::Tensor packed, at::Tensor last, at::Tensor tfinal,
+                                           at::Tensor depth_out,
+                                           at::Tensor v_image,
+                                           at::Tensor v_alpha, at::Tensor v_depth, bool absgrad) {
   const int64_t N = means2d.size(0);
   const int W = (int)width, H = (int)height;
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;

@@ -198,8 +198,8 @@ inline void box_span(const float* row, int x0, int xe, int y0, int ye, int& c0, 
 // last [H, W] int32
 // (list entries processed per pixel), tfinal [H, W], offsets, ids, order (for the backward).
 std::vector<at::Tensor> surfel_forward(at::Tensor geom, at::Tensor feats, at::Tensor opac,
-                                          at::Tensor rect, at::Tensor box, double fx, double fy, double cx, double cy,
-                                          int64_t width, int64_t height, double alpha_max) {
+                                       at::Tensor rect, at::Tensor box, double fx, double fy, double cx, double cy,
+                                       int64_t width, int64_t height, double alpha_max) {
   const int64_t N = geom.size(0);
   const int F = (int)feats.size(1);
   const int W = (int)width, H = (int)height;
@@ -318,12 +318,12 @@ std::vector<at::Tensor> surfel_forward(at::Tensor geom, at::Tensor feats, at::Te
 // -> v_geom [N, GD], v_feats [N, F], v_opac [N], given the output gradients v_feats_img
 // [H, W, F], v_alpha [H, W], v_depth [H, W] (each may be empty: zeros).
 std::vector<at::Tensor> surfel_backward(at::Tensor geom, at::Tensor feats, at::Tensor opac,
-                                           at::Tensor box, double fx, double fy, double cx, double cy, int64_t width,
-                                           int64_t height, double alpha_max, at::Tensor offsets,
-                                           at::Tensor ids, at::Tensor order, at::Tensor last,
-                                           at::Tensor tfinal, at::Tensor depth_out,
-                                           at::Tensor v_img, at::Tensor v_alpha, at::Tensor v_depth,
-                                           at::Tensor v_zz) {
+                                        at::Tensor box, double fx, double fy, double cx, double cy, int64_t width,
+                                        int64_t height, double alpha_max, at::Tensor offsets,
+                                        at::Tensor ids, at::Tensor order, at::Tensor last,
+                                        at::Tensor tfinal, at::Tensor depth_out,
+                                        at::Tensor v_img, at::Tensor v_alpha, at::Tensor v_depth,
+                                        at::Tensor v_zz) {
   const int64_t N = geom.size(0);
   const int F = (int)feats.size(1);
   const int W = (int)width, H = (int)height;
@@ -565,9 +565,9 @@ inline Setup setup(const float* vm, const float* p, const float* q, const float*
 // geom [N,15], normals [N,3] (facing the camera), radius [N] (float), rect [N,4] (int32
 // tiles), box [N,4] (pixels, with the 0.01 px margins of surfel_footprint)
 std::vector<at::Tensor> surfel_setup_forward(at::Tensor means, at::Tensor quats, at::Tensor scales,
-                                                at::Tensor opacities, at::Tensor viewmat, at::Tensor K,
-                                                int64_t width, int64_t height, double near_plane,
-                                                double far_plane) {
+                                             at::Tensor opacities, at::Tensor viewmat, at::Tensor K,
+                                             int64_t width, int64_t height, double near_plane,
+                                             double far_plane) {
   const int64_t N = means.size(0);
   auto f32 = at::TensorOptions().dtype(at::kFloat);
   auto geom = at::empty({N, GD}, f32), normals = at::empty({N, 3}, f32);
@@ -659,8 +659,8 @@ std::vector<at::Tensor> surfel_setup_forward(at::Tensor means, at::Tensor quats,
 // surfel.py's rasterize_surfels applies (zero in value; its gradient is what densification
 // thresholds).
 std::vector<at::Tensor> surfel_setup_backward(at::Tensor means, at::Tensor quats, at::Tensor scales,
-                                                 at::Tensor viewmat, at::Tensor K, at::Tensor v_geom,
-                                                 at::Tensor v_normals) {
+                                              at::Tensor viewmat, at::Tensor K, at::Tensor v_geom,
+                                              at::Tensor v_normals) {
   const int64_t N = means.size(0);
   auto f32 = at::TensorOptions().dtype(at::kFloat);
   auto v_means = at::zeros({N, 3}, f32), v_quats = at::zeros({N, 4}, f32);
@@ -737,8 +737,8 @@ std::vector<at::Tensor> surfel_setup_backward(at::Tensor means, at::Tensor quats
 }
 
 TORCH_LIBRARY(TORCH_EXTENSION_NAME, m) {
-  m.def("surfel_forward", &surfel_forward);
-  m.def("surfel_backward", &surfel_backward);
-  m.def("surfel_setup_forward", &surfel_setup_forward);
-  m.def("surfel_setup_backward", &surfel_setup_backward);
+  m.def("surfel_forward", &surfel_forward);                // 2DGS surfel compositing
+  m.def("surfel_backward", &surfel_backward);              // ... its backward
+  m.def("surfel_setup_forward", &surfel_setup_forward);    // surfel geometry and footprints
+  m.def("surfel_setup_backward", &surfel_setup_backward);  // ... its backward
 }

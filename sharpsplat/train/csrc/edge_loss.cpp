@@ -70,7 +70,7 @@ void check(const at::Tensor& render, const at::Tensor& target, const at::Tensor&
 // max(peak, min_scale). The backward pass takes the magnitudes as they were, so it finds the
 // pixels at the maximum by equality with the very values the maximum was taken over.
 std::vector<at::Tensor> edge_loss_forward(at::Tensor render, at::Tensor target,
-                                             at::Tensor weight, double min_scale) {
+                                          at::Tensor weight, double min_scale) {
   check(render, target, weight);
   const int B = (int)render.size(0), H = (int)render.size(2), W = (int)render.size(3);
   const int64_t HW = (int64_t)H * W;
@@ -146,8 +146,8 @@ std::vector<at::Tensor> edge_loss_forward(at::Tensor render, at::Tensor target,
 
 // d loss / d render [B, 3, H, W] for the upstream gradient `grad` (a 0-dim tensor).
 at::Tensor edge_loss_backward(at::Tensor grad, at::Tensor gray, at::Tensor mags,
-                                 at::Tensor target, at::Tensor weight, at::Tensor scale,
-                                 at::Tensor peak, double min_scale) {
+                              at::Tensor target, at::Tensor weight, at::Tensor scale,
+                              at::Tensor peak, double min_scale) {
   const int B = (int)gray.size(0), H = (int)gray.size(1), W = (int)gray.size(2);
   const int64_t HW = (int64_t)H * W;
   const float G = grad.item<float>();

@@ -182,7 +182,7 @@ double weight_sum(const float* w, int64_t B, int64_t C, int64_t HW) {
 
 // Returns (loss [], maps [B, C, 5, H, W]): the five blurred moments, kept for the backward pass.
 std::vector<at::Tensor> dssim_forward(at::Tensor pred, at::Tensor target,
-                                         at::Tensor weight, at::Tensor kernel) {
+                                      at::Tensor weight, at::Tensor kernel) {
   check(pred, target, weight, kernel);
   const int B = (int)pred.size(0), C = (int)pred.size(1), H = (int)pred.size(2),
             W = (int)pred.size(3);
@@ -269,7 +269,7 @@ std::vector<at::Tensor> dssim_forward(at::Tensor pred, at::Tensor target,
 
 // d loss / d pred [B, C, H, W] for the upstream gradient `grad` (0-dim).
 at::Tensor dssim_backward(at::Tensor grad, at::Tensor pred, at::Tensor target,
-                             at::Tensor weight, at::Tensor kernel, at::Tensor maps) {
+                          at::Tensor weight, at::Tensor kernel, at::Tensor maps) {
   const int B = (int)pred.size(0), C = (int)pred.size(1), H = (int)pred.size(2),
             W = (int)pred.size(3);
   const int64_t HW = (int64_t)H * W;

@@ -370,12 +370,15 @@ class Viewer:
 
 
 def _camera_is(client: Any, jump: CameraJump, tol: float = 1e-4) -> bool:
-    """Whether a browser's reported camera is ``jump`` (relative to the look distance)."""
+    """Whether a browser's reported camera is ``jump``: position and look-at point (relative to
+    the look distance) and field of view (relative), since a browser's late initial camera can
+    undo any of them."""
     cam = client.camera
     scale = max(float(np.linalg.norm(jump.look_at - jump.position)), 1e-9)
     pos = float(np.linalg.norm(np.asarray(cam.position) - jump.position))
     look = float(np.linalg.norm(np.asarray(cam.look_at) - jump.look_at))
-    return max(pos, look) <= tol * scale
+    fov = abs(float(cam.fov) - float(jump.fov_y)) / max(float(jump.fov_y), 1e-9)
+    return max(pos, look) <= tol * scale and fov <= tol
 
 
 def _set_client_camera(client: Any, jump: CameraJump) -> None:

@@ -25,7 +25,7 @@ from sharpsplat.gaussians.render import render_view
 from sharpsplat.scene.types import View
 from sharpsplat.viewer.browser import HeadlessBrowser, unavailable_reason
 from sharpsplat.viewer.geometry import viewer_intrinsics
-from sharpsplat.viewer.server import serve
+from sharpsplat.viewer.server import _camera_is, serve
 
 SCALE = 5  # the 64x48 view at 320x240 in the browser
 REASON = unavailable_reason()  # selenium, Chromium, chromedriver
@@ -79,9 +79,12 @@ def test_a_held_out_view_in_chromium_matches_our_rasterizer(tiny_run, tmp_path, 
             browser.open(viewer.url)
             client = viewer.wait_for_client(timeout=30)
             assert (client.camera.image_width, client.camera.image_height) == (W, H)
-            jump = viewer.jump_to(1, wait=20)  # the "0008.png" button, for every browser
-            browser.hide_overlays()
-            shot = stable_frame(browser)
+            for _ in range(3):  # a browser's late initial camera can undo a jump: shoot again
+                jump = viewer.jump_to(1, wait=20)  # the "0008.png" button, for every browser
+                browser.hide_overlays()
+                shot = stable_frame(browser)
+                if _camera_is(client, jump):
+                    break
             errors = browser.console_errors()
     Image.fromarray((shot * 255).round().astype(np.uint8)).save(tmp_path / "viewer.png")
 

@@ -159,3 +159,26 @@ def test_the_summary_counts_cameras(tiny_run, capsys):
     cfg = json.loads((Path(tiny_run) / "config.json").read_text())
     assert cfg["data"] in out
     assert np.isfinite(cfg["iterations"])
+
+
+def test_a_browser_camera_holds_a_jump_only_with_its_field_of_view():
+    """A browser that took the jump's pose but kept (or got back) another fov shows another
+    picture: `jump_to(wait=...)` must keep re-sending until the fov matches too."""
+    from types import SimpleNamespace
+
+    from sharpsplat.viewer.geometry import CameraJump
+    from sharpsplat.viewer.server import _camera_is
+
+    jump = CameraJump(
+        position=np.array([0.0, 0.0, 10.0]), look_at=np.zeros(3), up=np.array([0.0, 1.0, 0.0]),
+        fov_y=0.8,
+    )  # fmt: skip
+
+    def client(fov: float, z: float = 10.0) -> SimpleNamespace:
+        return SimpleNamespace(camera=SimpleNamespace(
+            position=np.array([0.0, 0.0, z]), look_at=np.zeros(3), fov=fov
+        ))  # fmt: skip
+
+    assert _camera_is(client(0.8), jump)
+    assert not _camera_is(client(0.9), jump)  # same pose, another fov
+    assert not _camera_is(client(0.8, z=10.5), jump)  # same fov, another pose

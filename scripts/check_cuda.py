@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""GPU check (<= 5 min): the ``cuda`` backend (gsplat) against ``reference`` on the GPU.
+"""GPU check (<= 5 min): the ``cuda`` backend (gsplat) against ``reference`` on the GPU, for
+3DGS and for 2DGS surfels.
 
 Run on a machine with a CUDA GPU and gsplat installed (pip install .[cuda]):
 
@@ -64,6 +65,16 @@ def main() -> int:
         ok &= not bad
         line = "  ".join(f"{k}={e:.1e}" for k, e in err.items())
         print(f"{'FAIL' if bad else 'ok  '} N={n} {w}x{h} sh={deg}: {line}")
+    # 2DGS surfels: gsplat's rasterization_2dgs against the reference (depth left out: gsplat
+    # composites centre depths, render/surfel_cuda.py)
+    from sharpsplat.render.parity import measure_surfels, random_surfels
+
+    for n, w, h, seed in ((60, 48, 40, 0), (200, 64, 48, 1), (400, 45, 37, 2)):
+        err = measure_surfels(random_surfels(n, w, h, seed), backend="cuda", device="cuda")
+        bad = [k for k, e in err.items() if e > (grad_tol if k.startswith("grad") else img_tol)]
+        ok &= not bad
+        line = "  ".join(f"{k}={e:.1e}" for k, e in err.items())
+        print(f"{'FAIL' if bad else 'ok  '} 2DGS N={n} {w}x{h}: {line}")
     # Timing of the GPU path on the benchmark's middle configuration.
     sc = random_scene(100_000, 320, 240, sh_degree=3, seed=0)
     params = [p.cuda().requires_grad_(True) for p in sc.params()]

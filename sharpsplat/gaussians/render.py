@@ -99,21 +99,25 @@ def _render_surfels(
     opacities: torch.Tensor,
 ) -> RenderOutput:
     """`render_view` for a 2DGS model (render/surfel.py): SH colours (the 3DGS kernel's on the
-    cpu backend), the disk spanned by the first two scales; depth is the expected depth, plus
-    normals and the median depth."""
+    cpu backend, PyTorch's elsewhere), the disk spanned by the first two scales; depth is the
+    expected depth, plus normals and the median depth. ``auto``: cuda for a model on a CUDA
+    device (gsplat), else cpu."""
+    from sharpsplat.render.api import resolve_backend
     from sharpsplat.render.cpu import sh_colors_cpu
     from sharpsplat.render.reference import sh_colors
-    from sharpsplat.render.surfel import rasterize_surfels
+    from sharpsplat.render.surfel import SURFEL_BACKENDS, rasterize_surfels
 
-    if backend not in ("auto", "cpu", "reference"):
-        raise ValueError(f"2DGS surfels render on the cpu or reference backend, not {backend!r}")
+    if backend not in ("auto", *SURFEL_BACKENDS):
+        raise ValueError(
+            f"2DGS surfels render on the {', '.join(SURFEL_BACKENDS)} backend, not {backend!r}"
+        )
     device = model.device
     viewmat = torch.as_tensor(view.viewmat, dtype=torch.float32, device=device)
     K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
     if background is not None:
         background = background.to(device=device, dtype=torch.float32)
-    b = "reference" if backend == "reference" else "cpu"
-    if b == "reference":
+    b = resolve_backend(backend, torch.device(device))
+    if b != "cpu":  # the reference's and gsplat's colours: PyTorch on any device
         colors = sh_colors(degree, model.sh(degree), model.means, viewmat)
     else:  # the model's two SH tensors read in place
         colors = sh_colors_cpu(degree, model.sh_split(degree), model.means, viewmat)

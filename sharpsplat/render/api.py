@@ -112,7 +112,10 @@ def available_backends() -> list[str]:
     return out
 
 
-def _resolve_backend(backend: str, device: torch.device | None) -> str:
+def resolve_backend(backend: str, device: torch.device | None) -> str:
+    """The backend ``backend`` ("auto" or a name) means for tensors on ``device``: "auto" is
+    cuda on a CUDA device (one line when gsplat cannot be used), cpu elsewhere; a named one is
+    checked against the device."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     if device is None:  # not a tensor: validation reports it
@@ -330,7 +333,7 @@ def rasterize(
     """
     f64 = isinstance(means, torch.Tensor) and means.dtype == torch.float64
     dtype = torch.float64 if backend == "reference" and f64 else torch.float32
-    name = _resolve_backend(backend, means.device if isinstance(means, torch.Tensor) else None)
+    name = resolve_backend(backend, means.device if isinstance(means, torch.Tensor) else None)
     if name == "cpu":  # the C++ reads raw memory: make every tensor contiguous once, here
         means, quats, scales, opacities, viewmat, K = (
             t.contiguous() if isinstance(t, torch.Tensor) else t

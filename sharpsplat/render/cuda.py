@@ -34,6 +34,18 @@ GSPLAT_ALPHA_MAX = 0.999
 _warned_alpha: set[float] = set()  # alpha_max values already warned about (once each)
 
 
+def warn_alpha_max(alpha_max: float, stacklevel: int) -> None:
+    """Warn once per process and value when ``alpha_max`` is not the cap gsplat's kernels use."""
+    if abs(alpha_max - GSPLAT_ALPHA_MAX) > 1e-9 and alpha_max not in _warned_alpha:
+        _warned_alpha.add(alpha_max)
+        warnings.warn(
+            f"the cuda backend (gsplat) clamps alpha at {GSPLAT_ALPHA_MAX}, not at alpha_max="
+            f"{alpha_max}; train with --alpha-max {GSPLAT_ALPHA_MAX} for the same cap on every "
+            "backend",
+            stacklevel=stacklevel,
+        )
+
+
 def rasterize_cuda(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -61,14 +73,7 @@ def rasterize_cuda(
         raise RuntimeError(
             "the 'cuda' backend needs gsplat 1.5.x: pip install .[cuda] (or use backend='cpu')"
         ) from exc
-    if abs(alpha_max - GSPLAT_ALPHA_MAX) > 1e-9 and alpha_max not in _warned_alpha:
-        _warned_alpha.add(alpha_max)
-        warnings.warn(
-            f"the cuda backend (gsplat) clamps alpha at {GSPLAT_ALPHA_MAX}, not at alpha_max="
-            f"{alpha_max}; train with --alpha-max {GSPLAT_ALPHA_MAX} for the same cap on every "
-            "backend",
-            stacklevel=3,
-        )
+    warn_alpha_max(alpha_max, stacklevel=4)
     n = means.shape[0]
     if n == 0:  # gsplat does not accept empty inputs; the answer is the background
         z = means.new_zeros

@@ -116,3 +116,59 @@ def compare(
         assert torch.equal(a.radii, b.radii)
         assert a.n_intersections <= b.n_intersections
     return a, b, ga, gb
+
+
+SURFEL_NAMES = ("means", "quats", "scales", "opacities", "feats", "means2d")
+
+
+def random_surfels(n: int, w: int, h: int, seed: int) -> tuple:
+    """A random surfel scene in front of a slightly turned camera, disks a few pixels wide or
+    more (so gsplat's footprints and ours cover the same pixels): (means, quats, scales [N, 2],
+    opacities, feats [N, 3], viewmat, K, w, h), float64 on the CPU."""
+    g = torch.Generator().manual_seed(seed)
+    d = torch.float64
+    means = (torch.rand(n, 3, generator=g, dtype=d) - 0.5) * torch.tensor([1.6, 1.2, 1.0], dtype=d)
+    means[:, 2] += 2.5
+    quats = torch.randn(n, 4, generator=g, dtype=d)
+    scales = 0.05 + 0.15 * torch.rand(n, 2, generator=g, dtype=d)
+    opac = 0.2 + 0.7 * torch.rand(n, generator=g, dtype=d)
+    feats = torch.rand(n, 3, generator=g, dtype=d)
+    f = 1.25 * w
+    K = torch.tensor([[f, 0, w / 2 + 0.3], [0, 1.04 * f, h / 2 - 0.4], [0, 0, 1]], dtype=d)
+    view = torch.eye(4, dtype=d)
+    skew = torch.tensor([[0, -0.1, 0.05], [0.1, 0, -0.08], [-0.05, 0.08, 0]], dtype=d)
+    view[:3, :3] = torch.linalg.matrix_exp(skew)
+    view[:3, 3] = torch.tensor([0.05, -0.02, 0.1], dtype=d)
+    return means, quats, scales, opac, feats, view, K, w, h
+
+
+def measure_surfels(scene: tuple, *, backend: str, device: str, background=None) -> dict:
+    """``backend`` (float32 on ``device``) against the reference (float64, CPU) on a surfel
+    scene (`random_surfels`), the same random weighting of features, alpha and normals
+    back-propagated. Depth is left out: gsplat composites centre depths (render/surfel_cuda.py).
+    Returns errors: "feats", "alpha", "normals" (max abs difference) and "grad <name>"
+    (`rel_err`) for the five inputs and means2d."""
+    from sharpsplat.render.surfel import rasterize_surfels
+
+    *params, view, K, w, h = scene
+    bg = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64) if background is None else background
+    runs = []
+    for b, dev, dt in ((backend, device, torch.float32), ("reference", "cpu", torch.float64)):
+        ps = [p.detach().to(dev, dt).requires_grad_(True) for p in params]
+        out = rasterize_surfels(*ps, view.to(dev, dt), K.to(dev, dt), w, h, backend=b,
+                                background=bg.to(dev, dt), alpha_max=0.999)  # fmt: skip
+        g = torch.Generator().manual_seed(321)
+        loss = sum((out[k] * torch.rand(out[k].shape, generator=g).to(dev, dt)).sum()
+                   for k in ("feats", "alpha", "normals"))  # fmt: skip
+        loss.backward()
+        grads = [p.grad for p in ps] + [out["means2d"].grad]
+        runs.append(({k: out[k].detach().cpu().double() for k in ("feats", "alpha", "normals")},
+                     [None if x is None else x.cpu().double() for x in grads]))  # fmt: skip
+    (a, ga), (r, gr) = runs
+    flat = [n for n, y in zip(SURFEL_NAMES, gr, strict=True) if y is None or not y.abs().max() > 0]
+    if flat:  # a check that such a gradient agrees would pass on anything
+        raise ValueError(f"the scene leaves the reference's gradient of {', '.join(flat)} at zero")
+    err = {k: (a[k] - r[k]).abs().max().item() for k in a}
+    for name, x, y in zip(SURFEL_NAMES, ga, gr, strict=True):
+        err[f"grad {name}"] = rel_err(x, y)
+    return err

@@ -43,6 +43,7 @@ GEOM_DIM = 15
 N_, U_, V_, CN, CU, CV, MU, CZ = 0, 3, 6, 9, 10, 11, 12, 14
 PARALLEL_EPS = 1e-10  # |d . n| below this: the ray runs along the plane (only rho2 counts)
 MEDIAN_T = 0.5  # the median depth is where transmittance first falls to this or below
+SURFEL_BACKENDS = ("cpu", "reference", "cuda")
 
 
 def camera_frame(
@@ -252,9 +253,10 @@ def rasterize_surfels(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
 ) -> dict[str, torch.Tensor]:
-    """Surfels rendered by ``backend``: "cpu" (our C++ kernel, float32) or "reference" (tile
+    """Surfels rendered by ``backend``: "cpu" (our C++ kernel, float32), "reference" (tile
     by tile with dense [pixels, surfels] matrices in plain PyTorch: slow, obvious, any float
-    dtype). Both composite the same geometry (`surfel_geometry`, one `camera_frame`).
+    dtype; both composite the same geometry, `surfel_geometry`, one `camera_frame`) or "cuda"
+    (gsplat's 2DGS kernels on CUDA tensors: render/surfel_cuda.py, where its semantics differ).
 
     Args: means [N, 3], quats [N, 4], scales [N, 2], opacities [N], feats [N, F] (composited
         as they are; the first three get ``background`` [3] behind them when given).
@@ -264,8 +266,18 @@ def rasterize_surfels(
         "radii": [N], "depths": [N] centre depths, "means2d": [N, 2] projected centres whose
         ``.grad`` after backward is the screen-space gradient, "n_intersections"}.
     """
-    if backend not in ("cpu", "reference"):
-        raise ValueError(f"surfels render on the 'cpu' or 'reference' backend, not {backend!r}")
+    if backend not in SURFEL_BACKENDS:
+        raise ValueError(
+            f"surfels render on the {', '.join(map(repr, SURFEL_BACKENDS))} backend, not {backend!r}"
+        )
+    if backend == "cuda":
+        from sharpsplat.render.surfel_cuda import rasterize_surfels_cuda
+
+        return rasterize_surfels_cuda(
+            means, quats, scales, opacities, feats, viewmat, K, width, height,
+            background=background, alpha_max=alpha_max, near_plane=near_plane,
+            far_plane=far_plane,
+        )  # fmt: skip
     # the camera frame in PyTorch for the reference; the cpu backend computes it in C++
     frame = None if backend == "cpu" else camera_frame(means, quats, scales, viewmat)
     with torch.no_grad():

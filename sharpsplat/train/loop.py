@@ -85,10 +85,6 @@ def train(config: TrainConfig, scene=None, *, stop_after: int | None = None) -> 
 
 
 def _pick_device(cfg: TrainConfig) -> torch.device:
-    if cfg.primitive == "2dgs":  # the surfel kernels are CPU code (no gsplat 2DGS path yet)
-        if cfg.device not in ("auto", "cpu"):
-            raise ValueError(f"--primitive 2dgs trains on the CPU; --device {cfg.device} is not")
-        return torch.device("cpu")
     if cfg.device != "auto":
         try:
             device = torch.device(cfg.device)

@@ -26,8 +26,6 @@ def check_primitive(cfg: Any) -> None:
     bad = []
     if cfg.strategy != "default":
         bad.append(f"--strategy {cfg.strategy} (use default)")
-    if cfg.backend not in ("auto", "cpu", "reference"):
-        bad.append(f"--backend {cfg.backend} (surfels render on cpu or reference)")
     if cfg.antialias != "none":
         bad.append(f"--antialias {cfg.antialias} (use none)")
     if cfg.densify.absgrad:

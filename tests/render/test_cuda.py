@@ -36,3 +36,14 @@ def test_cuda_means2d_grad_and_auto_backend():
     assert out.backend == "cuda"
     out.image.sum().backward()
     assert out.means2d.grad is not None and out.means2d.grad.shape == (100, 2)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cuda_surfels_parity(seed):
+    # gsplat's 2DGS kernels against the reference: images, alpha, normals and gradients (depth
+    # differs by definition: render/surfel_cuda.py). Never run yet: no GPU has been lent.
+    from sharpsplat.render.parity import measure_surfels, random_surfels
+
+    err = measure_surfels(random_surfels(60, 48, 40, seed), backend="cuda", device="cuda")
+    bad = {k: e for k, e in err.items() if e > (1e-4 if k.startswith("grad") else 1e-5)}
+    assert not bad, bad

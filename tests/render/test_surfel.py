@@ -206,3 +206,14 @@ def test_distortion_is_the_pairwise_sum():
     single = rasterize_surfels_reference(means[:1], quats[:1], scales[:1], opac[:1],
                                          torch.ones(1, 3, dtype=d), viewmat, K, W, H)  # fmt: skip
     assert single["distortion"].abs().max() < 1e-12  # one surfel: nothing to spread
+
+
+def test_the_surfel_parity_measure_passes_the_cpu_kernel():
+    # render/parity.py's surfel comparison (scripts/check_cuda.py runs it for cuda) on our kernel
+    from sharpsplat.render.parity import measure_surfels, random_surfels
+
+    err = measure_surfels(random_surfels(60, 48, 40, 0), backend="cpu", device="cpu")
+    assert {
+        f"grad {k}" for k in ("means", "quats", "scales", "opacities", "feats", "means2d")
+    } <= set(err)
+    assert all(e <= (1e-4 if k.startswith("grad") else 1e-5) for k, e in err.items()), err

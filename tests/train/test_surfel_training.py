@@ -57,11 +57,14 @@ def test_3dgs_ply_stays_3dgs(tiny_scene, tmp_path):
 @pytest.mark.parametrize(
     ("setting", "message"),
     [({"strategy": "mcmc"}, "--strategy mcmc"), ({"antialias": "mip"}, "--antialias mip"),
-     ({"backend": "cuda"}, "--backend cuda")],
+     ({"absgrad": True}, "--absgrad")],
 )  # fmt: skip
 def test_surfels_refuse_what_they_do_not_train_with(tiny_scene, tmp_path, setting, message):
+    absgrad = setting.pop("absgrad", False)
+    cfg = surfel_config(tmp_path / "run", **setting)
+    cfg.densify.absgrad = absgrad
     with pytest.raises(ValueError, match=f"--primitive 2dgs does not train with {message}"):
-        Trainer(surfel_config(tmp_path / "run", **setting), tiny_scene)
+        Trainer(cfg, tiny_scene)
 
 
 def test_depth_normals_of_a_tilted_plane():

@@ -68,8 +68,9 @@ def rasterize_surfels_cuda(
     if background is not None:
         bg[0, :3] = background
     scales3 = torch.cat([scales, torch.ones_like(scales[:, :1])], dim=-1)  # gsplat ignores the 3rd
+    # colours per camera, [1, N, F + 1]: gsplat appends its [1, N] depths to them
     render, alphas, normals_world, _, _, median, meta = rasterization_2dgs(
-        means, quats, scales3, opacities, colors, viewmat[None], K[None], width, height,
+        means, quats, scales3, opacities, colors[None], viewmat[None], K[None], width, height,
         near_plane=near_plane, far_plane=far_plane, sh_degree=None, packed=False,
         tile_size=16, backgrounds=bg, render_mode="RGB+ED", distloss=False,
     )  # fmt: skip

@@ -34,9 +34,10 @@ def _fake_rasterization_2dgs(
     normals, the median depth, and meta["gradient_2dgs"], the zeros [1, N, 2] that shift each
     surfel on the screen (so its gradient is the screen-space one)."""
     assert kw["render_mode"] == "RGB+ED" and kw["sh_degree"] is None
-    assert scales.shape == (means.shape[0], 3) and colors.dim() == 2
+    assert scales.shape == (means.shape[0], 3) and colors.shape[:2] == (1, means.shape[0])
     vm, K = viewmats[0], Ks[0]
     c, a, b, w = camera_frame(means, quats, scales[:, :2], vm)
+    colors = torch.cat((colors, c[None, :, 2:]), dim=-1)[0]  # as gsplat: + its [1, N] depths
     mu = project(c.detach(), K)
     # gsplat's densification tensor: zeros [1, N, 2], a shift of each surfel on the screen
     dens = torch.zeros(1, means.shape[0], 2, dtype=means.dtype, requires_grad=True)
@@ -45,12 +46,12 @@ def _fake_rasterization_2dgs(
     geom, normals = surfel_geometry(c + torch.cat([shift, torch.zeros_like(z)], -1), a, b, w, K)
     radius, rect, _ = surfel_footprint(c.detach(), a.detach(), b.detach(), mu,
                                        opacities.detach(), K, width, height, 0.01, 1e10)  # fmt: skip
-    allf = torch.cat([colors, c[:, 2:], normals], -1)  # gsplat appends the centre depth
+    allf = torch.cat([colors, normals], -1)
     f, alpha, _, median, _ = _composite_reference(geom, allf, opacities, radius, rect, K, width,
                                                   height, 0.999)  # fmt: skip
     alpha = alpha[..., None]
     bg = torch.cat([kw["backgrounds"][0], torch.zeros(1, dtype=means.dtype)])
-    nc = colors.shape[1] + 1
+    nc = colors.shape[1]
     comp = f[..., :nc] + (1 - alpha) * bg
     comp = torch.cat([comp[..., :-1], comp[..., -1:] / alpha.clamp(min=1e-10)], -1)
     normals_world = f[..., nc:] @ vm[:3, :3]  # R^T n, as gsplat's einsum

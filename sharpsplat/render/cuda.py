@@ -34,6 +34,17 @@ GSPLAT_ALPHA_MAX = 0.999
 _warned_alpha: set[float] = set()  # alpha_max values already warned about (once each)
 
 
+def gsplat_function(name: str):
+    """gsplat's function ``name``, or one RuntimeError line saying how to install gsplat."""
+    try:
+        import gsplat
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise RuntimeError(
+            "the 'cuda' backend needs gsplat 1.5.x: pip install .[cuda] (or use backend='cpu')"
+        ) from exc
+    return getattr(gsplat, name)
+
+
 def warn_alpha_max(alpha_max: float, stacklevel: int) -> None:
     """Warn once per process and value when ``alpha_max`` is not the cap gsplat's kernels use."""
     if abs(alpha_max - GSPLAT_ALPHA_MAX) > 1e-9 and alpha_max not in _warned_alpha:
@@ -67,12 +78,7 @@ def rasterize_cuda(
     absgrad: bool = False,
 ) -> RenderOutput:
     """Validated float32 CUDA inputs -> RenderOutput (contract: `sharpsplat.render.rasterize`)."""
-    try:
-        from gsplat import rasterization
-    except ImportError as exc:  # pragma: no cover - depends on the install
-        raise RuntimeError(
-            "the 'cuda' backend needs gsplat 1.5.x: pip install .[cuda] (or use backend='cpu')"
-        ) from exc
+    rasterization = gsplat_function("rasterization")
     warn_alpha_max(alpha_max, stacklevel=4)
     n = means.shape[0]
     if n == 0:  # gsplat does not accept empty inputs; the answer is the background

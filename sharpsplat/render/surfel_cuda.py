@@ -30,7 +30,7 @@ import weakref
 
 import torch
 
-from sharpsplat.render.cuda import warn_alpha_max
+from sharpsplat.render.cuda import gsplat_function, warn_alpha_max
 from sharpsplat.render.surfel import distortion
 
 
@@ -52,12 +52,7 @@ def rasterize_surfels_cuda(
 ) -> dict[str, torch.Tensor]:
     """`rasterize_surfels` on CUDA tensors through gsplat (arguments and outputs as there:
     means [N, 3], quats [N, 4], scales [N, 2], opacities [N], feats [N, F])."""
-    try:
-        from gsplat import rasterization_2dgs
-    except ImportError as exc:  # pragma: no cover - depends on the install
-        raise RuntimeError(
-            "the 'cuda' backend needs gsplat 1.5.x: pip install .[cuda] (or use backend='cpu')"
-        ) from exc
+    rasterization_2dgs = gsplat_function("rasterization_2dgs")
     warn_alpha_max(alpha_max, stacklevel=4)
     n, nf = means.shape[0], feats.shape[1]
     if n == 0:  # gsplat does not accept empty inputs: nothing in front of the background

@@ -11,6 +11,9 @@ then the SharpSplat / baseline ratios.
     .venv/bin/python benchmarks/bench_train.py --backend cuda  # the same runs through gsplat
     ... --backend cuda --compare-with benchmarks/results/train_cpu_town320.json   # vs the CPU
 
+``--against ../old`` times whole runs of this checkout and of another one (its own script, the
+same flags) in turn, A B B A, for a ratio both measured under the same load.
+
 ``--compare-with`` sets the results beside earlier ones (e.g. the CPU's, saved with --json) and
 exits 1 unless they are close: training PSNR within 1 dB, test PSNR within 3 dB and the final
 Gaussian count within a factor 1.33. A different rasterizer follows another trajectory, and
@@ -241,6 +244,13 @@ def main() -> int:
         help="instead: N steps of one SharpSplat run, the edge term on every other step "
         "(the edge term's own time cost, robust to load drift on a shared machine)",
     )
+    ap.add_argument(
+        "--against",
+        metavar="CHECKOUT",
+        help="instead: this checkout's runs and CHECKOUT's (its own bench_train.py, the same "
+        "flags) in turn, A B B A per --rounds, medians and this / that ratios",
+    )
+    ap.add_argument("--rounds", type=int, default=1, help="A B B A rounds of --against")
     ap.add_argument("--json", help="also write the results to this file")
     ap.add_argument("--compare-with", metavar="JSON", help="earlier results (--json) to compare")
     ap.add_argument("--report-every", type=int, default=250, help="progress line interval")
@@ -257,6 +267,8 @@ def main() -> int:
         return interleave(args, data)
 
     data = Path(args.data) if args.data else ensure_town(args.width, args.height)
+    if args.against:
+        return against(args, data, Path(args.against))
     results = []
     for mode in args.modes.split(","):
         # A fresh process per mode: its peak RSS is that mode's alone.
@@ -307,6 +319,60 @@ def main() -> int:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
     if args.compare_with:
         return compare_results(results, json.loads(Path(args.compare_with).read_text()))
+    return 0
+
+
+def _commit(checkout: Path) -> str:
+    out = subprocess.run(["git", "-C", str(checkout), "rev-parse", "--short", "HEAD"],
+                         capture_output=True, text=True)  # fmt: skip
+    return out.stdout.strip() or "?"
+
+
+def against(args: argparse.Namespace, data: Path, other: Path) -> int:
+    """Whole runs of this checkout (A) and ``other`` (B), each through its own bench_train.py
+    with the same flags, A B B A per round, so both see the machine's load alike; prints per
+    mode the medians of step time, it/s and peak RSS and the A / B ratios."""
+    script = other / "benchmarks" / "bench_train.py"
+    if not script.is_file():
+        raise SystemExit(f"bench_train: {other} has no benchmarks/bench_train.py")
+    flags = ["--data", str(data), "--steps", str(args.steps), "--modes", args.modes,
+             "--threads", str(args.threads), "--downscale", str(args.downscale),
+             "--backend", args.backend, "--seed", str(args.seed)]  # fmt: skip
+    sides = {"A": (Path(__file__), _commit(REPO)), "B": (script, _commit(other))}
+    runs: list[dict] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rnd in range(args.rounds):
+            for side in "ABBA":
+                out = Path(tmp) / f"{rnd}{side}{len(runs)}.json"
+                cmd = [sys.executable, str(sides[side][0]), *flags, "--json", str(out)]
+                print(f"round {rnd + 1}, {side} ({sides[side][1]})", file=sys.stderr)
+                if subprocess.run(cmd, stdout=subprocess.DEVNULL, env=os.environ.copy()).returncode:
+                    print(f"the {side} run failed", file=sys.stderr)
+                    return 1
+                for r in json.loads(out.read_text()):
+                    runs.append({"side": side, "commit": sides[side][1], **r})
+    summary = {}
+    print(f"\n{data.name}, {args.steps} steps, {args.threads or 'default'} threads: "
+          f"A {sides['A'][1]} against B {sides['B'][1]}, {args.rounds} x ABBA")  # fmt: skip
+    for mode in args.modes.split(","):
+        med = {}
+        for side in "AB":
+            rs = [r for r in runs if r["side"] == side and r["mode"] == mode]
+            med[side] = {k: statistics.median(r[k] for r in rs)
+                         for k in ("median_step_ms", "it_per_s", "peak_mem_mb")}  # fmt: skip
+            med[side]["loss_ms"] = statistics.median(r["median_ms"]["loss"] for r in rs)
+        ratio = {k: med["A"][k] / med["B"][k] for k in med["A"]}
+        summary[mode] = {"A": med["A"], "B": med["B"], "A_over_B": ratio}
+        print(f"  {mode}: step {med['A']['median_step_ms']:.1f} against "
+              f"{med['B']['median_step_ms']:.1f} ms (x{1 / ratio['median_step_ms']:.2f} faster), "
+              f"it/s {med['A']['it_per_s']:.2f} against {med['B']['it_per_s']:.2f}, loss phase "
+              f"{med['A']['loss_ms']:.1f} against {med['B']['loss_ms']:.1f} ms, peak RSS "
+              f"{med['A']['peak_mem_mb']:.0f} against {med['B']['peak_mem_mb']:.0f} MB")  # fmt: skip
+    if args.json:
+        res = {"data": str(data), "steps": args.steps, "threads": args.threads,
+               "rounds": args.rounds, "A": sides["A"][1], "B": sides["B"][1],
+               "summary": summary, "runs": runs}  # fmt: skip
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
     return 0
 
 

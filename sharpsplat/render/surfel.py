@@ -273,11 +273,13 @@ def rasterize_surfels(
     if backend == "cuda":
         from sharpsplat.render.surfel_cuda import rasterize_surfels_cuda
 
-        return rasterize_surfels_cuda(
+        out = rasterize_surfels_cuda(
             means, quats, scales, opacities, feats, viewmat, K, width, height,
             background=background, alpha_max=alpha_max, near_plane=near_plane,
             far_plane=far_plane,
         )  # fmt: skip
+        out["distortion"] = distortion(out["alpha"], out["depth"], out.pop("zz"))
+        return out
     # the camera frame in PyTorch for the reference; the cpu backend computes it in C++
     frame = None if backend == "cpu" else camera_frame(means, quats, scales, viewmat)
     with torch.no_grad():

@@ -31,7 +31,6 @@ import weakref
 import torch
 
 from sharpsplat.render.cuda import gsplat_function, warn_alpha_max
-from sharpsplat.render.surfel import distortion
 
 
 def rasterize_surfels_cuda(
@@ -51,7 +50,8 @@ def rasterize_surfels_cuda(
     far_plane: float,
 ) -> dict[str, torch.Tensor]:
     """`rasterize_surfels` on CUDA tensors through gsplat (arguments and outputs as there:
-    means [N, 3], quats [N, 4], scales [N, 2], opacities [N], feats [N, F])."""
+    means [N, 3], quats [N, 4], scales [N, 2], opacities [N], feats [N, F]), except that
+    "zz" [H, W, 1], the composited sum(w z^2), stands for the distortion."""
     rasterization_2dgs = gsplat_function("rasterization_2dgs")
     warn_alpha_max(alpha_max, stacklevel=4)
     n, nf = means.shape[0], feats.shape[1]
@@ -94,7 +94,7 @@ def rasterize_surfels_cuda(
         "alpha": alpha,
         "depth": depth,
         "median_depth": median[0],
-        "distortion": distortion(alpha, depth, zz),
+        "zz": zz,  # sum(w z^2): `rasterize_surfels` makes the distortion of it
         "normals": normals_world[0] @ viewmat[:3, :3].T,  # gsplat returns R^T n_camera
         "radii": radii.to(torch.int32),
         "depths": meta["depths"][0].detach(),
@@ -114,7 +114,7 @@ def _empty(
     i32 = torch.zeros(0, dtype=torch.int32, device=feats.device)
     return {
         "feats": out, "alpha": z(height, width, 1), "depth": z(height, width, 1),
-        "median_depth": z(height, width, 1), "distortion": z(height, width, 1),
+        "median_depth": z(height, width, 1), "zz": z(height, width, 1),
         "normals": z(height, width, 3), "radii": i32, "depths": z(0), "means2d": z(0, 2),
         "n_intersections": 0,
     }  # fmt: skip

@@ -1476,8 +1476,8 @@ def report(scene: str | None) -> str:
             refs.append((sc, PRIMITIVE_BASE[config], method, it))
         if config in CONFIG_BASE:
             refs.append((sc, CONFIG_BASE[config], method, it))
-        if "/" not in it and it != "2000":  # a longer budget against the 2000-step runs
-            refs.append((sc, config, method, "2000"))
+        if it.isdigit():  # a longer budget against each shorter one (2000; the paper's 7K, 15K)
+            refs += [(sc, config, method, b) for b in ("2000", "7000") if int(b) < int(it)]
         for ref in refs:
             if ref not in groups:
                 continue

@@ -235,6 +235,7 @@ def test_report_compares_methods_budgets_and_names_the_mask_source(protocol, tmp
         ("3dgs", 2000, 20.0),
         ("sharpsplat", 2000, 21.0),
         ("3dgs", 7000, 19.0),
+        ("3dgs", 15000, 19.5),
     ):
         for seed in (1, 2, 3):
             m = {"psnr": base + 0.01 * seed, "ssim": 0.8, "lpips": 0.2, "edge_psnr": 18.0}
@@ -252,6 +253,14 @@ def test_report_compares_methods_budgets_and_names_the_mask_source(protocol, tmp
         ln for ln in text.splitlines() if "nearcam/3dgs 7000 − 2000 iterations | 3/3 | PSNR" in ln
     ]
     assert len(budget) == 1 and budget[0].endswith("| worse |")
+    # the paper's 15K against its 7K (better here) and against 2000 (worse)
+    longer = {
+        ref: [ln for ln in text.splitlines()
+              if f"nearcam/3dgs 15000 − {ref} iterations | 3/3 | PSNR" in ln]
+        for ref in (2000, 7000)
+    }  # fmt: skip
+    assert len(longer[7000]) == 1 and longer[7000][0].endswith("| better |")
+    assert len(longer[2000]) == 1 and longer[2000][0].endswith("| worse |")
 
 
 def test_report_marks_undefined_spreads_and_intervals(protocol, tmp_path, monkeypatch):

@@ -21,7 +21,10 @@ Images and alpha agree with the reference where none of these applies (a GPU che
 ``scripts/check_cuda.py``, ``tests/render/test_cuda.py``); nothing here has run on a GPU yet.
 ``normals`` come back in the camera frame (gsplat turns them into the world frame; undone
 here), ``means2d.grad`` is gsplat's screen-space densification gradient (``gradient_2dgs``),
-filled by a hook as the 3DGS cuda backend does (render/cuda.py).
+filled by a hook as the 3DGS cuda backend does (render/cuda.py). gsplat's kernel forms it
+from the ray transform's translation gradient times the depth (the derivative of a screen
+shift, as ours) but reads that gradient while its threads are still adding to it, so it may
+differ from the exact sum; the GPU check's "grad means2d" will say by how much.
 """
 
 from __future__ import annotations

@@ -322,23 +322,20 @@ def main() -> int:
     return 0
 
 
-def _commit(checkout: Path) -> str:
-    out = subprocess.run(["git", "-C", str(checkout), "rev-parse", "--short", "HEAD"],
-                         capture_output=True, text=True)  # fmt: skip
-    return out.stdout.strip() or "?"
-
-
 def against(args: argparse.Namespace, data: Path, other: Path) -> int:
     """Whole runs of this checkout (A) and ``other`` (B), each through its own bench_train.py
     with the same flags, A B B A per round, so both see the machine's load alike; prints per
     mode the medians of step time, it/s and peak RSS and the A / B ratios."""
+    from protocol import git_rev  # the protocol's own commit stamp (stdlib only)
+
     script = other / "benchmarks" / "bench_train.py"
     if not script.is_file():
         raise SystemExit(f"bench_train: {other} has no benchmarks/bench_train.py")
     flags = ["--data", str(data), "--steps", str(args.steps), "--modes", args.modes,
              "--threads", str(args.threads), "--downscale", str(args.downscale),
-             "--backend", args.backend, "--seed", str(args.seed)]  # fmt: skip
-    sides = {"A": (Path(__file__), _commit(REPO)), "B": (script, _commit(other))}
+             "--backend", args.backend, "--seed", str(args.seed),
+             "--lambda-edge", str(args.lambda_edge)]  # fmt: skip
+    sides = {"A": (Path(__file__), git_rev(REPO)), "B": (script, git_rev(other))}
     runs: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         for rnd in range(args.rounds):

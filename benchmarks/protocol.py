@@ -393,7 +393,7 @@ def run_one(
             "per_view": per_view,
             "train_wall_s": None,
             **({"resumed_from_step": resumed_from} if resumed_from else {}),
-            "git": _git_rev(),
+            "git": git_rev(),
             "machine": cpu_model(),
         }
         return record
@@ -526,7 +526,7 @@ def rescore(
             run = run / f"it{rec['iterations']}_seed{rec['seed']}"
             if (run / "point_cloud" / f"iteration_{rec['iteration']}").is_dir():
                 rec["geometry"] = mesh_geometry(run, rec["iteration"], scene_dir(rec["scene"]))
-                rec["geometry_git"] = _git_rev()
+                rec["geometry_git"] = git_rev()
                 _write_json(path, rec)
                 done += 1
                 chamfer = rec["geometry"]["chamfer"]
@@ -655,10 +655,11 @@ def _json_default(x):
     return None if isinstance(x, float) and math.isnan(x) else str(x)
 
 
-def _git_rev() -> str:
+def git_rev(repo: Path = REPO) -> str:
+    """The short commit of the checkout at ``repo`` ("unknown" without git)."""
     try:
         out = subprocess.run(
-            ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+            ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
             capture_output=True,
             text=True,
             check=True,

@@ -116,7 +116,7 @@ def _render_surfels(
     K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
     if background is not None:
         background = background.to(device=device, dtype=torch.float32)
-    b = resolve_backend(backend, torch.device(device))
+    b = resolve_backend(backend, device)
     if b != "cpu":  # the reference's and gsplat's colours: PyTorch on any device
         colors = sh_colors(degree, model.sh(degree), model.means, viewmat)
     else:  # the model's two SH tensors read in place

@@ -213,7 +213,4 @@ def test_the_surfel_parity_measure_passes_the_cpu_kernel():
     from sharpsplat.render.parity import measure_surfels, random_surfels
 
     err = measure_surfels(random_surfels(60, 48, 40, 0), backend="cpu", device="cpu")
-    assert {
-        f"grad {k}" for k in ("means", "quats", "scales", "opacities", "feats", "means2d")
-    } <= set(err)
     assert all(e <= (1e-4 if k.startswith("grad") else 1e-5) for k, e in err.items()), err

@@ -10,6 +10,13 @@ process tree, which other jobs on the machine move less) are reported as medians
 
     .venv/bin/python benchmarks/bench_build.py --against ../old --repeats 2 --out results/build.json
     .venv/bin/python benchmarks/bench_build.py --setup --against ../old
+    .venv/bin/python benchmarks/bench_build.py --setup --remove-browser --against ../old
+        # as on a fresh machine: Chromium purged (as root) before every set-up
+
+With ``--remove-browser`` the Debian packages Chromium came with are purged, and apt's package
+lists and downloads deleted, before each set-up, so a set-up that installs them pays what it
+would on a new machine; ``--setup-args`` passes options to both sides' ``scripts/setup`` (an
+older script ignores them).
 """
 
 from __future__ import annotations
@@ -48,14 +55,37 @@ def build_once(checkout: Path) -> tuple[float, float]:
         return timed(cmd, checkout, env, f"building {checkout}")
 
 
-def setup_once(checkout: Path) -> tuple[float, float]:
-    """(wall s, CPU s) of ``scripts/setup`` in a fresh clone of `checkout`'s HEAD."""
+_BROWSER_PACKAGES = ("chromium", "chromium-driver", "chromium-common", "chromium-sandbox")
+
+
+def remove_browser() -> None:
+    """Purge Chromium and what apt installed with it, and apt's lists and downloaded packages,
+    so the next set-up installs them as on a fresh machine."""
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    query = ["dpkg-query", "-W", "-f", "${Package} ${Status}\\n", *_BROWSER_PACKAGES]
+    listed = subprocess.run(query, capture_output=True, text=True).stdout.splitlines()
+    installed = [ln.split()[0] for ln in listed if ln.endswith(" installed")]
+    cmds = [["apt-get", "autoremove", "--purge", "-y", "-q"], ["apt-get", "clean"]]
+    if installed:
+        cmds.insert(0, ["apt-get", "purge", "-y", "-q", *installed])
+    for cmd in cmds:
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(
+                f"bench_build: {' '.join(cmd[:2])} failed: {done.stderr.strip()[-300:]}"
+            )
+    subprocess.run("rm -rf /var/lib/apt/lists/*", shell=True, check=True)
+
+
+def setup_once(checkout: Path, extra: list[str] | None = None) -> tuple[float, float]:
+    """(wall s, CPU s) of ``scripts/setup [extra]`` in a fresh clone of `checkout`'s HEAD."""
     with tempfile.TemporaryDirectory(prefix="bench_setup_") as tmp:
         clone = Path(tmp) / "clone"
         git = ["git", "-c", "advice.detachedHead=false", "clone", "-q", str(checkout), str(clone)]
         subprocess.run(git, check=True)
         env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
-        return timed(["bash", "scripts/setup"], clone, env, f"set-up of {checkout}")
+        cmd = ["bash", "scripts/setup", *(extra or [])]
+        return timed(cmd, clone, env, f"set-up of {checkout}")
 
 
 def main() -> int:
@@ -63,14 +93,27 @@ def main() -> int:
     ap.add_argument("--against", required=True, type=Path, help="the other checkout (B)")
     ap.add_argument("--repeats", type=int, default=2, help="builds per checkout")
     ap.add_argument("--setup", action="store_true", help="time scripts/setup of a fresh clone")
+    ap.add_argument("--setup-args", default="", help="options for scripts/setup, e.g. --browser")
+    ap.add_argument(
+        "--remove-browser",
+        action="store_true",
+        help="purge Chromium (apt, as root) before each set-up, as on a fresh machine",
+    )
     ap.add_argument("--out", type=Path, help="write the result as JSON here")
     ap.add_argument("--note", default="", help="the conditions, stored with the result")
     args = ap.parse_args()
+    if (args.setup_args or args.remove_browser) and not args.setup:
+        ap.error("--setup-args and --remove-browser go with --setup")
+    if args.remove_browser and os.geteuid() != 0:
+        ap.error("--remove-browser needs root (apt-get)")
+    extra = args.setup_args.split()
     sides = {"A": REPO, "B": args.against.resolve()}
     times: dict[str, list[tuple[float, float]]] = {"A": [], "B": []}
     for i in range(2 * args.repeats):
         k = "A" if i % 4 in (0, 3) else "B"
-        times[k].append((setup_once if args.setup else build_once)(sides[k]))
+        if args.remove_browser:
+            remove_browser()
+        times[k].append(setup_once(sides[k], extra) if args.setup else build_once(sides[k]))
         print(f"[{i + 1}/{2 * args.repeats}] {k}: {times[k][-1][0]:.1f} s wall, "
               f"{times[k][-1][1]:.1f} s CPU", file=sys.stderr)  # fmt: skip
     med = {k: [statistics.median(t[j] for t in v) for j in (0, 1)] for k, v in times.items()}
@@ -84,6 +127,7 @@ def main() -> int:
             "a": str(sides["A"]), "b": str(sides["B"]), "cpu": cpu_model(),
             "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "note": args.note,
             "what": "scripts/setup of a fresh clone" if args.setup else "build_extensions",
+            "setup_args": extra, "remove_browser": args.remove_browser,
             "runs": {k: [{"wall_s": round(w, 2), "cpu_s": round(c, 2)} for w, c in v]
                      for k, v in times.items()},
             "median_wall_s": {k: round(m[0], 2) for k, m in med.items()},

@@ -83,8 +83,8 @@ def unavailable_reason() -> str | None:
         return "selenium is not installed (pip install -e .[dev])"
     if find_chromium() is None:
         return (
-            "no Chromium + chromedriver found (Debian: apt-get install chromium chromium-driver; "
-            "or set SHARPSPLAT_CHROMIUM and SHARPSPLAT_CHROMEDRIVER)"
+            "no Chromium + chromedriver found (as root: scripts/setup --browser, or apt-get install "
+            "chromium chromium-driver; or set SHARPSPLAT_CHROMIUM and SHARPSPLAT_CHROMEDRIVER)"
         )
     return None
 

@@ -840,6 +840,65 @@ def resolution(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]
     return head + rows
 
 
+# The goal the method is held to (docs/evaluation.md, "The goal"): against 3DGS on the same
+# engine and budget, edge-band MSE at least 10 % lower, i.e. edge PSNR up by 10 log10(1 / 0.9)
+# dB with its interval above zero; GMSD better; PSNR, SSIM and LPIPS not worse. Variants at
+# their default lambda_edge only (the sweep's other lambdas are not candidates).
+GOAL_EDGE_DB = 10 * math.log10(1 / 0.9)
+GOAL_VARIANTS = ("sharpsplat", "sharpsplat-building", "sharpsplat-edgedens")
+_GOAL_NOT_WORSE = (("psnr", "PSNR"), ("ssim", "SSIM"), ("lpips", "LPIPS"))
+
+
+def goal_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
+    """Each default-lambda variant against 3DGS of its engine at each final budget with two
+    seeds or more a side (Welch, as the report's main table), checked against the goal; then
+    one line per scene saying whether any variant meets it at any budget."""
+    rows, met_by_scene = [], {}
+    for sc, config, method, it in order:
+        ref = (sc, config, "3dgs", it)
+        if method not in GOAL_VARIANTS or not it.isdigit() or ref not in groups:
+            continue
+        a_runs, b_runs = groups[(sc, config, method, it)], groups[ref]
+        cells, missed = [], []
+        for k, label in (("edge_psnr", "edge PSNR"), ("gmsd", "GMSD")):
+            a, b = _values(a_runs, k), _values(b_runs, k)
+            if len(a) < 2 or len(b) < 2:
+                break
+            lo, hi = _welch_ci(a, b)
+            d = statistics.fmean(a) - statistics.fmean(b)
+            cells.append(f"{d:+.3f} {_ci_cell(lo, hi, '.3f')}")
+            if verdict(k, lo, hi) != "better":
+                missed.append(f"{label} not better")
+            elif k == "edge_psnr" and d < GOAL_EDGE_DB:
+                missed.append(f"edge PSNR +{d:.2f} < +{GOAL_EDGE_DB:.2f} dB")
+        else:
+            worse = []
+            for k, label in _GOAL_NOT_WORSE:
+                a, b = _values(a_runs, k), _values(b_runs, k)
+                if a and b and verdict(k, *_welch_ci(a, b)) == "worse":
+                    worse.append(label)
+            if worse:
+                missed.append(", ".join(worse) + " worse")
+            n = f"{len(_values(a_runs, 'edge_psnr'))}/{len(_values(b_runs, 'edge_psnr'))}"
+            status = "met" if not missed else "not met: " + "; ".join(missed)
+            met_by_scene.setdefault(sc, []).append((not missed, f"{config}/{method} @ {it}"))
+            rows.append(f"| {sc} | {config} | {method} | {it} | {n} | {cells[0]} | {cells[1]} | "
+                        f"{', '.join(worse) or 'none'} | {status} |")  # fmt: skip
+    if not rows:
+        return []
+    head = [f"The goal (each default-λ variant against 3DGS of its engine, Welch 95 % intervals, "
+            f"two seeds or more a side): edge PSNR better by at least +{GOAL_EDGE_DB:.2f} dB (10 % "
+            f"lower edge-band MSE) with its interval above zero, GMSD better, PSNR, SSIM and "
+            f"LPIPS not worse:", "",
+            "| scene | config | method | iter | seeds | Δ edge PSNR [95 % CI] | Δ GMSD [95 % CI] | "
+            "worse on | goal |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    summary = ["", "Per scene: " + "; ".join(
+        f"{sc} " + (f"met by {', '.join(w for ok, w in v if ok)}" if any(ok for ok, _ in v)
+                    else f"not met ({len(v)} comparison{'s' if len(v) > 1 else ''})")
+        for sc, v in met_by_scene.items())]  # fmt: skip
+    return head + rows + summary
+
+
 def mechanism_figure(pairs: list[tuple[str, str, str]], iteration: int, out: Path) -> Path:
     """The mechanism as a picture: L_edge of 3DGS and of a method, each seed a line from its
     3DGS run to its run with the edge term (same scene, configuration, seed), on training views
@@ -1460,6 +1519,8 @@ def report(scene: str | None) -> str:
                                      else " (whole image: no building masks)")
         for sc in shown if sc in SCENES)]  # fmt: skip
     lines += reconstructions(recs)
+    if goal := goal_rows(groups, order):
+        lines += ["", *goal]
     lines += ["", "| scene | iter | A − B | seeds | metric | Δ (A − B) | 95 % CI | verdict |",
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     verdicts = []

@@ -394,3 +394,43 @@ def test_resolution_rows_compare_each_method_with_its_3dgs(protocol):
     assert int(cells[8]) == protocol.seeds_for_half_width(0.4, 0.2, protocol.PAPER_GAIN_DB)
     assert protocol.resolution({("s", "c", "3dgs", "7000"): groups[("s", "c", "3dgs", "7000")]},
                                [("s", "c", "3dgs", "7000")]) == []  # fmt: skip
+
+
+def test_goal_rows_check_each_default_variant_against_its_3dgs(protocol):
+    def runs(edge, gmsd, psnr):
+        return [{"seed": i + 1, "mean": {"edge_psnr": e, "gmsd": g, "psnr": p, "ssim": 0.9,
+                                         "lpips": 0.1}}
+                for i, (e, g, p) in enumerate(zip(edge, gmsd, psnr, strict=True))]  # fmt: skip
+
+    base = runs([20.0, 20.1, 19.9], [0.10, 0.11, 0.09], [25.0, 25.1, 24.9])
+    groups = {
+        ("s", "c", "3dgs", "7000"): base,
+        # +0.6 dB edge PSNR, GMSD lower, PSNR the same: the goal is met
+        ("s", "c", "sharpsplat", "7000"): runs([20.6, 20.7, 20.5], [0.05, 0.06, 0.04],
+                                               [25.0, 25.1, 24.9]),
+        # a large edge gain bought with PSNR: not met, and says why
+        ("s", "c", "sharpsplat-building", "7000"): runs([21.0, 21.1, 20.9], [0.05, 0.06, 0.04],
+                                                        [24.0, 24.1, 23.9]),
+        # resolved but below the 10 % MSE bar
+        ("s", "c", "sharpsplat-edgedens", "7000"): runs([20.3, 20.4, 20.2], [0.05, 0.06, 0.04],
+                                                        [25.0, 25.1, 24.9]),
+        ("s", "c", "sharpsplat-l0.1", "7000"): runs([22.0] * 3, [0.0] * 3, [25.0] * 3),  # a sweep
+        ("s", "c", "sharpsplat", "2000/7000"): base,  # part-way: not a budget of its own
+        ("t", "c", "sharpsplat", "7000"): base,  # no 3DGS to compare with
+    }  # fmt: skip
+    lines = protocol.goal_rows(groups, sorted(groups))
+    rows = {ln.split("|")[3].strip(): ln for ln in lines if ln.startswith("| s |")}
+    assert set(rows) == {"sharpsplat", "sharpsplat-building", "sharpsplat-edgedens"}
+    assert rows["sharpsplat"].rstrip().endswith("| none | met |") and "+0.600" in rows["sharpsplat"]
+    assert rows["sharpsplat-building"].rstrip().endswith("| PSNR | not met: PSNR worse |")
+    assert "not met: edge PSNR +0.30 < +0.46 dB |" in rows["sharpsplat-edgedens"]
+    assert lines[-1] == "Per scene: s met by c/sharpsplat @ 7000"
+    assert protocol.GOAL_EDGE_DB == pytest.approx(0.4576, abs=1e-4)
+    # not better: the interval reaches zero
+    flat = {("s", "c", "3dgs", "7000"): base, ("s", "c", "sharpsplat", "7000"): base}
+    lines = protocol.goal_rows(flat, sorted(flat))
+    assert "not met: edge PSNR not better; GMSD not better" in lines[-3]
+    assert lines[-1] == "Per scene: s not met (1 comparison)"
+    assert (
+        protocol.goal_rows({("s", "c", "3dgs", "7000"): base}, [("s", "c", "3dgs", "7000")]) == []
+    )

@@ -840,6 +840,48 @@ def resolution(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]
     return head + rows
 
 
+def headline_rows(groups: dict[tuple, list[dict]]) -> list[str]:
+    """The paper's protocol at a glance (the README's table): per scene on its stable engine
+    (`_SCENE_CONFIGS`) and each final budget both methods reached, the runs a side, test PSNR
+    (mean ± seed sd), SharpSplat − 3DGS in PSNR and edge PSNR with Welch 95 % intervals and
+    verdicts, and the held-out L_edge's relative change."""
+    rows = []
+    for sc, config in _SCENE_CONFIGS:
+        budgets = sorted(
+            {k[3] for k in groups if k[:2] == (sc, config) and k[3].isdigit()}, key=int
+        )
+        for it in budgets:
+            a_runs = groups.get((sc, config, "sharpsplat", it))
+            b_runs = groups.get((sc, config, "3dgs", it))
+            if not a_runs or not b_runs:
+                continue
+            cells = []
+            for k in ("psnr", "edge_psnr"):
+                a, b = _values(a_runs, k), _values(b_runs, k)
+                lo, hi = _welch_ci(a, b) if len(a) > 1 and len(b) > 1 else (math.nan, math.nan)
+                d = statistics.fmean(a) - statistics.fmean(b)
+                v = verdict(k, lo, hi) if not math.isnan(lo) else "one run a side"
+                cells.append(f"{d:+.2f} {_ci_cell(lo, hi, '.2f')} {v}".replace(" – ", " "))
+            la, lb = _values(a_runs, "edge_loss"), _values(b_runs, "edge_loss")
+            led = (
+                f"{100 * (statistics.fmean(la) / statistics.fmean(lb) - 1):+.0f} %"
+                if la and lb
+                else "–"
+            )
+            sa, sb = _stats(a_runs), _stats(b_runs)
+            psnr = [f"{x['psnr']:.2f}" + ("" if math.isnan(x["psnr_sd"]) else f" ± {x['psnr_sd']:.2f}")
+                    for x in (sb, sa)]  # fmt: skip
+            rows.append(f"| {sc} | {config} | {it} | {sa['n']}/{sb['n']} | {psnr[0]} | {psnr[1]} | "
+                        f"{cells[0]} | {cells[1]} | {led} |")  # fmt: skip
+    if not rows:
+        return []
+    return ["The paper's protocol at a glance (each scene on its stable engine; SharpSplat = "
+            "λ_edge 0.01, the paper's image-wide term; Welch 95 % intervals over seeds):", "",
+            "| scene | engine | iter | seeds | 3DGS PSNR | SharpSplat PSNR | Δ PSNR [95 % CI] | "
+            "Δ edge PSNR [95 % CI] | held-out L_edge |",
+            "|---|---|---|---|---|---|---|---|---|", *rows]  # fmt: skip
+
+
 # The goal the method is held to (docs/evaluation.md, "The goal"): against 3DGS on the same
 # engine and budget, edge-band MSE at least 10 % lower, i.e. edge PSNR up by 10 log10(1 / 0.9)
 # dB with its interval above zero; GMSD better; PSNR, SSIM and LPIPS not worse. Variants at
@@ -1519,6 +1561,8 @@ def report(scene: str | None) -> str:
                                      else " (whole image: no building masks)")
         for sc in shown if sc in SCENES)]  # fmt: skip
     lines += reconstructions(recs)
+    if head := headline_rows(groups):
+        lines += ["", *head]
     if goal := goal_rows(groups, order):
         lines += ["", *goal]
     lines += ["", "| scene | iter | A − B | seeds | metric | Δ (A − B) | 95 % CI | verdict |",

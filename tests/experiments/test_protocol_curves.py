@@ -434,3 +434,33 @@ def test_goal_rows_check_each_default_variant_against_its_3dgs(protocol):
     assert (
         protocol.goal_rows({("s", "c", "3dgs", "7000"): base}, [("s", "c", "3dgs", "7000")]) == []
     )
+
+
+def test_headline_rows_give_each_scenes_budgets_on_its_engine(protocol):
+    def runs(psnrs, loss):
+        return [{"seed": i + 1, "num_gaussians": 1, "train_wall_s": 1.0,
+                 "per_view": {"a": {"psnr": p}},
+                 "mean": {"psnr": p, "edge_psnr": p - 2.0, "edge_loss": loss}}
+                for i, p in enumerate(psnrs)]  # fmt: skip
+
+    groups = {
+        ("town96", "nearcam-far", "3dgs", "2000"): runs([29.0, 29.1, 28.9], 0.05),
+        ("town96", "nearcam-far", "sharpsplat", "2000"): runs([29.5, 29.6, 29.4], 0.04),
+        ("town96", "nearcam-far", "sharpsplat", "2000/7000"): runs([29.5], 0.04),  # part-way
+        ("town96", "nearcam", "sharpsplat", "2000"): runs([20.0, 20.1], 0.04),  # not its engine
+        ("sheffield", "nearcam", "3dgs", "7000"): runs([30.2], 0.04),
+        ("sheffield", "nearcam", "sharpsplat", "7000"): runs([30.19], 0.03),
+        ("entry-P10", "nearcam", "3dgs", "7000"): runs([22.0, 22.1], 0.04),  # no SharpSplat
+    }  # fmt: skip
+    lines = protocol.headline_rows(groups)
+    rows = [ln for ln in lines if ln.startswith("| ")][1:]  # past the header
+    assert len(rows) == 2
+    town = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert town[:6] == ["town96", "nearcam-far", "2000", "3/3", "29.00 ± 0.10", "29.50 ± 0.10"]
+    assert town[6].startswith("+0.50 [+0.") and town[6].endswith("better")
+    assert town[7].startswith("+0.50 [") and town[8] == "-20 %"
+    flight = [c.strip() for c in rows[1].strip("|").split("|")]
+    assert flight[3:7] == ["1/1", "30.20", "30.19", "-0.01 one run a side"]
+    assert (
+        protocol.headline_rows({("town96", "nearcam-far", "3dgs", "2000"): runs([1.0], 0.1)}) == []
+    )

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from sharpsplat.mesh.o3d import open3d
+
 DEFAULT_SAMPLES = 200_000
 DEFAULT_SEED = 0
 THRESHOLD_FRACTIONS = (0.02, 0.05, 0.1)  # of the median building height
@@ -135,7 +137,7 @@ class _Closest:
     """Exact closest points on a triangle mesh (Open3D RaycastingScene, float32)."""
 
     def __init__(self, v: np.ndarray, t: np.ndarray):
-        import open3d as o3d
+        o3d = open3d()
 
         self.origin = v.mean(0) if len(v) else np.zeros(3)  # float32 precision near the data
         self.scene = o3d.t.geometry.RaycastingScene()
@@ -147,7 +149,7 @@ class _Closest:
 
     def query(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(distance [N], normal of the nearest triangle [N, 3])."""
-        import open3d as o3d
+        o3d = open3d()
 
         if len(pts) == 0:
             return np.zeros(0), np.zeros((0, 3))

@@ -25,6 +25,7 @@ import numpy as np
 
 from sharpsplat.atomic import atomic_write_text
 from sharpsplat.mesh.io import MESH_EXTENSIONS, check_mesh_extension, write_mesh
+from sharpsplat.mesh.o3d import open3d
 
 DEFAULT_VOXEL_DIVISOR = 256  # voxel = extent / this; /512 was worse on the town (docs/mesh.md)
 DEFAULT_TRUNC_VOXELS = 4.0  # TSDF truncation, in voxels
@@ -77,8 +78,8 @@ def fuse_depth_maps(
         ``open3d.geometry.TriangleMesh`` (legacy) with vertex colours and normals (may be
         empty).
     """
-    import open3d as o3d
-    import open3d.core as o3c
+    o3d = open3d()
+    o3c = o3d.core
 
     if not (voxel > 0 and math.isfinite(voxel)):
         raise ValueError(f"voxel size must be a positive number, got {voxel}")

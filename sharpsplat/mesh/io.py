@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from sharpsplat.mesh.o3d import open3d
+
 MESH_EXTENSIONS = (".ply", ".obj", ".glb", ".gltf")
 
 # glTF root node rotation: world z-up -> glTF y-up (-90 degrees about x), as x, y, z, w.
@@ -64,7 +66,7 @@ def _arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.nd
 
 def write_mesh(mesh: Any, path: str | os.PathLike) -> list[Path]:
     """Writes an ``open3d.geometry.TriangleMesh`` by extension; returns the files written."""
-    import open3d as o3d
+    o3d = open3d()
 
     path = Path(path)
     ext = check_mesh_extension(path)
@@ -208,7 +210,7 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     if ext in (".glb", ".gltf"):
         v, t = _read_gltf(path)
     else:
-        import open3d as o3d
+        o3d = open3d()
 
         m = o3d.io.read_triangle_mesh(str(path))
         v, t = np.asarray(m.vertices, np.float64), np.asarray(m.triangles, np.int64)

@@ -10,12 +10,12 @@ process tree, which other jobs on the machine move less) are reported as medians
 
     .venv/bin/python benchmarks/bench_build.py --against ../old --repeats 2 --out results/build.json
     .venv/bin/python benchmarks/bench_build.py --setup --against ../old
-    .venv/bin/python benchmarks/bench_build.py --setup --remove-browser --against ../old
-        # as on a fresh machine: Chromium purged (as root) before every set-up
+    .venv/bin/python benchmarks/bench_build.py --setup --fresh-system --against ../old
+        # as on a new machine: set-up's apt packages purged (as root) before every set-up
 
-With ``--remove-browser`` the Debian packages Chromium came with are purged, and apt's package
-lists and downloads deleted, before each set-up, so a set-up that installs them pays what it
-would on a new machine; ``--setup-args`` passes options to both sides' ``scripts/setup`` (an
+With ``--fresh-system`` the Debian packages set-up installs (Chromium with what it brought,
+libusb-1.0) are purged, and apt's package lists and downloads deleted, before each set-up, so a
+set-up that installs them pays what it would on a new machine; ``--setup-args`` passes options to both sides' ``scripts/setup`` (an
 older script ignores them).
 """
 
@@ -55,14 +55,18 @@ def build_once(checkout: Path) -> tuple[float, float]:
         return timed(cmd, checkout, env, f"building {checkout}")
 
 
-_BROWSER_PACKAGES = ("chromium", "chromium-driver", "chromium-common", "chromium-sandbox")
+# what scripts/setup installs with apt (and what Chromium brings), removed again
+_SYSTEM_PACKAGES = (
+    "chromium", "chromium-driver", "chromium-common", "chromium-sandbox", "libusb-1.0-0",
+)  # fmt: skip
 
 
-def remove_browser() -> None:
-    """Purge Chromium and what apt installed with it, and apt's lists and downloaded packages,
-    so the next set-up installs them as on a fresh machine."""
+def fresh_system() -> None:
+    """Purge the system packages set-up installs (Chromium and what came with it, libusb-1.0)
+    and apt's lists and downloaded packages, so the next set-up installs them as on a new
+    machine."""
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    query = ["dpkg-query", "-W", "-f", "${Package} ${Status}\\n", *_BROWSER_PACKAGES]
+    query = ["dpkg-query", "-W", "-f", "${Package} ${Status}\\n", *_SYSTEM_PACKAGES]
     listed = subprocess.run(query, capture_output=True, text=True).stdout.splitlines()
     installed = [ln.split()[0] for ln in listed if ln.endswith(" installed")]
     cmds = [["apt-get", "autoremove", "--purge", "-y", "-q"], ["apt-get", "clean"]]
@@ -95,24 +99,24 @@ def main() -> int:
     ap.add_argument("--setup", action="store_true", help="time scripts/setup of a fresh clone")
     ap.add_argument("--setup-args", default="", help="options for scripts/setup, e.g. --browser")
     ap.add_argument(
-        "--remove-browser",
+        "--fresh-system",
         action="store_true",
-        help="purge Chromium (apt, as root) before each set-up, as on a fresh machine",
+        help="purge set-up's apt packages (as root) before each set-up, as on a new machine",
     )
     ap.add_argument("--out", type=Path, help="write the result as JSON here")
     ap.add_argument("--note", default="", help="the conditions, stored with the result")
     args = ap.parse_args()
-    if (args.setup_args or args.remove_browser) and not args.setup:
-        ap.error("--setup-args and --remove-browser go with --setup")
-    if args.remove_browser and os.geteuid() != 0:
-        ap.error("--remove-browser needs root (apt-get)")
+    if (args.setup_args or args.fresh_system) and not args.setup:
+        ap.error("--setup-args and --fresh-system go with --setup")
+    if args.fresh_system and os.geteuid() != 0:
+        ap.error("--fresh-system needs root (apt-get)")
     extra = args.setup_args.split()
     sides = {"A": REPO, "B": args.against.resolve()}
     times: dict[str, list[tuple[float, float]]] = {"A": [], "B": []}
     for i in range(2 * args.repeats):
         k = "A" if i % 4 in (0, 3) else "B"
-        if args.remove_browser:
-            remove_browser()
+        if args.fresh_system:
+            fresh_system()
         times[k].append(setup_once(sides[k], extra) if args.setup else build_once(sides[k]))
         print(f"[{i + 1}/{2 * args.repeats}] {k}: {times[k][-1][0]:.1f} s wall, "
               f"{times[k][-1][1]:.1f} s CPU", file=sys.stderr)  # fmt: skip
@@ -127,7 +131,7 @@ def main() -> int:
             "a": str(sides["A"]), "b": str(sides["B"]), "cpu": cpu_model(),
             "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "note": args.note,
             "what": "scripts/setup of a fresh clone" if args.setup else "build_extensions",
-            "setup_args": extra, "remove_browser": args.remove_browser,
+            "setup_args": extra, "fresh_system": args.fresh_system,
             "runs": {k: [{"wall_s": round(w, 2), "cpu_s": round(c, 2)} for w, c in v]
                      for k, v in times.items()},
             "median_wall_s": {k: round(m[0], 2) for k, m in med.items()},

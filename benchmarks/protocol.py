@@ -1246,6 +1246,10 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     # 1.9 dB at 7000), paired with the 3DGS seeds above on the same reconstructions
     ("fountain-P11", "nearcam-ds1000", "sharpsplat", 7000, (6, 7, 8, 9, 10), "short window, method"),
     ("entry-P10", "nearcam-ds1000", "sharpsplat", 7000, 5, "short window, method"),
+    # edge-aware densification, the one variant whose edge gain was resolved (on `nearcam`),
+    # on the town's stable engine, with its count-matched control
+    *(("town96", "nearcam-far", m, 2000, 5, "edge-aware densification")
+      for m in ("sharpsplat-edgedens", "3dgs-g0.00016")),
 )  # fmt: skip
 
 

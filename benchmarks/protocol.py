@@ -1540,12 +1540,17 @@ def work(
     return out
 
 
-def report(scene: str | None) -> str:
+def report(scene: str | None, glance: bool = False) -> str:
+    """The stored results aggregated (Markdown); ``glance``: only the protocol-at-a-glance and
+    goal tables (docs/evaluation.md and the README copy them)."""
     recs = load_results(scene)
     groups: dict[tuple, list[dict]] = {}
     for r in recs:
         key = (r["scene"], r["config"], r["method"], _iter_label(r))
         groups.setdefault(key, []).append(r)
+    if glance:
+        order = sorted(groups, key=lambda k: (*k[:3], [int(x) for x in k[3].split("/")]))
+        return "\n".join([*headline_rows(groups), "", *goal_rows(groups, order)])
     lines = [
         "| scene | config | method | iter | seeds | test PSNR | sd | worst gap | SSIM | LPIPS "
         "| edge PSNR | Gaussians | train s (median) |",
@@ -1643,6 +1648,8 @@ def main() -> int:
     )  # fmt: skip
     p = sub.add_parser("report", help="aggregate the stored results")
     p.add_argument("--scene", choices=sorted(SCENES))
+    p.add_argument("--glance", action="store_true",
+                   help="only the protocol-at-a-glance and goal tables")  # fmt: skip
     q = sub.add_parser(
         "rescore", help="add the training-view L_edge and training curve to stored results"
     )
@@ -1721,7 +1728,7 @@ def main() -> int:
         print(plan(args.runs or [BUILD / "runs"], args.scene))
         return 0
     if args.cmd == "report":
-        print(report(args.scene))
+        print(report(args.scene, glance=args.glance))
         return 0
     if args.cmd == "work":
         if args.jobs < 1 or (args.hours is not None and args.hours <= 0):

@@ -464,3 +464,21 @@ def test_headline_rows_give_each_scenes_budgets_on_its_engine(protocol):
     assert (
         protocol.headline_rows({("town96", "nearcam-far", "3dgs", "2000"): runs([1.0], 0.1)}) == []
     )
+
+
+def test_report_glance_is_the_two_tables(protocol, tmp_path, monkeypatch):
+    monkeypatch.setattr(protocol, "RESULTS", tmp_path / "results")
+    for method, base in (("3dgs", 29.0), ("sharpsplat", 29.1)):
+        for seed in (1, 2):
+            m = {"psnr": base + 0.01 * seed, "ssim": 0.9, "lpips": 0.1, "edge_psnr": base - 2,
+                 "gmsd": 0.05}  # fmt: skip
+            rec = {"scene": "town96", "config": "nearcam-far", "method": method, "seed": seed,
+                   "iterations": 2000, "iteration": 2000, "mean": m, "num_gaussians": 10,
+                   "train_wall_s": 1.0, "per_view": {"a": {"psnr": base}}}  # fmt: skip
+            path = protocol.result_path("town96", "nearcam-far", method, 2000, seed)
+            protocol._write_json(path, rec)
+    text = protocol.report(None, glance=True)
+    assert text.startswith("The paper's protocol at a glance")
+    assert "| town96 | nearcam-far | 2000 | 2/2 |" in text
+    assert "| town96 | nearcam-far | sharpsplat | 2000 | 2/2 |" in text  # the goal table's row
+    assert "A − B" not in text and "Verdicts" not in text  # nothing of the full report

@@ -16,6 +16,11 @@ Cropping (:class:`Crop`): a point counts only when its (x, y) lies inside a foot
 grown by ``margin`` and its z between ``z_min`` and that footprint's top + ``margin``. Both the
 predicted triangles (by centroid, before sampling) and both sample sets are cropped.
 
+Both meshes are first put in a canonical order (`canonical_mesh`), so the samples, and so every
+number, depend on the surfaces alone, not on the order a mesher stored them in (Open3D's
+hashed TSDF fusion gives the same mesh in another order from run to run: accuracy moved by
+~0.001-0.002 m with the triangles shuffled).
+
 For the town (``town_ground_truth``) the footprints are the convex hulls of each building's
 ground-truth triangles (walls, roof overhangs), ``z_min`` = 0.5 m keeps the ground out, and
 the F-score thresholds are fractions (2, 5, 10 %) of the median building height.
@@ -46,6 +51,19 @@ def triangle_normals(v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarr
     cr = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
     norm = np.linalg.norm(cr, axis=1)
     return cr / np.maximum(norm, 1e-30)[:, None], norm / 2
+
+
+def canonical_mesh(v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same surface in an order that depends on it alone: vertices [V', 3] sorted
+    lexicographically with duplicates merged, each triangle [T, 3] turned (keeping its
+    orientation) to start at its lowest vertex, triangles sorted."""
+    if len(v) == 0 or len(t) == 0:
+        return np.asarray(v, np.float64).reshape(-1, 3), np.asarray(t, np.int64).reshape(-1, 3)
+    uv, inv = np.unique(np.asarray(v, np.float64), axis=0, return_inverse=True)
+    tt = inv.reshape(-1)[np.asarray(t, np.int64)]
+    first = tt.argmin(1)[:, None]  # a cyclic turn keeps the winding (the normal's sign)
+    tt = np.take_along_axis(tt, (first + np.arange(3)[None, :]) % 3, axis=1)
+    return uv, tt[np.lexsort((tt[:, 2], tt[:, 1], tt[:, 0]))]
 
 
 def sample_surface(
@@ -182,8 +200,8 @@ def mesh_metrics(
     (+ _accuracy / _completeness), fscore/precision/recall per threshold (keys by tau, e.g.
     ``"fscore@0.25"``), thresholds, samples_pred/samples_gt (after cropping) and the crop.
     """
-    pv, pt = np.asarray(pred[0], np.float64), np.asarray(pred[1], np.int64)
-    gv, gtri = np.asarray(gt[0], np.float64), np.asarray(gt[1], np.int64)
+    pv, pt = canonical_mesh(*pred)
+    gv, gtri = canonical_mesh(*gt)
     if crop is not None and len(pt):
         pt = pt[crop.mask(pv[pt].mean(1))]
     g_pts, g_nrm = sample_surface(gv, gtri, samples, seed)

@@ -8,6 +8,7 @@ import pytest
 from sharpsplat.mesh.accuracy import (
     Crop,
     Footprint,
+    canonical_mesh,
     mesh_metrics,
     read_labelled_ply,
     sample_surface,
@@ -43,6 +44,33 @@ def test_sampling_is_uniform_by_area_and_seeded():
     assert p[~upright, 0].mean() == pytest.approx(1.5, abs=0.03)  # uniform over the 3 x 1 face
 
 
+def test_canonical_order_merges_duplicates_and_keeps_each_winding():
+    # the square with its second triangle's corner duplicated, in a shuffled order
+    v = np.array([[1, 1, 0], [0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 0]], float)
+    t = np.array([[3, 4, 0], [1, 2, 0]])  # both counter-clockwise seen from +z
+    cv, ct = canonical_mesh(v, t)
+    assert cv.tolist() == [[0, 0, 0], [0, 1, 0], [1, 0, 0], [1, 1, 0]]
+    assert ct.tolist() == [[0, 2, 3], [0, 3, 1]]  # each starts at its lowest vertex
+    normals = np.cross(cv[ct[:, 1]] - cv[ct[:, 0]], cv[ct[:, 2]] - cv[ct[:, 0]])
+    assert (normals[:, 2] > 0).all()  # orientation kept
+    e_v, e_t = canonical_mesh(np.zeros((0, 3)), np.zeros((0, 3), int))
+    assert e_v.shape == (0, 3) and e_t.shape == (0, 3)
+
+
+def test_the_scores_do_not_depend_on_the_order_a_mesh_is_stored_in():
+    v, t = _grid(6)
+    pred = (v + [0.0, 0.0, 0.02] + 0.01 * np.sin(7 * v[:, :1]), t)
+    rng = np.random.default_rng(1)
+    pv = rng.permutation(len(v))
+    inv = np.empty_like(pv)
+    inv[pv] = np.arange(len(v))
+    shuffled = (pred[0][pv], np.roll(inv[t], 1, axis=1)[rng.permutation(len(t))])
+    a = mesh_metrics(pred, (v, t), thresholds=TAUS, samples=3000)
+    b = mesh_metrics(shuffled, (v[pv], inv[t]), thresholds=TAUS, samples=3000)
+    assert a["accuracy_mean"] > 0.01  # not a trivially perfect score
+    assert {k: a[k] for k in a if k != "crop"} == {k: b[k] for k in b if k != "crop"}
+
+
 def test_a_mesh_against_itself_is_perfect():
     v, t = _grid(4)
     m = mesh_metrics((v, t), (v, t), thresholds=TAUS, samples=5000)
@@ -70,7 +98,9 @@ def test_a_partial_mesh_loses_completeness_not_accuracy():
     assert m["accuracy_mean"] < 1e-5
     # GT points at x in (0.5, 1] are x - 0.5 from the half: mean 0.5 * 0.25 = 0.125
     assert m["completeness_mean"] == pytest.approx(0.125, abs=0.005)
-    assert m["completeness_median"] == pytest.approx(0.0, abs=1e-3)
+    # half the GT samples lie on the covered half (0.5 +- 0.0025 of 40000) and the median moves
+    # one for one with that share (the uncovered half's distances are uniform on [0, 0.5])
+    assert m["completeness_median"] == pytest.approx(0.0, abs=0.01)
     assert m["precision@0.1"] == 1.0
     assert m["recall@0.1"] == pytest.approx(0.6, abs=0.01)  # 0.5 + 0.1
     assert m["recall@0.2"] == pytest.approx(0.7, abs=0.01)

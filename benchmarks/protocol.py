@@ -860,7 +860,7 @@ def headline_rows(groups: dict[tuple, list[dict]]) -> list[str]:
                 a, b = _values(a_runs, k), _values(b_runs, k)
                 lo, hi = _welch_ci(a, b) if len(a) > 1 and len(b) > 1 else (math.nan, math.nan)
                 d = statistics.fmean(a) - statistics.fmean(b)
-                v = verdict(k, lo, hi) if not math.isnan(lo) else "one run a side"
+                v = verdict(k, lo, hi) if not math.isnan(lo) else "one run on a side"
                 cells.append(f"{d:+.2f} {_ci_cell(lo, hi, '.2f')} {v}".replace(" – ", " "))
             la, lb = _values(a_runs, "edge_loss"), _values(b_runs, "edge_loss")
             led = (
@@ -882,7 +882,7 @@ def headline_rows(groups: dict[tuple, list[dict]]) -> list[str]:
             "|---|---|---|---|---|---|---|---|---|", *rows]  # fmt: skip
 
 
-# The goal the method is held to (docs/evaluation.md, "The goal"): against 3DGS on the same
+# The goal the method is held to (docs/evaluation.md, "At a glance, and the goal"): against 3DGS on the same
 # engine and budget, edge-band MSE at least 10 % lower, i.e. edge PSNR up by 10 log10(1 / 0.9)
 # dB with its interval above zero; GMSD better; PSNR, SSIM and LPIPS not worse. Variants at
 # their default lambda_edge only (the sweep's other lambdas are not candidates).
@@ -1548,15 +1548,14 @@ def report(scene: str | None, glance: bool = False) -> str:
     for r in recs:
         key = (r["scene"], r["config"], r["method"], _iter_label(r))
         groups.setdefault(key, []).append(r)
+    order = sorted(groups, key=lambda k: (*k[:3], [int(x) for x in k[3].split("/")]))
     if glance:
-        order = sorted(groups, key=lambda k: (*k[:3], [int(x) for x in k[3].split("/")]))
         return "\n".join([*headline_rows(groups), "", *goal_rows(groups, order)])
     lines = [
         "| scene | config | method | iter | seeds | test PSNR | sd | worst gap | SSIM | LPIPS "
         "| edge PSNR | Gaussians | train s (median) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    order = sorted(groups, key=lambda k: (*k[:3], [int(x) for x in k[3].split("/")]))
     for key in order:
         s = _stats(groups[key])
         lines.append(

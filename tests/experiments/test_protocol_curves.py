@@ -460,7 +460,7 @@ def test_headline_rows_give_each_scenes_budgets_on_its_engine(protocol):
     assert town[6].startswith("+0.50 [+0.") and town[6].endswith("better")
     assert town[7].startswith("+0.50 [") and town[8] == "-20 %"
     flight = [c.strip() for c in rows[1].strip("|").split("|")]
-    assert flight[3:7] == ["1/1", "30.20", "30.19", "-0.01 one run a side"]
+    assert flight[3:7] == ["1/1", "30.20", "30.19", "-0.01 one run on a side"]
     assert (
         protocol.headline_rows({("town96", "nearcam-far", "3dgs", "2000"): runs([1.0], 0.1)}) == []
     )

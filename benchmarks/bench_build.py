@@ -62,9 +62,10 @@ _SYSTEM_PACKAGES = (
 
 
 def fresh_system() -> None:
-    """Purge the system packages set-up installs (Chromium and what came with it, libusb-1.0)
-    and apt's lists and downloaded packages, so the next set-up installs them as on a new
-    machine."""
+    """Purge the system packages set-up installs (Chromium, libusb-1.0), then `apt-get
+    autoremove` (what came with Chromium, and any other package nothing needs any more: for
+    scratch machines), and apt's lists and downloaded packages, so the next set-up installs
+    them as on a new machine."""
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
     query = ["dpkg-query", "-W", "-f", "${Package} ${Status}\\n", *_SYSTEM_PACKAGES]
     listed = subprocess.run(query, capture_output=True, text=True).stdout.splitlines()

@@ -15,8 +15,8 @@ process tree, which other jobs on the machine move less) are reported as medians
 
 With ``--fresh-system`` the Debian packages set-up installs (Chromium with what it brought,
 libusb-1.0) are purged, and apt's package lists and downloads deleted, before each set-up, so a
-set-up that installs them pays what it would on a new machine; ``--setup-args`` passes options to both sides' ``scripts/setup`` (an
-older script ignores them).
+set-up that installs them pays what it would on a new machine; ``--setup-args`` passes options
+to both sides' ``scripts/setup`` (an older script ignores them).
 """
 
 from __future__ import annotations

@@ -858,6 +858,9 @@ def headline_rows(groups: dict[tuple, list[dict]]) -> list[str]:
             cells = []
             for k in ("psnr", "edge_psnr"):
                 a, b = _values(a_runs, k), _values(b_runs, k)
+                if not a or not b:  # results stored before the metric existed
+                    cells.append("–")
+                    continue
                 lo, hi = _welch_ci(a, b) if len(a) > 1 and len(b) > 1 else (math.nan, math.nan)
                 d = statistics.fmean(a) - statistics.fmean(b)
                 v = verdict(k, lo, hi) if not math.isnan(lo) else "one run on a side"
@@ -901,11 +904,13 @@ def goal_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
         if method not in GOAL_VARIANTS or not it.isdigit() or ref not in groups:
             continue
         a_runs, b_runs = groups[(sc, config, method, it)], groups[ref]
+        keys = (("edge_psnr", "edge PSNR"), ("gmsd", "GMSD"))
+        sides = {k: (_values(a_runs, k), _values(b_runs, k)) for k, _ in keys}
+        if any(len(a) < 2 or len(b) < 2 for a, b in sides.values()):
+            continue
         cells, missed = [], []
-        for k, label in (("edge_psnr", "edge PSNR"), ("gmsd", "GMSD")):
-            a, b = _values(a_runs, k), _values(b_runs, k)
-            if len(a) < 2 or len(b) < 2:
-                break
+        for k, label in keys:
+            a, b = sides[k]
             lo, hi = _welch_ci(a, b)
             d = statistics.fmean(a) - statistics.fmean(b)
             cells.append(f"{d:+.3f} {_ci_cell(lo, hi, '.3f')}")
@@ -913,19 +918,18 @@ def goal_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
                 missed.append(f"{label} not better")
             elif k == "edge_psnr" and d < GOAL_EDGE_DB:
                 missed.append(f"edge PSNR +{d:.2f} < +{GOAL_EDGE_DB:.2f} dB")
-        else:
-            worse = []
-            for k, label in _GOAL_NOT_WORSE:
-                a, b = _values(a_runs, k), _values(b_runs, k)
-                if a and b and verdict(k, *_welch_ci(a, b)) == "worse":
-                    worse.append(label)
-            if worse:
-                missed.append(", ".join(worse) + " worse")
-            n = f"{len(_values(a_runs, 'edge_psnr'))}/{len(_values(b_runs, 'edge_psnr'))}"
-            status = "met" if not missed else "not met: " + "; ".join(missed)
-            met_by_scene.setdefault(sc, []).append((not missed, f"{config}/{method} @ {it}"))
-            rows.append(f"| {sc} | {config} | {method} | {it} | {n} | {cells[0]} | {cells[1]} | "
-                        f"{', '.join(worse) or 'none'} | {status} |")  # fmt: skip
+        worse = []
+        for k, label in _GOAL_NOT_WORSE:
+            a, b = _values(a_runs, k), _values(b_runs, k)
+            if a and b and verdict(k, *_welch_ci(a, b)) == "worse":
+                worse.append(label)
+        if worse:
+            missed.append(", ".join(worse) + " worse")
+        n = f"{len(sides['edge_psnr'][0])}/{len(sides['edge_psnr'][1])}"
+        status = "met" if not missed else "not met: " + "; ".join(missed)
+        met_by_scene.setdefault(sc, []).append((not missed, f"{config}/{method} @ {it}"))
+        rows.append(f"| {sc} | {config} | {method} | {it} | {n} | {cells[0]} | {cells[1]} | "
+                    f"{', '.join(worse) or 'none'} | {status} |")  # fmt: skip
     if not rows:
         return []
     head = [f"The goal (each default-λ variant against 3DGS of its engine, Welch 95 % intervals, "

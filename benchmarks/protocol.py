@@ -134,8 +134,9 @@ CONFIG_BASE = {
     "nearcam-far-ds1000": "nearcam-far",
 }
 # ... and a method with its controls: edge-aware densification against the same loss without
-# it, and against plain 3DGS densifying to about as many Gaussians
-CONTROLS = {"sharpsplat-edgedens": ("sharpsplat", "3dgs-g0.00016")}
+# it, against plain 3DGS densifying to about as many Gaussians, and against the same loss
+# densifying to about as many (so only where the Gaussians go differs)
+CONTROLS = {"sharpsplat-edgedens": ("sharpsplat", "3dgs-g0.00016", "sharpsplat-g0.00016")}
 # Methods: overrides of the paper's layer on top of a configuration (3DGS: no edge term).
 METHODS: dict[str, dict[str, object]] = {
     "3dgs": {"loss.lambda_edge": 0.0},
@@ -150,6 +151,8 @@ METHODS: dict[str, dict[str, object]] = {
     # the control for edgedens: plain 3DGS densifying more (a lower clone/split threshold), to
     # about as many Gaussians, so more Gaussians alone can be told from where they go
     "3dgs-g0.00016": {"loss.lambda_edge": 0.0, "densify.grad_threshold": 0.00016},
+    # ... and with the edge term: edgedens against it differs only in where the growth goes
+    "sharpsplat-g0.00016": {"densify.grad_threshold": 0.00016},
 }
 
 
@@ -1251,9 +1254,9 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     ("fountain-P11", "nearcam-ds1000", "sharpsplat", 7000, (6, 7, 8, 9, 10), "short window, method"),
     ("entry-P10", "nearcam-ds1000", "sharpsplat", 7000, 5, "short window, method"),
     # edge-aware densification, the one variant whose edge gain was resolved (on `nearcam`),
-    # on the town's stable engine, with its count-matched control
+    # on the town's stable engine, with its count-matched controls (without and with the term)
     *(("town96", "nearcam-far", m, 2000, 5, "edge-aware densification")
-      for m in ("sharpsplat-edgedens", "3dgs-g0.00016")),
+      for m in ("sharpsplat-edgedens", "3dgs-g0.00016", "sharpsplat-g0.00016")),
 )  # fmt: skip
 
 
@@ -1544,6 +1547,37 @@ def work(
     return out
 
 
+GLANCE_MARKS = (
+    "<!-- protocol.py report --glance -->",
+    "<!-- end of protocol.py report --glance -->",
+)
+GLANCE_DOCS = (REPO / "docs" / "evaluation.md", REPO / "README.md")  # both tables; the first's rows
+
+
+def write_glance(glance: str, docs: tuple[Path, Path] = GLANCE_DOCS) -> list[Path]:
+    """Put ``report --glance``'s text between the GLANCE_MARKS of docs/evaluation.md (both
+    tables, as printed) and of the README (only the first table's rows: its prose is its own).
+
+    Raises:
+        ValueError: a file lacks the two markers (in this order); nothing is written then.
+    """
+    first = glance.split("\n\nThe goal")[0]
+    bodies = (glance.strip(), "\n".join(ln for ln in first.splitlines() if ln.startswith("|")))
+    start, end = GLANCE_MARKS
+    texts = []
+    for path, body in zip(docs, bodies, strict=True):
+        s = path.read_text()
+        i, j = s.find(start), s.find(end)
+        if i < 0 or j < i:
+            raise ValueError(f"{path}: no '{start}' ... '{end}' block to write the tables into")
+        texts.append(s[: i + len(start)] + "\n" + body + "\n" + s[j:])
+    from sharpsplat.atomic import atomic_write_text
+
+    for path, text in zip(docs, texts, strict=True):
+        atomic_write_text(path, text)
+    return list(docs)
+
+
 def report(scene: str | None, glance: bool = False) -> str:
     """The stored results aggregated (Markdown); ``glance``: only the protocol-at-a-glance and
     goal tables (docs/evaluation.md and the README copy them)."""
@@ -1653,6 +1687,8 @@ def main() -> int:
     p.add_argument("--scene", choices=sorted(SCENES))
     p.add_argument("--glance", action="store_true",
                    help="only the protocol-at-a-glance and goal tables")  # fmt: skip
+    p.add_argument("--write-docs", action="store_true",
+                   help="with --glance: also write them into docs/evaluation.md and the README")  # fmt: skip
     q = sub.add_parser(
         "rescore", help="add the training-view L_edge and training curve to stored results"
     )
@@ -1731,7 +1767,13 @@ def main() -> int:
         print(plan(args.runs or [BUILD / "runs"], args.scene))
         return 0
     if args.cmd == "report":
-        print(report(args.scene, glance=args.glance))
+        if args.write_docs and (not args.glance or args.scene):
+            ap.error("--write-docs goes with --glance over every scene")
+        text = report(args.scene, glance=args.glance)
+        print(text)
+        if args.write_docs:
+            for path in write_glance(text):
+                print(f"wrote the tables into {path.relative_to(REPO)}", file=sys.stderr)
         return 0
     if args.cmd == "work":
         if args.jobs < 1 or (args.hours is not None and args.hours <= 0):

@@ -482,3 +482,21 @@ def test_report_glance_is_the_two_tables(protocol, tmp_path, monkeypatch):
     assert "| town96 | nearcam-far | 2000 | 2/2 |" in text
     assert "| town96 | nearcam-far | sharpsplat | 2000 | 2/2 |" in text  # the goal table's row
     assert "A − B" not in text and "Verdicts" not in text  # nothing of the full report
+
+
+def test_write_glance_fills_both_blocks_and_refuses_a_file_without_one(protocol, tmp_path):
+    start, end = protocol.GLANCE_MARKS
+    docs = tmp_path / "evaluation.md"
+    readme = tmp_path / "README.md"
+    docs.write_text(f"intro\n{start}\nold tables\n{end}\nafter\n")
+    readme.write_text(f"top\n{start}\n| old |\n{end}\nfindings\n")
+    glance = ("The paper's protocol at a glance (...):\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n"
+              "The goal (...):\n\n| g |\n|---|\n| 3 |\n\nPer scene: x not met")  # fmt: skip
+    assert protocol.write_glance(glance, (docs, readme)) == [docs, readme]
+    assert docs.read_text() == f"intro\n{start}\n{glance}\n{end}\nafter\n"
+    assert readme.read_text() == f"top\n{start}\n| a | b |\n|---|---|\n| 1 | 2 |\n{end}\nfindings\n"
+    before = docs.read_text()
+    readme.write_text("no markers here\n")
+    with pytest.raises(ValueError, match="README.md: no"):
+        protocol.write_glance(glance.replace("| 1 | 2 |", "| 9 | 9 |"), (docs, readme))
+    assert docs.read_text() == before  # nothing written when either file lacks its block

@@ -843,6 +843,43 @@ def resolution(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]
     return head + rows
 
 
+SD_GOAL_DB = 0.3  # the stable-engine issue's target for the seed sd of the mean test PSNR
+GAP_GOAL_DB = 6.0  # ... and no test view further than this below its run's mean (no veil)
+
+
+def stability_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
+    """The stable engine's targets per group of three runs or more at its final budget: the
+    seed sd of the mean test PSNR with its 95 % interval (chi-square, `sd_interval`) against
+    SD_GOAL_DB, read as "met" / "not met" only when the interval lies on one side, and the
+    worst view's gap against GAP_GOAL_DB (a largest value over the runs: no interval)."""
+    from sharpsplat.experiments.seed_stats import sd_interval
+
+    rows = []
+    for key in order:
+        if not key[3].isdigit() or len(groups[key]) < 3:
+            continue
+        s, lo, hi = sd_interval(_values(groups[key], "psnr"))
+        if hi <= SD_GOAL_DB:
+            sd_v = "met"
+        elif lo > SD_GOAL_DB:
+            sd_v = "not met"
+        else:
+            side = "≤" if s <= SD_GOAL_DB else ">"
+            sd_v = f"not resolved (sd {side} {SD_GOAL_DB:g})"
+        gap = _stats(groups[key])["worst_gap"]
+        gap_v = "met" if gap <= GAP_GOAL_DB else "not met"
+        rows.append(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {len(groups[key])} | "
+                    f"{s:.2f} [{lo:.2f}, {hi:.2f}] | {sd_v} | {gap:.1f} | {gap_v} |")  # fmt: skip
+    if not rows:
+        return []
+    head = [f"Stability (the stable engine's targets: seed sd of the mean test PSNR ≤ "
+            f"{SD_GOAL_DB:g} dB, read from its 95 % interval; no test view more than "
+            f"{GAP_GOAL_DB:g} dB below its run's mean), groups of three runs or more:", "",
+            "| scene | config | method | iter | runs | PSNR sd [95 % CI] | sd target | worst gap "
+            "(dB) | gap target |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    return head + rows
+
+
 def headline_rows(groups: dict[tuple, list[dict]]) -> list[str]:
     """The paper's protocol at a glance (the README's table): per scene on its stable engine
     (`_SCENE_CONFIGS`) and each final budget both methods reached, the runs a side, test PSNR
@@ -1663,6 +1700,7 @@ def report(scene: str | None, glance: bool = False) -> str:
                   "| Welch 95 % CI (same runs) |",
                   "|---|---|---|---|---|---|---|---|---|", *paired, "", *pairing_check(check)]  # fmt: skip
     lines += ["", *resolution(groups, order)]
+    lines += ["", *stability_rows(groups, order)]
     lines += ["", *mechanism(groups, order), "", *curve_table(groups, order)]
     lines += ["", *geometry_table(groups, order)]
     return "\n".join(lines)

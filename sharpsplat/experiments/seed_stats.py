@@ -155,6 +155,22 @@ def paired(diffs: list[float]) -> tuple[float, float, float]:
     return m, m - half, m + half
 
 
+def sd_interval(values: list[float], level: float = 0.95) -> tuple[float, float, float]:
+    """(sample sd, low, high): the sd over seeds with its ``level`` interval for the true sd,
+    from the chi-square law of (n − 1) s² / σ² (values assumed normal); nans below two values.
+    With 5 seeds the interval is about [0.60 s, 2.87 s]: a spread target is resolved only far
+    from it."""
+    from scipy.stats import chi2
+
+    if len(values) < 2:
+        return math.nan, math.nan, math.nan
+    s, df = statistics.stdev(values), len(values) - 1
+    tail = (1 - level) / 2
+    lo = s * math.sqrt(df / float(chi2.ppf(1 - tail, df)))
+    hi = s * math.sqrt(df / float(chi2.ppf(tail, df)))
+    return s, lo, hi
+
+
 def correlation(a: list[float], b: list[float]) -> float:
     """Pearson's r of matched values (how much of two runs' spread their shared seed
     explains); nan below three pairs or where either side has no spread."""

@@ -500,3 +500,34 @@ def test_write_glance_fills_both_blocks_and_refuses_a_file_without_one(protocol,
     with pytest.raises(ValueError, match="README.md: no"):
         protocol.write_glance(glance.replace("| 1 | 2 |", "| 9 | 9 |"), (docs, readme))
     assert docs.read_text() == before  # nothing written when either file lacks its block
+
+
+def test_stability_rows_read_the_sd_target_from_its_interval(protocol):
+    def runs(psnrs, gap=1.0):
+        return [{"seed": i + 1, "num_gaussians": 1, "train_wall_s": 1.0,
+                 "per_view": {"a": {"psnr": p - gap}, "b": {"psnr": p + gap}},
+                 "mean": {"psnr": p}} for i, p in enumerate(psnrs)]  # fmt: skip
+
+    groups = {
+        ("town96", "nearcam-far", "3dgs", "2000"): runs([29.0, 29.01, 29.02, 29.0, 29.01]),
+        ("town96", "nearcam-far", "3dgs", "2000/7000"): runs([28.0, 28.5, 29.0]),  # part-way
+        ("town96", "inria", "3dgs", "2000"): runs([27.0, 28.5, 26.2, 27.9, 27.0], gap=8.0),
+        ("entry-P10", "nearcam", "3dgs", "2000"): runs([22.4, 22.9, 22.6, 22.8, 22.5]),
+        ("fountain-P11", "nearcam", "3dgs", "7000"): runs([20.0, 20.9, 21.5, 20.2, 21.8]),
+        ("sheffield", "nearcam", "3dgs", "7000"): runs([30.0, 31.0]),  # two runs: left out
+    }  # fmt: skip
+    rows = protocol.stability_rows(groups, sorted(groups))
+    body = [[c.strip() for c in r.strip("|").split("|")] for r in rows if r.startswith("| ") and
+            not r.startswith("| scene")]  # fmt: skip
+    by = {tuple(r[:4]): r[4:] for r in body}
+    assert set(by) == {("town96", "nearcam-far", "3dgs", "2000"), ("town96", "inria", "3dgs", "2000"),
+                       ("entry-P10", "nearcam", "3dgs", "2000"),
+                       ("fountain-P11", "nearcam", "3dgs", "7000")}  # fmt: skip
+    assert by[("town96", "nearcam-far", "3dgs", "2000")][2:] == ["met", "1.0", "met"]
+    entry = by[("entry-P10", "nearcam", "3dgs", "2000")]  # sd 0.21 <= 0.3, interval up to ~0.6
+    assert entry[1].startswith("0.21 [") and entry[2] == "not resolved (sd ≤ 0.3)"
+    assert (
+        by[("fountain-P11", "nearcam", "3dgs", "7000")][2] == "not met"
+    )  # sd 0.8: lower end > 0.3
+    assert by[("town96", "inria", "3dgs", "2000")][3:] == ["8.0", "not met"]  # a veil
+    assert protocol.stability_rows({}, []) == []

@@ -161,3 +161,15 @@ def test_correlation_needs_three_pairs_and_spread():
     assert S.correlation([1.0, 2.0, 3.0], [3.0, 2.0, 1.0]) == pytest.approx(-1.0)
     assert math.isnan(S.correlation([1.0, 2.0], [1.0, 2.0]))  # two pairs
     assert math.isnan(S.correlation([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]))  # no spread
+
+
+def test_sd_interval_is_the_chi_square_interval_of_the_sd():
+    vals = [20.0, 20.5, 21.0, 19.5, 20.2]
+    s, lo, hi = S.sd_interval(vals)
+    assert s == pytest.approx(statistics.stdev(vals))
+    # (n - 1) s^2 / sigma^2 ~ chi2(4): its 2.5 % and 97.5 % points are 0.4844 and 11.1433
+    assert lo == pytest.approx(s * math.sqrt(4 / 11.1433), rel=1e-4)
+    assert hi == pytest.approx(s * math.sqrt(4 / 0.48442), rel=1e-4)
+    wider = S.sd_interval(vals, level=0.99)
+    assert wider[1] < lo and wider[2] > hi
+    assert all(math.isnan(x) for x in S.sd_interval([1.0]))

@@ -282,7 +282,9 @@ def test_report_marks_undefined_spreads_and_intervals(protocol, tmp_path, monkey
     one = [ln for ln in lines if ln.startswith("| town96 | nearcam | sharpsplat | 2000 | 1 |")]
     assert len(one) == 1 and one[0].split(" | ")[6] == "–"
     three = [ln for ln in lines if ln.startswith("| town96 | nearcam | 3dgs | 2000 | 3 |")]
-    assert len(three) == 1 and three[0].split(" | ")[6] == "0.10"
+    # the results table's row, then the stability table's (sd with its interval)
+    assert len(three) == 2 and three[0].split(" | ")[6] == "0.10"
+    assert three[1].split(" | ")[5].startswith("0.10 [")
     diff = [ln for ln in lines if "nearcam/sharpsplat − nearcam/3dgs | 1/3 | PSNR" in ln]
     assert len(diff) == 1 and diff[0].endswith("| -0.1 | – | not distinguishable |")
 

@@ -1294,6 +1294,10 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     # on the town's stable engine, with its count-matched controls (without and with the term)
     *(("town96", "nearcam-far", m, 2000, 5, "edge-aware densification")
       for m in ("sharpsplat-edgedens", "3dgs-g0.00016", "sharpsplat-g0.00016")),
+    # ... and on the facades (the goal asks every scene), 3DGS beside it on the one-thread
+    # reconstructions (seeds 6-10: seeds 1-5 came from earlier preparations)
+    *((sc, "nearcam", m, 2000, (6, 7, 8, 9, 10), "edge-aware densification, facades")
+      for sc in ("entry-P10", "fountain-P11") for m in ("3dgs", "sharpsplat-edgedens")),
 )  # fmt: skip
 
 

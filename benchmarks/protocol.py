@@ -934,16 +934,32 @@ GOAL_VARIANTS = ("sharpsplat", "sharpsplat-building", "sharpsplat-edgedens")
 _GOAL_NOT_WORSE = (("psnr", "PSNR"), ("ssim", "SSIM"), ("lpips", "LPIPS"))
 
 
+def same_reconstruction(a_runs: list[dict], b_runs: list[dict]) -> tuple[list[dict], bool]:
+    """``b_runs`` limited to the reconstruction (``scene_sha``, or none recorded) all of
+    ``a_runs`` share, where two or more of them are on it and some are not -> (runs, whether
+    limited); else all of ``b_runs``. Two preparations of a scene give other SfM points, which
+    can move held-out PSNR as much as a method does (entry-P10's 3DGS at 2000: 22.66 ± 0.27 dB
+    on one, 22.14 ± 0.12 on the other), so a comparison should not mix them where it need not."""
+    shas = {r.get("scene_sha") for r in a_runs}  # None: stored before it was recorded
+    if len(shas) == 1:  # (as the paired table: the same fingerprint, or neither recorded)
+        same = [r for r in b_runs if r.get("scene_sha") in shas]
+        if 2 <= len(same) < len(b_runs):
+            return same, True
+    return b_runs, False
+
+
 def goal_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
     """Each default-lambda variant against 3DGS of its engine at each final budget with two
-    seeds or more a side (Welch, as the report's main table), checked against the goal; then
-    one line per scene saying whether any variant meets it at any budget."""
+    seeds or more a side (Welch, as the report's main table; 3DGS's runs on the variant's
+    reconstruction where it has two or more there: `same_reconstruction`), checked against the
+    goal; then one line per scene saying whether any variant meets it at any budget."""
     rows, met_by_scene = [], {}
     for sc, config, method, it in order:
         ref = (sc, config, "3dgs", it)
         if method not in GOAL_VARIANTS or not it.isdigit() or ref not in groups:
             continue
-        a_runs, b_runs = groups[(sc, config, method, it)], groups[ref]
+        a_runs = groups[(sc, config, method, it)]
+        b_runs, limited = same_reconstruction(a_runs, groups[ref])
         keys = (("edge_psnr", "edge PSNR"), ("gmsd", "GMSD"))
         sides = {k: (_values(a_runs, k), _values(b_runs, k)) for k, _ in keys}
         if any(len(a) < 2 or len(b) < 2 for a, b in sides.values()):
@@ -965,7 +981,7 @@ def goal_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
                 worse.append(label)
         if worse:
             missed.append(", ".join(worse) + " worse")
-        n = f"{len(sides['edge_psnr'][0])}/{len(sides['edge_psnr'][1])}"
+        n = f"{len(sides['edge_psnr'][0])}/{len(sides['edge_psnr'][1])}" + (" †" if limited else "")
         status = "met" if not missed else "not met: " + "; ".join(missed)
         met_by_scene.setdefault(sc, []).append((not missed, f"{config}/{method} @ {it}"))
         rows.append(f"| {sc} | {config} | {method} | {it} | {n} | {cells[0]} | {cells[1]} | "
@@ -975,7 +991,7 @@ def goal_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[str]:
     head = [f"The goal (each default-λ variant against 3DGS of its engine, Welch 95 % intervals, "
             f"two seeds or more a side): edge PSNR better by at least +{GOAL_EDGE_DB:.2f} dB (10 % "
             f"lower edge-band MSE) with its interval above zero, GMSD better, PSNR, SSIM and "
-            f"LPIPS not worse:", "",
+            f"LPIPS not worse (†: 3DGS's runs on the variant's reconstruction only):", "",
             "| scene | config | method | iter | seeds | Δ edge PSNR [95 % CI] | Δ GMSD [95 % CI] | "
             "worse on | goal |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     summary = ["", "Per scene: " + "; ".join(

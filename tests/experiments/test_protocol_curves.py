@@ -533,3 +533,23 @@ def test_stability_rows_read_the_sd_target_from_its_interval(protocol):
     )  # sd 0.8: lower end > 0.3
     assert by[("town96", "inria", "3dgs", "2000")][3:] == ["8.0", "not met"]  # a veil
     assert protocol.stability_rows({}, []) == []
+
+
+def test_goal_rows_compare_on_the_variants_reconstruction(protocol):
+    def runs(psnrs, sha, first_seed=1):
+        return [{"seed": first_seed + i, "num_gaussians": 1, "train_wall_s": 1.0,
+                 "scene_sha": sha, "per_view": {"a": {"psnr": p}},
+                 "mean": {"psnr": p, "edge_psnr": p, "gmsd": 0.1, "ssim": 0.8, "lpips": 0.2}}
+                for i, p in enumerate(psnrs)]  # fmt: skip
+
+    old, new = runs([22.6, 22.7, 22.8], None), runs([22.1, 22.2, 22.3], "abc", first_seed=6)
+    variant = runs([22.3, 22.4, 22.5], "abc", first_seed=6)
+    assert protocol.same_reconstruction(variant, old + new) == (new, True)
+    assert protocol.same_reconstruction(variant, new) == (new, False)  # nothing to leave out
+    assert protocol.same_reconstruction(variant + old, old + new) == (old + new, False)  # mixed
+    assert protocol.same_reconstruction(variant, old + new[:1]) == (old + new[:1], False)  # 1 run
+    groups = {("entry-P10", "nearcam", "3dgs", "2000"): old + new,
+              ("entry-P10", "nearcam", "sharpsplat-edgedens", "2000"): variant}  # fmt: skip
+    row = [r for r in protocol.goal_rows(groups, sorted(groups)) if r.startswith("| entry-P10")]
+    cells = [c.strip() for c in row[0].strip("|").split("|")]
+    assert cells[4] == "3/3 †" and cells[5].startswith("+0.200 [")  # against 22.2, not 22.45

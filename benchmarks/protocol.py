@@ -884,7 +884,8 @@ def headline_rows(groups: dict[tuple, list[dict]]) -> list[str]:
     """The paper's protocol at a glance (the README's table): per scene on its stable engine
     (`_SCENE_CONFIGS`) and each final budget both methods reached, the runs a side, test PSNR
     (mean ± seed sd), SharpSplat − 3DGS in PSNR and edge PSNR with Welch 95 % intervals and
-    verdicts, and the held-out L_edge's relative change."""
+    verdicts, and the held-out L_edge's relative change; 3DGS's runs on SharpSplat's
+    reconstruction where it can (`same_reconstruction`)."""
     rows = []
     for sc, config in _SCENE_CONFIGS:
         budgets = sorted(
@@ -895,6 +896,7 @@ def headline_rows(groups: dict[tuple, list[dict]]) -> list[str]:
             b_runs = groups.get((sc, config, "3dgs", it))
             if not a_runs or not b_runs:
                 continue
+            b_runs, limited = same_reconstruction(a_runs, b_runs)
             cells = []
             for k in ("psnr", "edge_psnr"):
                 a, b = _values(a_runs, k), _values(b_runs, k)
@@ -914,12 +916,14 @@ def headline_rows(groups: dict[tuple, list[dict]]) -> list[str]:
             sa, sb = _stats(a_runs), _stats(b_runs)
             psnr = [f"{x['psnr']:.2f}" + ("" if math.isnan(x["psnr_sd"]) else f" ± {x['psnr_sd']:.2f}")
                     for x in (sb, sa)]  # fmt: skip
-            rows.append(f"| {sc} | {config} | {it} | {sa['n']}/{sb['n']} | {psnr[0]} | {psnr[1]} | "
+            mark = " †" if limited else ""
+            rows.append(f"| {sc} | {config} | {it} | {sa['n']}/{sb['n']}{mark} | {psnr[0]} | {psnr[1]} | "
                         f"{cells[0]} | {cells[1]} | {led} |")  # fmt: skip
     if not rows:
         return []
     return ["The paper's protocol at a glance (each scene on its stable engine; SharpSplat = "
-            "λ_edge 0.01, the paper's image-wide term; Welch 95 % intervals over seeds):", "",
+            "λ_edge 0.01, the paper's image-wide term; Welch 95 % intervals over seeds; †: 3DGS's "
+            "runs on SharpSplat's reconstruction only):", "",
             "| scene | engine | iter | seeds | 3DGS PSNR | SharpSplat PSNR | Δ PSNR [95 % CI] | "
             "Δ edge PSNR [95 % CI] | held-out L_edge |",
             "|---|---|---|---|---|---|---|---|---|", *rows]  # fmt: skip

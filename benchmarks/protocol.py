@@ -851,14 +851,24 @@ def stability_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[
     """The stable engine's targets per group of three runs or more at its final budget: the
     seed sd of the mean test PSNR with its 95 % interval (chi-square, `sd_interval`) against
     SD_GOAL_DB, read as "met" / "not met" only when the interval lies on one side, and the
-    worst view's gap against GAP_GOAL_DB (a largest value over the runs: no interval)."""
+    worst view's gap against GAP_GOAL_DB (a largest value over the runs: no interval). A group
+    trained on several preparations of its scene gets one row per preparation."""
     from sharpsplat.experiments.seed_stats import sd_interval
 
-    rows = []
-    for key in order:
-        if not key[3].isdigit() or len(groups[key]) < 3:
+    parts = []  # (key, label, runs): a group from several preparations, one part per
+    for key in order:  # preparation (another SfM reconstruction is not seed noise)
+        if not key[3].isdigit():
             continue
-        s, lo, hi = sd_interval(_values(groups[key], "psnr"))
+        by_sha: dict[str | None, list[dict]] = {}
+        for r in groups[key]:
+            by_sha.setdefault(r.get("scene_sha"), []).append(r)
+        for sha, runs in sorted(by_sha.items(), key=lambda kv: kv[0] or ""):
+            tag = "" if len(by_sha) == 1 else f" (SfM {sha[:8] if sha else 'unrecorded'})"
+            if len(runs) >= 3:
+                parts.append((key, tag, runs))
+    rows = []
+    for key, tag, runs in parts:
+        s, lo, hi = sd_interval(_values(runs, "psnr"))
         if hi <= SD_GOAL_DB:
             sd_v = "met"
         elif lo > SD_GOAL_DB:
@@ -866,9 +876,9 @@ def stability_rows(groups: dict[tuple, list[dict]], order: list[tuple]) -> list[
         else:
             side = "≤" if s <= SD_GOAL_DB else ">"
             sd_v = f"not resolved (sd {side} {SD_GOAL_DB:g})"
-        gap = _stats(groups[key])["worst_gap"]
+        gap = _stats(runs)["worst_gap"]
         gap_v = "met" if gap <= GAP_GOAL_DB else "not met"
-        rows.append(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {len(groups[key])} | "
+        rows.append(f"| {key[0]} | {key[1]}{tag} | {key[2]} | {key[3]} | {len(runs)} | "
                     f"{s:.2f} [{lo:.2f}, {hi:.2f}] | {sd_v} | {gap:.1f} | {gap_v} |")  # fmt: skip
     if not rows:
         return []

@@ -517,6 +517,11 @@ def test_stability_rows_read_the_sd_target_from_its_interval(protocol):
         ("entry-P10", "nearcam", "3dgs", "2000"): runs([22.4, 22.9, 22.6, 22.8, 22.5]),
         ("fountain-P11", "nearcam", "3dgs", "7000"): runs([20.0, 20.9, 21.5, 20.2, 21.8]),
         ("sheffield", "nearcam", "3dgs", "7000"): runs([30.0, 31.0]),  # two runs: left out
+        # two preparations: a row each (the jump between them is not seed noise)
+        ("fountain-P11", "nearcam", "3dgs", "2000"): [
+            {**r, "scene_sha": sha} for sha, ps in (("aaaa1111bb", [23.0, 23.1, 23.05]),
+                                                    (None, [24.0, 24.05, 24.1]))
+            for r in runs(ps)],
     }  # fmt: skip
     rows = protocol.stability_rows(groups, sorted(groups))
     body = [[c.strip() for c in r.strip("|").split("|")] for r in rows if r.startswith("| ") and
@@ -524,7 +529,13 @@ def test_stability_rows_read_the_sd_target_from_its_interval(protocol):
     by = {tuple(r[:4]): r[4:] for r in body}
     assert set(by) == {("town96", "nearcam-far", "3dgs", "2000"), ("town96", "inria", "3dgs", "2000"),
                        ("entry-P10", "nearcam", "3dgs", "2000"),
-                       ("fountain-P11", "nearcam", "3dgs", "7000")}  # fmt: skip
+                       ("fountain-P11", "nearcam", "3dgs", "7000"),
+                       ("fountain-P11", "nearcam (SfM aaaa1111)", "3dgs", "2000"),
+                       ("fountain-P11", "nearcam (SfM unrecorded)", "3dgs", "2000")}  # fmt: skip
+    assert by[("fountain-P11", "nearcam (SfM aaaa1111)", "3dgs", "2000")][:2] == [
+        "3",
+        "0.05 [0.03, 0.31]",
+    ]
     assert by[("town96", "nearcam-far", "3dgs", "2000")][2:] == ["met", "1.0", "met"]
     entry = by[("entry-P10", "nearcam", "3dgs", "2000")]  # sd 0.21 <= 0.3, interval up to ~0.6
     assert entry[1].startswith("0.21 [") and entry[2] == "not resolved (sd ≤ 0.3)"

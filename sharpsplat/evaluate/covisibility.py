@@ -100,6 +100,75 @@ def seen_by(
     return inside & (d > 0) & ((z - d).abs() <= tolerance * d)
 
 
+# Elements per tensor in one batch of cameras (512 KB of float32): a batch's temporaries stay
+# in a core's L2. Larger batches are memory-bound: 16 MB tensors made the town's count 1.5x
+# slower than one camera at a time, 512 KB 1.6x faster (docs/evaluation.md, "Covisible pixels").
+_BATCH_ELEMENTS = 1 << 17
+
+
+def seen_count(
+    points: torch.Tensor,
+    rel_poses: np.ndarray,
+    Ks: np.ndarray,
+    depths: Sequence[torch.Tensor],
+    tolerance: float = DEPTH_TOLERANCE,
+) -> torch.Tensor:
+    """How many of the cameras see each point as their own surface: [N] int32.
+
+    :func:`seen_by` for many cameras at once, summed: the cameras go through the same test
+    in batches of one image size (small images share torch ops), and the 3x4 projection is
+    written out per coordinate (seen_by's 3x3 matmul through BLAS took ~a third of its time).
+    The projection is written out per coordinate, so it rounds the same way on every
+    machine; seen_by's matmul may round the last bit differently (tests compare the two).
+
+    Args:
+        points: [N, 3] in the frame of the held-out camera.
+        rel_poses: [C, 4, 4] held-out camera frame -> each camera's frame (float64).
+        Ks: [C, 3, 3] the cameras' intrinsics (pixels).
+        depths: C rendered z-depths [H_c, W_c], 0 where a camera has no surface.
+    """
+    n = points.shape[0]
+    count = torch.zeros(n, dtype=torch.int32, device=points.device)
+    if n == 0 or not len(depths):
+        return count
+    # One 3x4 matrix a camera: intrinsics times relative pose, float64 until the cast.
+    P = torch.as_tensor(
+        np.einsum(
+            "cij,cjk->cik", np.asarray(Ks, np.float64), np.asarray(rel_poses, np.float64)[:, :3]
+        ),
+        dtype=points.dtype,
+        device=points.device,
+    )  # [C, 3, 4]
+    x, y, zp = (points[:, k].contiguous()[None] for k in range(3))  # [1, N] each
+    by_size: dict[tuple[int, int], list[int]] = {}
+    for c, d in enumerate(depths):
+        by_size.setdefault((int(d.shape[0]), int(d.shape[1])), []).append(c)
+    step = max(1, _BATCH_ELEMENTS // n)
+    for (h, w), cams in by_size.items():
+        for lo in range(0, len(cams), step):
+            sel = cams[lo : lo + step]
+            Pb = P[sel]  # [B, 3, 4]
+            # (x p0 + y p1) + z p2 + p3 per row: [B, N] each
+            q = [
+                x * Pb[:, r, 0, None]
+                + y * Pb[:, r, 1, None]
+                + zp * Pb[:, r, 2, None]
+                + Pb[:, r, 3, None]
+                for r in range(3)
+            ]
+            z = q[2]
+            front = z > 0
+            zs = torch.where(front, z, torch.ones_like(z))
+            u, v = q[0] / zs, q[1] / zs
+            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            pix = v.clamp(0, h - 1).floor().long() * w + u.clamp(0, w - 1).floor().long()
+            stack = torch.stack([depths[c].to(points.device).reshape(-1) for c in sel])  # [B, h*w]
+            d = stack.gather(1, pix)  # nearest pixel: no blend across depth edges
+            seen = inside & (d > 0) & ((z - d).abs() <= tolerance * d)
+            count += seen.sum(0, dtype=torch.int32)
+    return count
+
+
 def covisible_mask(
     depth: torch.Tensor,
     alpha: torch.Tensor,
@@ -131,10 +200,10 @@ def covisible_mask(
         rays = pixel_rays(K, h, w).to(device=d.device, dtype=torch.float32)[idx]
         points = rays * flat[idx, None]  # [N, 3] in the held-out camera's frame
         to_world = np.linalg.inv(np.asarray(view.viewmat, dtype=np.float64))
-        for other, other_depth in others:
-            rel = np.asarray(other.viewmat, dtype=np.float64) @ to_world
-            K_other = np.asarray(other.K, dtype=np.float64)
-            count += seen_by(points, rel, K_other, other_depth.to(d.device), tolerance).int()
+        if others:
+            rels = np.stack([np.asarray(o.viewmat, dtype=np.float64) @ to_world for o, _ in others])
+            Ks = np.stack([np.asarray(o.K, dtype=np.float64) for o, _ in others])
+            count = seen_count(points, rels, Ks, [od for _, od in others], tolerance)
     mask = torch.zeros(h * w, dtype=torch.bool, device=d.device)
     mask[idx] = count >= min_views
     return mask.reshape(h, w)

@@ -15,6 +15,8 @@ from sharpsplat.evaluate.covisibility import (
     Covisibility,
     covisible_mask,
     covisible_metrics,
+    seen_by,
+    seen_count,
     surface_depth,
 )
 from sharpsplat.evaluate.evaluate import evaluate_model
@@ -67,6 +69,52 @@ def test_seen_by_both_cameras_or_not():
     # Pixels without a surface (alpha <= 0.5) are never covisible.
     alpha[:5] = 0.3
     assert not covisible_mask(depth, alpha, test, others)[:5].any()
+
+
+def test_seen_count_is_seen_by_summed_over_cameras(monkeypatch):
+    """The batched count against the one-camera test, camera by camera: random poses around
+    a noisy surface, two image sizes, occluders, cameras behind; batches of one and of many."""
+    import sharpsplat.evaluate.covisibility as cov
+
+    rng = np.random.default_rng(3)
+    n = 3000
+    pts = torch.from_numpy(
+        np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(2.5, 3.5, n)].astype(np.float32)
+    )
+    rels, Ks, depths, want = [], [], [], torch.zeros(n, dtype=torch.int32)
+    for c in range(9):
+        h, w = (40, 48) if c % 3 else (30, 20)
+        ang = rng.normal(0, 0.3, 3) if c != 4 else np.array([np.pi, 0, 0])  # c = 4 faces away
+        rx, ry, rz = ang
+        R = (
+            np.array([[1, 0, 0], [0, np.cos(rx), -np.sin(rx)], [0, np.sin(rx), np.cos(rx)]])
+            @ np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
+            @ np.array([[np.cos(rz), -np.sin(rz), 0], [np.sin(rz), np.cos(rz), 0], [0, 0, 1]])
+        )
+        rel = np.eye(4)
+        rel[:3, :3], rel[:3, 3] = R, rng.normal(0, 0.3, 3)
+        K = np.array([[F, 0, w / 2], [0, F, h / 2], [0, 0, 1]])
+        # The camera's "render": the points' own depths splatted, then noise and holes, so
+        # that some pixels agree within the tolerance, some do not, some have no surface.
+        q = (pts.double().numpy() @ rel[:3, :3].T + rel[:3, 3]) @ K.T
+        d = np.zeros((h, w))
+        ok = q[:, 2] > 0
+        u, v = q[ok, 0] / q[ok, 2], q[ok, 1] / q[ok, 2]
+        ins = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d[v[ins].astype(int), u[ins].astype(int)] = q[ok, 2][ins]
+        d *= rng.choice([1.0, 1.02, 1.3, 0.0], size=d.shape, p=[0.4, 0.3, 0.2, 0.1])
+        depth = torch.from_numpy(d.astype(np.float32))
+        rels.append(rel)
+        Ks.append(K)
+        depths.append(depth)
+        want += seen_by(pts, rel, K, depth).int()
+    assert 0 < int((want >= 2).sum()) < n  # the case is not trivial either way
+    for batch in (1, 1 << 22):  # one camera at a time, and all of one size at once
+        monkeypatch.setattr(cov, "_BATCH_ELEMENTS", batch)
+        got = seen_count(pts, np.stack(rels), np.stack(Ks), depths)
+        assert got.dtype == torch.int32 and torch.equal(got, want)
+    empty = seen_count(pts[:0], np.stack(rels), np.stack(Ks), depths)
+    assert empty.shape == (0,)
 
 
 def test_behind_the_camera_and_off_the_plane_is_not_seen():

@@ -213,8 +213,8 @@ class Covisibility:
     """Covisibility masks against a fixed set of training views, their depths rendered once.
 
     Args:
-        render_fn: view -> RenderOutput (``depth`` and ``alpha`` [H, W, 1]); the same
-            renderer the held-out views are scored with.
+        render_fn: view -> RenderOutput (``depth`` and ``alpha`` [H, W, 1]); the depths of
+            the renderer the held-out views are scored with (its colours are not used).
         train_views: the training views.
         min_views, tolerance, alpha_threshold: as :func:`covisible_mask`.
 

@@ -249,10 +249,17 @@ def evaluate_model(
     def fn(view: Any) -> Any:
         return render_view(model, view, background=bg, backend=backend, alpha_max=alpha_max, **aa)
 
+    def depth_fn(view: Any) -> Any:
+        # Depth and alpha do not depend on colour: the training views' depths skip the SH
+        # bands (the same depths bit for bit, ~12 % less time on the town).
+        return render_view(
+            model, view, background=bg, backend=backend, alpha_max=alpha_max, sh_degree=0, **aa
+        )
+
     covis = None
     if train_views:
         covis = Covisibility(
-            fn, train_views, min_views=covisible_min_views, tolerance=covisible_tolerance
+            depth_fn, train_views, min_views=covisible_min_views, tolerance=covisible_tolerance
         )
     edge_loss = HeldOutEdgeLoss(edges) if edges is not None else None
     render_dir = kwargs.get("render_dir")

@@ -327,3 +327,24 @@ def test_surface_depth_threshold():
     assert surface_depth(d, a, 0.5).tolist() == [[2.0, 0.0], [0.0, 3.0]]
     with pytest.raises(ValueError, match="min_views"):
         covisible_mask(d, a, down_view(0.0), [], min_views=0)
+
+
+@pytest.mark.parametrize("primitive", ["3dgs", "2dgs"])
+def test_depth_and_alpha_do_not_depend_on_the_sh_bands(primitive):
+    """evaluate_model renders the training views' depths at SH degree 0: that must give the
+    depths and alphas of the full render bit for bit (random view-dependent colour)."""
+    torch.manual_seed(0)
+    base = plane_model(occluder=True)
+    n = base.num_gaussians
+    params = {k: v.detach().clone() for k, v in base.params.items() if k != "sh_rest"}
+    params["sh_dc"] = torch.randn(n, 1, 3)
+    params["sh_rest"] = torch.randn(n, 15, 3) * 0.5
+    params["quats"] = torch.randn(n, 4)
+    params["opacity_logits"] = torch.randn(n)
+    model = GaussianModel(params, sh_degree=3, primitive=primitive)
+    view = down_view(0.4, 0.2)
+    with torch.no_grad():
+        full = render_view(model, view, backend=BACKEND)
+        dc = render_view(model, view, backend=BACKEND, sh_degree=0)
+    assert not torch.equal(full.image, dc.image)  # the bands do change the colours
+    assert torch.equal(full.depth, dc.depth) and torch.equal(full.alpha, dc.alpha)

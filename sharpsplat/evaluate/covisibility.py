@@ -117,9 +117,8 @@ def seen_count(
 
     :func:`seen_by` for many cameras at once, summed: the cameras go through the same test
     in batches of one image size (small images share torch ops), and the 3x4 projection is
-    written out per coordinate (seen_by's 3x3 matmul through BLAS took ~a third of its time).
-    The projection is written out per coordinate, so it rounds the same way on every
-    machine; seen_by's matmul may round the last bit differently (tests compare the two).
+    written out per coordinate (seen_by's 3x3 matmul through BLAS took ~a third of its time;
+    it may also round the last bit otherwise: tests compare the two counts).
 
     Args:
         points: [N, 3] in the frame of the held-out camera.

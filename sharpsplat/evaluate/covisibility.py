@@ -78,6 +78,10 @@ def seen_by(
 ) -> torch.Tensor:
     """Which points a camera sees as its own surface: [N] bool.
 
+    The test for one camera, as plainly as it reads; the masks count through
+    :func:`seen_count`, its batched form (tested equal to this summed over the cameras,
+    timed against it in benchmarks/bench_covisibility.py).
+
     Args:
         points: [N, 3] in the frame of the held-out camera.
         rel_pose: [4, 4] held-out camera frame -> this camera's frame (float64).

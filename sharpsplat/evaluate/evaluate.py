@@ -246,21 +246,20 @@ def evaluate_model(
     bg = torch.tensor(list(background), dtype=torch.float32, device=model.device)
     aa = render_settings(antialias)
 
-    def fn(view: Any) -> Any:
-        return render_view(model, view, background=bg, backend=backend, alpha_max=alpha_max, **aa)
-
-    def depth_fn(view: Any) -> Any:
-        # Depth and alpha do not depend on colour: the training views' depths skip the SH
-        # bands (the same depths bit for bit, ~12 % less time on the town).
+    def fn(view: Any, sh_degree: int | None = None) -> Any:
         return render_view(
-            model, view, background=bg, backend=backend, alpha_max=alpha_max, sh_degree=0, **aa
-        )
+            model, view, background=bg, backend=backend, alpha_max=alpha_max,
+            sh_degree=sh_degree, **aa,
+        )  # fmt: skip
 
     covis = None
     if train_views:
+        # Depth and alpha do not depend on colour: the training views' depths skip the SH
+        # bands (the same depths bit for bit, ~12 % less time on the town).
         covis = Covisibility(
-            depth_fn, train_views, min_views=covisible_min_views, tolerance=covisible_tolerance
-        )
+            lambda v: fn(v, sh_degree=0), train_views, min_views=covisible_min_views,
+            tolerance=covisible_tolerance,
+        )  # fmt: skip
     edge_loss = HeldOutEdgeLoss(edges) if edges is not None else None
     render_dir = kwargs.get("render_dir")
     mask_dir = Path(render_dir).parent / "covisible" if render_dir is not None else None

@@ -124,6 +124,7 @@ REFERENCE_CONFIG = "inria"  # what the other configurations are compared with
 PRIMITIVE_BASE = {"2dgs": "nearcam", "2dgs-far": "nearcam-far"}
 # ... and a variant with the configuration it varies
 CONFIG_BASE = {
+    "mcmc": "nearcam",  # the other strategy against the stable default one
     "nearcam-far": "nearcam",
     "2dgs-far": "2dgs",
     "nearcam-far-wsp": "nearcam-far",
@@ -1328,6 +1329,14 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     # reconstructions (seeds 6-10: seeds 1-5 came from earlier preparations)
     *((sc, "nearcam", m, 2000, (6, 7, 8, 9, 10), "edge-aware densification, facades")
       for sc in ("entry-P10", "fountain-P11") for m in ("3dgs", "sharpsplat-edgedens")),
+    # ... at the paper's budget on the town, beside the paper's 3DGS and SharpSplat seeds 1-5,
+    # then its count-matched control with the term (where the Gaussians go, not how many)
+    *(("town96", "nearcam-far", m, 7000, 5, "edge-aware densification at 7000")
+      for m in ("sharpsplat-edgedens", "sharpsplat-g0.00016")),
+    # MCMC (a fixed growth, nothing pruned) on the facades, where the default strategy's seeds
+    # spread by 0.3-0.7 dB: against nearcam's 3DGS seeds 6-10 on the same reconstructions
+    *((sc, "mcmc", "3dgs", 2000, (6, 7, 8, 9, 10), "MCMC, facades")
+      for sc in ("fountain-P11", "entry-P10")),
 )  # fmt: skip
 
 

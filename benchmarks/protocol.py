@@ -1333,6 +1333,10 @@ TARGETS: tuple[tuple[str, str, str, int, int | tuple[int, ...], str], ...] = (
     # then its count-matched control with the term (where the Gaussians go, not how many)
     *(("town96", "nearcam-far", m, 7000, 5, "edge-aware densification at 7000")
       for m in ("sharpsplat-edgedens", "sharpsplat-g0.00016")),
+    # the building-only edge term on the town's stable engine (its 5 seeds at 2000 ran on
+    # `nearcam`), at 2000 and at the paper's budget
+    *(("town96", "nearcam-far", "sharpsplat-building", it, 5, "building-only term")
+      for it in (2000, 7000)),
     # MCMC (a fixed growth, nothing pruned) on the facades, where the default strategy's seeds
     # spread by 0.3-0.7 dB: against nearcam's 3DGS seeds 6-10 on the same reconstructions
     *((sc, "mcmc", "3dgs", 2000, (6, 7, 8, 9, 10), "MCMC, facades")
